@@ -1,0 +1,152 @@
+"""The one camera convention of the project (viewport, screenshots, batch, tests).
+
+- Matrices are 4×4 float64 acting on column vectors: ``p_eye = view @ p̂_world``,
+  ``clip = projection @ p_eye``; OpenGL conventions (the eye looks down −Z, clip space
+  z ∈ [−w, w]).
+- NDC = clip.xyz / clip.w; **window depth = 0.5 · ndc_z + 0.5** (0 at the near plane,
+  1 at the far plane); 1.0 also means "no surface" in depth images.
+- Images: row 0 is the **top** of the image (like a PNG); pixel (row, col) has its centre
+  at ndc_x = (col + 0.5) / W · 2 − 1, ndc_y = 1 − (row + 0.5) / H · 2.
+- ``CAMERA.npz`` files hold ``view_matrix`` and ``projection_matrix`` in this convention.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import FormatError
+
+
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> NDArray[np.float64]:
+    """World → eye matrix of a camera at ``eye`` looking at ``target``."""
+    eye = np.asarray(eye, dtype=np.float64)
+    f = np.asarray(target, dtype=np.float64) - eye
+    f /= np.linalg.norm(f)
+    u = np.asarray(up, dtype=np.float64)
+    if abs(np.dot(f, u / np.linalg.norm(u))) > 0.999:
+        u = np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    s = np.cross(f, u)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    V = np.eye(4)
+    V[0, :3], V[1, :3], V[2, :3] = s, u, -f
+    V[:3, 3] = -V[:3, :3] @ eye
+    return V
+
+
+def perspective(fov_y: float, aspect: float, near: float, far: float) -> NDArray[np.float64]:
+    """OpenGL perspective projection (fov_y in radians, aspect = width / height)."""
+    f = 1.0 / np.tan(fov_y / 2.0)
+    P = np.zeros((4, 4))
+    P[0, 0] = f / aspect
+    P[1, 1] = f
+    P[2, 2] = (far + near) / (near - far)
+    P[2, 3] = 2.0 * far * near / (near - far)
+    P[3, 2] = -1.0
+    return P
+
+
+def orthographic(half_height: float, aspect: float, near: float, far: float) -> NDArray[np.float64]:
+    """OpenGL orthographic projection of the box |x| ≤ h·aspect, |y| ≤ h, z ∈ [−far, −near]."""
+    P = np.eye(4)
+    P[0, 0] = 1.0 / (half_height * aspect)
+    P[1, 1] = 1.0 / half_height
+    P[2, 2] = -2.0 / (far - near)
+    P[2, 3] = -(far + near) / (far - near)
+    return P
+
+
+#: Default viewing direction of automatic framing (from the target towards the eye).
+FRAME_DIRECTION = (0.55, -0.75, 0.38)
+
+
+def frame_bounds(
+    lower: ArrayLike,
+    upper: ArrayLike,
+    aspect: float = 1.0,
+    fov_y: float = np.radians(40.0),
+    direction: ArrayLike = FRAME_DIRECTION,
+    margin: float = 1.1,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(view, projection) of a perspective camera that frames the box [lower, upper]."""
+    lo = np.asarray(lower, dtype=np.float64)
+    hi = np.asarray(upper, dtype=np.float64)
+    center = 0.5 * (lo + hi)
+    radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-12)
+    half = fov_y / 2.0 if aspect >= 1.0 else np.arctan(np.tan(fov_y / 2.0) * aspect)
+    dist = margin * radius / np.sin(half)
+    d = np.asarray(direction, dtype=np.float64)
+    eye = center + dist * d / np.linalg.norm(d)
+    near = max(dist - 1.5 * radius, dist * 1e-3)
+    far = dist + 1.5 * radius
+    return look_at(eye, center), perspective(fov_y, aspect, near, far)
+
+
+def pixel_ndc(width: int, height: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(H, W) NDC x and y of pixel centres, row 0 at the top."""
+    x = (np.arange(width) + 0.5) / width * 2.0 - 1.0
+    y = 1.0 - (np.arange(height) + 0.5) / height * 2.0
+    return np.meshgrid(x, y)
+
+
+def unproject(ndc: ArrayLike, view: ArrayLike, projection: ArrayLike) -> NDArray[np.float64]:
+    """World points (..., 3) of NDC points (..., 3)."""
+    ndc = np.asarray(ndc, dtype=np.float64)
+    inv = np.linalg.inv(np.asarray(projection, dtype=np.float64) @ np.asarray(view, dtype=np.float64))
+    h = np.concatenate([ndc, np.ones(ndc.shape[:-1] + (1,))], axis=-1) @ inv.T
+    return h[..., :3] / h[..., 3:4]
+
+
+def pixel_rays(
+    view: ArrayLike, projection: ArrayLike, width: int, height: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Rays through pixel centres: (near points, far points, unit directions), each (H, W, 3).
+
+    The near point lies on the near plane (window depth 0), the far point on the far
+    plane (window depth 1); works for perspective and orthographic projections.
+    """
+    x, y = pixel_ndc(width, height)
+    p_near = unproject(np.stack([x, y, -np.ones_like(x)], axis=-1), view, projection)
+    p_far = unproject(np.stack([x, y, np.ones_like(x)], axis=-1), view, projection)
+    d = p_far - p_near
+    return p_near, p_far, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def window_depth(points: ArrayLike, view: ArrayLike, projection: ArrayLike) -> NDArray[np.float64]:
+    """Window depth 0.5·ndc_z + 0.5 of world points (..., 3)."""
+    p = np.asarray(points, dtype=np.float64)
+    h = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+    clip = h @ (np.asarray(projection, dtype=np.float64) @ np.asarray(view, dtype=np.float64)).T
+    return 0.5 * clip[..., 2] / clip[..., 3] + 0.5
+
+
+def save_camera(path: str | os.PathLike, view: ArrayLike, projection: ArrayLike) -> None:
+    np.savez(Path(path), view_matrix=np.asarray(view, dtype=np.float64), projection_matrix=np.asarray(projection, dtype=np.float64))
+
+
+def load_camera(path: str | os.PathLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Read ``view_matrix`` and ``projection_matrix`` (4×4 each) from a CAMERA.npz."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("view_matrix", "projection_matrix") if k not in z.files]
+            if missing:
+                raise FormatError(f"{path.name}: camera file lacks {', '.join(missing)}")
+            V = np.asarray(z["view_matrix"], dtype=np.float64)
+            P = np.asarray(z["projection_matrix"], dtype=np.float64)
+    except FormatError:
+        raise
+    except FileNotFoundError:
+        raise FormatError(f"{path.name}: file not found") from None
+    except Exception as exc:
+        raise FormatError(f"{path.name}: not a camera .npz ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+    for name, M in (("view_matrix", V), ("projection_matrix", P)):
+        if M.shape != (4, 4) or not np.isfinite(M).all():
+            raise FormatError(f"{path.name}: {name} must be a finite 4x4 matrix, got shape {M.shape}")
+    if abs(np.linalg.det(P @ V)) < 1e-300:
+        raise FormatError(f"{path.name}: camera matrices are singular")
+    return V, P

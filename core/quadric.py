@@ -1,0 +1,143 @@
+"""Quadrics: the one packing of the 10 coefficients, evaluation, and the chord cubic.
+
+A quadric is a symmetric 4×4 matrix ``Q``; with the homogeneous point
+``p̂ = [x, y, z, 1]`` its value is ``p̂ Q p̂ᵀ``.  The packing used everywhere in this
+project (storage, GPU textures, the ``.npz`` format) is
+
+    (a, b, c, d, e, f, g, h, i, j)  ⇄  Q = [[a, d, e, g],
+                                             [d, b, f, h],
+                                             [e, f, c, i],
+                                             [g, h, i, j]]
+
+so that ``p̂Qp̂ᵀ = a x² + b y² + c z² + 2d xy + 2e xz + 2f yz + 2g x + 2h y + 2i z + j``.
+
+Sign convention: C < 0 inside, C > 0 outside, |∇C| ≈ 1 near the surface.
+
+Chord cubic (brief §2, corrected): along ``p(t) = t p_in + (1−t) p_out`` with
+``Q(t) = t Q_in + (1−t) Q_out``, and with a = p̂_in, b = p̂_out, A = Q_in, B = Q_out,
+d = a − b, D = A − B::
+
+    F(t) = bBbᵀ + t (2 dBbᵀ + bDbᵀ) + t² (dBdᵀ + 2 dDbᵀ) + t³ dDdᵀ
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+#: Names of the packed coefficients, in packing order.
+COEFFICIENT_NAMES: tuple[str, ...] = ("a", "b", "c", "d", "e", "f", "g", "h", "i", "j")
+
+#: (row, column) of each packed coefficient in the 4×4 matrix (upper triangle).
+PACK_INDEX: tuple[tuple[int, int], ...] = (
+    (0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3), (3, 3),
+)
+_ROWS = np.array([r for r, _ in PACK_INDEX])
+_COLS = np.array([c for _, c in PACK_INDEX])
+
+
+def pack(Q: ArrayLike) -> NDArray[np.float64]:
+    """(..., 4, 4) symmetric matrices → (..., 10) coefficients (a..j)."""
+    Q = np.asarray(Q, dtype=np.float64)
+    return Q[..., _ROWS, _COLS]
+
+
+def unpack(coefficients: ArrayLike) -> NDArray[np.float64]:
+    """(..., 10) coefficients (a..j) → (..., 4, 4) symmetric matrices."""
+    k = np.asarray(coefficients, dtype=np.float64)
+    Q = np.zeros(k.shape[:-1] + (4, 4), dtype=np.float64)
+    Q[..., _ROWS, _COLS] = k
+    Q[..., _COLS, _ROWS] = k
+    return Q
+
+
+def homogeneous(points: ArrayLike) -> NDArray[np.float64]:
+    """(..., 3) points → (..., 4) homogeneous points p̂ = [x, y, z, 1]."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+
+
+def evaluate(Q: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
+    """Value p̂ Q p̂ᵀ of quadrics (..., 4, 4) at points (..., 3), broadcast."""
+    ph = homogeneous(points)
+    return np.einsum("...i,...ij,...j->...", ph, np.asarray(Q, dtype=np.float64), ph)
+
+
+def gradient(Q: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
+    """Gradient ∇(p̂ Q p̂ᵀ) = 2 Q[0:3, :] p̂ (the 3×4 rows, not the 3×3 block)."""
+    ph = homogeneous(points)
+    return 2.0 * np.einsum("...ij,...j->...i", np.asarray(Q, dtype=np.float64)[..., :3, :], ph)
+
+
+def chord_cubic(
+    p_in: ArrayLike, p_out: ArrayLike, Q_in: ArrayLike, Q_out: ArrayLike
+) -> NDArray[np.float64]:
+    """Coefficients (F0, F1, F2, F3) of F(t) = F0 + F1 t + F2 t² + F3 t³ (..., 4).
+
+    F(t) = p̂(t) Q(t) p̂(t)ᵀ with p(t) = t p_in + (1−t) p_out, Q(t) = t Q_in + (1−t) Q_out,
+    so F(0) = p̂_out Q_out p̂_outᵀ and F(1) = p̂_in Q_in p̂_inᵀ.
+    """
+    a = homogeneous(p_in)
+    b = homogeneous(p_out)
+    A = np.asarray(Q_in, dtype=np.float64)
+    B = np.asarray(Q_out, dtype=np.float64)
+    d = a - b
+    D = A - B
+
+    def form(x: NDArray, M: NDArray, y: NDArray) -> NDArray:
+        return np.einsum("...i,...ij,...j->...", x, M, y)
+
+    F0 = form(b, B, b)
+    F1 = 2.0 * form(d, B, b) + form(b, D, b)
+    F2 = form(d, B, d) + 2.0 * form(d, D, b)
+    F3 = form(d, D, d)
+    return np.stack(np.broadcast_arrays(F0, F1, F2, F3), axis=-1)
+
+
+def eval_cubic(coefficients: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+    """Evaluate F(t) from chord_cubic coefficients (Horner)."""
+    k = np.asarray(coefficients, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    return k[..., 0] + t * (k[..., 1] + t * (k[..., 2] + t * k[..., 3]))
+
+
+# ---------------------------------------------------------------------------------------
+# Analytic quadrics (C < 0 inside, |∇C| = 1 on the surface)
+
+
+def sphere(center: ArrayLike = (0.0, 0.0, 0.0), radius: float = 1.0) -> NDArray[np.float64]:
+    """Quadric of the sphere: C(p) = (|p − c|² − r²) / (2r), |∇C| = 1 on the surface."""
+    return ellipsoid(center, (radius, radius, radius))
+
+
+def ellipsoid(center: ArrayLike, radii: ArrayLike) -> NDArray[np.float64]:
+    """Axis-aligned ellipsoid Σ ((x_k − c_k)/r_k)² − 1, scaled by min(r)/2.
+
+    The scale makes |∇C| = 1 at the end of the shortest axis (C ≈ signed distance).
+    """
+    c = np.asarray(center, dtype=np.float64)
+    r = np.asarray(radii, dtype=np.float64)
+    if np.any(r <= 0):
+        raise ValueError("ellipsoid radii must be positive")
+    w = 1.0 / r**2
+    Q = np.zeros((4, 4))
+    Q[[0, 1, 2], [0, 1, 2]] = w
+    Q[:3, 3] = Q[3, :3] = -w * c
+    Q[3, 3] = float(np.sum(w * c * c)) - 1.0
+    return Q * (r.min() / 2.0)
+
+
+def plane(normal: ArrayLike, offset: float) -> NDArray[np.float64]:
+    """Plane n·p − offset (n normalised): a degenerate quadric, exact signed distance."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    Q = np.zeros((4, 4))
+    Q[:3, 3] = Q[3, :3] = 0.5 * n
+    Q[3, 3] = -float(offset)
+    return Q
+
+
+def transform(Q: ArrayLike, matrix: ArrayLike) -> NDArray[np.float64]:
+    """Quadric in new coordinates p' = M p (M 4×4 affine): Q' = M⁻ᵀ Q M⁻¹."""
+    Minv = np.linalg.inv(np.asarray(matrix, dtype=np.float64))
+    return np.einsum("ki,...kl,lj->...ij", Minv, np.asarray(Q, dtype=np.float64), Minv)
