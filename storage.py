@@ -1,0 +1,250 @@
+"""TetraQuad ⇄ Blender mesh object (brief §4).
+
+A TetraQuad lives in an ordinary mesh datablock, in the object's local space:
+
+* mesh vertices = the tet vertices (float32 positions, for display, bounds and editing);
+* one 4-corner face per tetrahedron, its corners the tet's 4 vertex indices in order
+  (so ``tets[k] = corner_vert[loop_start[k] : loop_start[k] + 4]``);
+* a POINT ``FLOAT4X4`` attribute ``tq_quadric`` with each vertex's 4×4 quadric Q_i
+  (float32; visible in the Spreadsheet);
+* a lossless float64 side channel: the mesh custom properties ``_tq_vertices`` (N·3) and
+  ``_tq_quadrics`` (N·10, the packing of ``core.quadric``).  Names starting with ``_``
+  are hidden from the custom-properties panel.  Reading takes, per vertex, the float64
+  value where its float32 rounding still equals the mesh (position and ``tq_quadric``),
+  and the mesh's float32 value where the user has edited it; so an untouched object
+  round-trips exactly (also through saving and reopening the ``.blend``);
+* ``tq_metadata``: a JSON object (build parameters, residual, source object...).
+
+Every transfer goes through ``foreach_set``/``foreach_get`` with numpy buffers, so a
+million tets convert in about a second.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import bpy
+import numpy as np
+from numpy.typing import NDArray
+
+from .core import quadric as _q
+from .core.errors import TetraQuadError
+from .core.tetraquad import TetraQuad
+
+QUADRIC_ATTRIBUTE = "tq_quadric"
+EXACT_VERTICES_KEY = "_tq_vertices"
+EXACT_QUADRICS_KEY = "_tq_quadrics"
+METADATA_KEY = "tq_metadata"
+#: metadata key naming the object a TetraQuad was built from
+SOURCE_KEY = "source_object"
+
+
+# ---------------------------------------------------------------------------------------
+# recognition and metadata
+
+
+def _mesh_of(obj: Any) -> bpy.types.Mesh | None:
+    if isinstance(obj, bpy.types.Mesh):
+        return obj
+    if isinstance(obj, bpy.types.Object) and obj.type == "MESH":
+        return obj.data
+    return None
+
+
+def is_tetraquad(obj: Any) -> bool:
+    """True for a mesh object (or mesh) carrying a POINT FLOAT4X4 ``tq_quadric`` attribute."""
+    mesh = _mesh_of(obj)
+    if mesh is None:
+        return False
+    attr = mesh.attributes.get(QUADRIC_ATTRIBUTE)
+    return attr is not None and attr.data_type == "FLOAT4X4" and attr.domain == "POINT"
+
+
+def get_metadata(obj: Any) -> dict[str, Any]:
+    """The TetraQuad's metadata dict (empty when absent or unreadable)."""
+    mesh = _mesh_of(obj)
+    if mesh is None:
+        return {}
+    raw = mesh.get(METADATA_KEY)
+    if not isinstance(raw, str):
+        return {}
+    try:
+        value = json.loads(raw)
+    except ValueError:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def set_metadata(obj: Any, metadata: dict[str, Any]) -> None:
+    """Replace the metadata (a JSON-serialisable dict) stored on the object's mesh."""
+    mesh = _mesh_of(obj)
+    if mesh is None:
+        raise TetraQuadError(f"{getattr(obj, 'name', obj)!s} is not a mesh object")
+    mesh[METADATA_KEY] = json.dumps(dict(metadata or {}), default=_json_default)
+
+
+def source_object_name(obj: Any) -> str | None:
+    """Name of the object this TetraQuad was built from (metadata ``source_object``), or None."""
+    name = get_metadata(obj).get(SOURCE_KEY)
+    return name if isinstance(name, str) and name else None
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+# ---------------------------------------------------------------------------------------
+# TetraQuad → mesh
+
+
+def tetraquad_to_mesh(tq: TetraQuad, name: str = "TetraQuad", mesh: bpy.types.Mesh | None = None) -> bpy.types.Mesh:
+    """Store ``tq`` in ``mesh`` (cleared first) or in a new mesh called ``name``."""
+    n, m = tq.n_vertices, tq.n_tets
+    if mesh is None:
+        mesh = bpy.data.meshes.new(name)
+    else:
+        mesh.clear_geometry()
+        for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, METADATA_KEY):
+            if key in mesh:
+                del mesh[key]
+    vertices = np.ascontiguousarray(tq.vertices, dtype=np.float64)
+    mesh.vertices.add(n)
+    mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
+    mesh.loops.add(4 * m)
+    mesh.polygons.add(m)
+    mesh.loops.foreach_set("vertex_index", tq.tets.astype(np.int32).ravel())
+    mesh.polygons.foreach_set("loop_start", np.arange(0, 4 * m, 4, dtype=np.int32))
+    mesh.update(calc_edges=True)
+
+    old = mesh.attributes.get(QUADRIC_ATTRIBUTE)
+    if old is not None:
+        mesh.attributes.remove(old)
+    attr = mesh.attributes.new(QUADRIC_ATTRIBUTE, "FLOAT4X4", "POINT")
+    attr.data.foreach_set("value", tq.quadrics.astype(np.float32).ravel())
+    mesh[EXACT_VERTICES_KEY] = vertices.ravel()
+    mesh[EXACT_QUADRICS_KEY] = np.ascontiguousarray(tq.packed_quadrics(), dtype=np.float64).ravel()
+    mesh[METADATA_KEY] = json.dumps(tq.metadata, default=_json_default)
+    return mesh
+
+
+def create_tetraquad_object(
+    context_or_collection: Any,
+    tq: TetraQuad,
+    name: str = "TetraQuad",
+    matrix_world: Any = None,
+) -> bpy.types.Object:
+    """A new object holding ``tq``, linked to the given collection (or the context's
+    collection, or the scene's master collection).  Its mesh is shown as bounds and
+    never rendered; the TetraQuad itself is drawn by the viewport handler."""
+    collection = _collection_of(context_or_collection)
+    mesh = tetraquad_to_mesh(tq, name)
+    obj = bpy.data.objects.new(name, mesh)
+    obj.display_type = "BOUNDS"
+    obj.hide_render = True
+    if matrix_world is not None:
+        obj.matrix_world = _as_matrix(matrix_world)
+    collection.objects.link(obj)
+    return obj
+
+
+def _collection_of(target: Any) -> bpy.types.Collection:
+    if isinstance(target, bpy.types.Collection):
+        return target
+    if isinstance(target, bpy.types.Scene):
+        return target.collection
+    if target is None:
+        target = bpy.context
+    coll = getattr(target, "collection", None)
+    if isinstance(coll, bpy.types.Collection):
+        return coll
+    scene = getattr(target, "scene", None) or bpy.context.scene
+    return scene.collection
+
+
+def _as_matrix(m: Any):
+    from mathutils import Matrix
+
+    if isinstance(m, Matrix):
+        return m.copy()
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape != (4, 4):
+        raise TetraQuadError(f"matrix_world must be 4x4, got shape {a.shape}")
+    return Matrix(a.tolist())
+
+
+# ---------------------------------------------------------------------------------------
+# mesh → TetraQuad
+
+
+def object_to_tetraquad(obj: Any) -> TetraQuad:
+    """Read the TetraQuad stored in a mesh object (or mesh), in its local space.
+
+    Raises TetraQuadError (one line) when the object holds no valid TetraQuad.
+    """
+    mesh = _mesh_of(obj)
+    label = getattr(obj, "name", "object")
+    if mesh is None or not is_tetraquad(mesh):
+        raise TetraQuadError(f"'{label}' is not a TetraQuad object (no '{QUADRIC_ATTRIBUTE}' point attribute)")
+    n, m = len(mesh.vertices), len(mesh.polygons)
+    if n == 0 or m == 0:
+        raise TetraQuadError(f"'{label}' is an empty TetraQuad ({n} vertices, {m} tets)")
+
+    loop_total = np.empty(m, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_total", loop_total)
+    if (loop_total != 4).any():
+        raise TetraQuadError(
+            f"'{label}': {int((loop_total != 4).sum())} faces do not have 4 corners (each face must be one tetrahedron)"
+        )
+    loop_start = np.empty(m, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", loop_start)
+    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", corner_vert)
+    tets = corner_vert[loop_start[:, None] + np.arange(4, dtype=np.int32)].astype(np.int64)
+
+    co32 = np.empty(3 * n, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co32)
+    co32 = co32.reshape(n, 3)
+    q32 = np.empty(16 * n, dtype=np.float32)
+    mesh.attributes[QUADRIC_ATTRIBUTE].data.foreach_get("value", q32)
+    q32 = q32.reshape(n, 4, 4)
+
+    vertices = co32.astype(np.float64)
+    quadrics = q32.astype(np.float64)
+    exact_v = _exact_channel(mesh, EXACT_VERTICES_KEY, 3 * n)
+    if exact_v is not None:
+        exact_v = exact_v.reshape(n, 3)
+        same = (exact_v.astype(np.float32) == co32).all(axis=1)
+        vertices[same] = exact_v[same]
+    exact_q = _exact_channel(mesh, EXACT_QUADRICS_KEY, 10 * n)
+    if exact_q is not None:
+        exact_q = _q.unpack(exact_q.reshape(n, 10))
+        same = (exact_q.astype(np.float32) == q32).all(axis=(1, 2))
+        quadrics[same] = exact_q[same]
+    # float32 edits can break the symmetry by rounding only if the user typed asymmetric
+    # values; keep the upper triangle's meaning by symmetrising edited entries.
+    quadrics = 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)) if not _symmetric(quadrics) else quadrics
+    try:
+        return TetraQuad(vertices, tets, quadrics, get_metadata(mesh))
+    except TetraQuadError as exc:
+        raise TetraQuadError(f"'{label}': {exc}") from None
+
+
+def _symmetric(q: NDArray[np.float64]) -> bool:
+    return bool(np.array_equal(q, np.swapaxes(q, 1, 2)))
+
+
+def _exact_channel(mesh: bpy.types.Mesh, key: str, size: int) -> NDArray[np.float64] | None:
+    """The float64 side channel ``key`` if present and of the expected length."""
+    raw = mesh.get(key)
+    if raw is None:
+        return None
+    try:
+        a = np.asarray(raw, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return None
+    return a if a.shape == (size,) else None
