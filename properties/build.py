@@ -1,0 +1,75 @@
+"""``Object.tetraquad_build``: parameters of the reconstruction (brief §5): band
+resolution, surface samples, local or global least squares with value, gradient and
+smoothness weights, adaptive refinement steps and the tetrahedron budget."""
+
+
+import bpy
+from bpy.props import EnumProperty, FloatProperty, IntProperty
+
+METHOD_ITEMS = (
+    ("LOCAL", "Local", "Fast per-vertex least-squares fits over each vertex's star"),
+    ("GLOBAL", "Global", "One sparse least-squares fit of the blended field to all samples"),
+)
+
+#: the build parameters, their defaults, and (for ints/floats) their ranges; shared by
+#: the object settings and the add-on preferences so the two cannot drift apart.
+BUILD_FIELDS = {
+    "resolution": dict(
+        kind="FLOAT", name="Resolution", default=0.03, min=0.002, max=0.5, precision=3,
+        description="Tetrahedron edge length relative to the bounding-box diagonal",
+    ),
+    "samples": dict(
+        kind="INT", name="Samples", default=100_000, min=1_000, max=10_000_000,
+        description="Number of surface samples the fit uses",
+    ),
+    "method": dict(
+        kind="ENUM", name="Method", default="LOCAL", items=METHOD_ITEMS,
+        description="Least-squares fit of the quadrics",
+    ),
+    "seed": dict(
+        kind="INT", name="Seed", default=0, min=0, max=2**31 - 1,
+        description="Random seed of the surface sampling",
+    ),
+    "value_weight": dict(
+        kind="FLOAT", name="Value Weight", default=1.0, min=0.0, max=1000.0,
+        description="Weight of the C = 0 rows at the samples",
+    ),
+    "gradient_weight": dict(
+        kind="FLOAT", name="Gradient Weight", default=0.1, min=0.0, max=1000.0,
+        description="Weight of the gradient = normal rows at the samples",
+    ),
+    "smoothness_weight": dict(
+        kind="FLOAT", name="Smoothness Weight", default=0.01, min=0.0, max=1000.0,
+        description="Weight of the smoothness rows between neighbouring quadrics",
+    ),
+    "refinement_steps": dict(
+        kind="INT", name="Refinement Steps", default=2, min=0, max=10,
+        description="Adaptive refinement passes that split tetrahedra where the residual stays high",
+    ),
+    "max_tets": dict(
+        kind="INT", name="Max Tets", default=2_000_000, min=1_000, max=100_000_000,
+        description="Tetrahedron budget: the build stops with an error rather than exceed it",
+    ),
+}
+
+
+def make_property(field: str):
+    """The bpy property for one entry of BUILD_FIELDS."""
+    spec = dict(BUILD_FIELDS[field])
+    kind = spec.pop("kind")
+    if kind == "FLOAT":
+        return FloatProperty(**spec)
+    if kind == "INT":
+        return IntProperty(**spec)
+    return EnumProperty(**spec)
+
+
+class TETRAQUAD_PG_build(bpy.types.PropertyGroup):
+    __annotations__ = {field: make_property(field) for field in BUILD_FIELDS}
+
+    def as_dict(self) -> dict:
+        """The parameters as plain Python values (keys of BUILD_FIELDS)."""
+        return {field: getattr(self, field) for field in BUILD_FIELDS}
+
+
+CLASSES = (TETRAQUAD_PG_build,)
