@@ -1,3 +1,54 @@
-"""(being written)"""
+"""``tetraquad.convert_to_mesh``: a new mesh object holding the zero set C = 0 of the
+active TetraQuad (``core.extract.extract_zero_set``), with the same transform and in the
+same collections.  The TetraQuad object itself is left as it is."""
 
-CLASSES: tuple = ()
+from __future__ import annotations
+
+import bpy
+
+from ..core.errors import TetraQuadError
+from .import_export import SUBDIVISIONS, _active_tetraquad_poll, _one_line, mesh_from_triangles, zero_set_of
+
+
+class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
+    """Create a mesh object from the zero set of the active TetraQuad"""
+
+    bl_idname = "tetraquad.convert_to_mesh"
+    bl_label = "Convert to Mesh"
+    bl_options = {"REGISTER", "UNDO"}
+
+    subdivisions: SUBDIVISIONS
+
+    @classmethod
+    def poll(cls, context):
+        return _active_tetraquad_poll(cls, context)
+
+    def execute(self, context):
+        src = context.active_object
+        try:
+            verts, faces = zero_set_of(src, self.subdivisions)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            self.report({"ERROR"}, f"'{src.name}': zero-set extraction failed ({_one_line(exc)})")
+            return {"CANCELLED"}
+        name = f"{src.name}_surface"
+        mesh = mesh_from_triangles(name, verts, faces)
+        mesh.shade_smooth()
+        obj = bpy.data.objects.new(name, mesh)
+        obj.matrix_world = src.matrix_world.copy()
+        collections = list(src.users_collection) or [context.collection]
+        for coll in collections:
+            coll.objects.link(obj)
+        for other in context.view_layer.objects:
+            if other.select_get():
+                other.select_set(False)
+        if obj.name in context.view_layer.objects:
+            obj.select_set(True)
+            context.view_layer.objects.active = obj
+        self.report({"INFO"}, f"Created {obj.name}: {len(verts)} vertices, {len(faces)} triangles")
+        return {"FINISHED"}
+
+
+CLASSES = (TETRAQUAD_OT_convert_to_mesh,)

@@ -1,3 +1,308 @@
-"""(being written)"""
+"""File > Import / Export: meshes, point clouds and ``.npz`` TetraQuads.
 
-CLASSES: tuple = ()
+* ``tetraquad.import_file``: ``.npz`` → a TetraQuad object (``storage``); a mesh file →
+  a mesh object; a point cloud (PLY without faces, XYZ, PTS) → a mesh object with
+  vertices only and unit normals in the POINT ``FLOAT_VECTOR`` attribute ``tq_normal``
+  (estimated by PCA over k neighbours, consistently oriented, when the file has none).
+* ``tetraquad.export_npz``: the active TetraQuad, exactly (object space).
+* ``tetraquad.export_mesh``: the zero set C = 0 of the active TetraQuad as PLY or OBJ.
+
+Files are read completely before anything is added to the scene, and written to a
+temporary name then renamed, so a failure leaves the scene and the disk as they were.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, IntProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from .. import storage
+from ..core.errors import TetraQuadError
+
+NORMAL_ATTRIBUTE = "tq_normal"
+IMPORT_EXTENSIONS = (".npz", ".ply", ".obj", ".off", ".stl", ".glb", ".xyz", ".pts")
+MESH_EXPORT_EXTENSIONS = (".ply", ".obj")
+
+
+def _one_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+# ---------------------------------------------------------------------------------------
+# mesh datablocks from arrays (foreach_set, no Python loops)
+
+
+def mesh_from_triangles(name: str, vertices: np.ndarray, faces: np.ndarray | None) -> bpy.types.Mesh:
+    """A mesh with the given vertices and triangles (or vertices only when ``faces`` is None)."""
+    mesh = bpy.data.meshes.new(name)
+    try:
+        v = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
+        mesh.vertices.add(len(v))
+        mesh.vertices.foreach_set("co", v.ravel())
+        if faces is not None and len(faces):
+            f = np.ascontiguousarray(faces, dtype=np.int32)
+            k = f.shape[1]
+            mesh.loops.add(f.size)
+            mesh.polygons.add(len(f))
+            mesh.loops.foreach_set("vertex_index", f.ravel())
+            mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, k, dtype=np.int32))
+        mesh.update(calc_edges=True)
+    except Exception:
+        bpy.data.meshes.remove(mesh)
+        raise
+    return mesh
+
+
+def set_point_normals(mesh: bpy.types.Mesh, normals: np.ndarray) -> None:
+    """Store unit normals as the POINT FLOAT_VECTOR attribute ``tq_normal``."""
+    old = mesh.attributes.get(NORMAL_ATTRIBUTE)
+    if old is not None:
+        mesh.attributes.remove(old)
+    attr = mesh.attributes.new(NORMAL_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", np.ascontiguousarray(normals, dtype=np.float32).ravel())
+
+
+def _link_and_select(context, obj: bpy.types.Object, link: bool = True) -> None:
+    """Link ``obj`` to the active collection and make it the only selected, active object."""
+    if link:
+        context.collection.objects.link(obj)
+    for other in context.view_layer.objects:
+        if other.select_get():
+            other.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+
+
+# ---------------------------------------------------------------------------------------
+# import
+
+
+class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
+    """Import a TetraQuad (.npz), a mesh (PLY, OBJ, OFF, STL, GLB) or a point cloud (PLY, XYZ, PTS)"""
+
+    bl_idname = "tetraquad.import_file"
+    bl_label = "Import TetraQuad / Mesh / Point Cloud"
+    bl_options = {"REGISTER", "UNDO", "PRESET"}
+
+    filter_glob: StringProperty(default="*" + ";*".join(IMPORT_EXTENSIONS), options={"HIDDEN"})
+    normal_neighbours: IntProperty(
+        name="Normal Neighbours",
+        description="Neighbours used to estimate the normals of a point cloud that has none",
+        default=16,
+        min=3,
+        max=256,
+    )
+
+    def execute(self, context):
+        path = Path(bpy.path.abspath(self.filepath))
+        ext = path.suffix.lower()
+        if ext not in IMPORT_EXTENSIONS:
+            self.report({"ERROR"}, f"{path.name}: unsupported file type '{ext}' (supported: {' '.join(IMPORT_EXTENSIONS)})")
+            return {"CANCELLED"}
+        if context.collection is None:
+            self.report({"ERROR"}, "No active collection to import into")
+            return {"CANCELLED"}
+        try:
+            if ext == ".npz":
+                obj, warning = self._import_npz(context, path), None
+            else:
+                obj, warning = self._import_geometry(context, path)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:  # anything unexpected still gets one line
+            self.report({"ERROR"}, f"{path.name}: import failed ({_one_line(exc)})")
+            return {"CANCELLED"}
+        if warning:
+            self.report({"WARNING"}, warning)
+        else:
+            self.report({"INFO"}, f"Imported {obj.name} from {path.name}")
+        return {"FINISHED"}
+
+    def _import_npz(self, context, path: Path) -> bpy.types.Object:
+        from ..core.io import load_npz
+
+        contents = load_npz(path)
+        obj = storage.create_tetraquad_object(context.collection, contents.tetraquad, path.stem)
+        from ..properties import apply_build_defaults
+
+        apply_build_defaults(obj.tetraquad_build, context)
+        _link_and_select(context, obj, link=False)
+        return obj
+
+    def _import_geometry(self, context, path: Path):
+        from ..core.io import load_geometry
+
+        geom = load_geometry(path)
+        warning = None
+        normals = geom.normals
+        if geom.is_point_cloud and normals is None:
+            from ..core.sampling import estimate_normals
+
+            k = min(self.normal_neighbours, max(len(geom.vertices) - 1, 1))
+            if len(geom.vertices) < 3:
+                raise TetraQuadError(f"{path.name}: a point cloud needs at least 3 points to estimate normals, got {len(geom.vertices)}")
+            normals = np.asarray(estimate_normals(geom.vertices, k=k), dtype=np.float64)
+            warning = f"{path.name} has no normals: estimated them from {k} neighbours per point"
+        mesh = mesh_from_triangles(path.stem, geom.vertices, None if geom.is_point_cloud else geom.faces)
+        try:
+            if geom.is_point_cloud:
+                set_point_normals(mesh, normals)
+            obj = bpy.data.objects.new(path.stem, mesh)
+        except Exception:
+            bpy.data.meshes.remove(mesh)
+            raise
+        from ..properties import apply_build_defaults
+
+        apply_build_defaults(obj.tetraquad_build, context)
+        _link_and_select(context, obj)
+        return obj, warning
+
+
+# ---------------------------------------------------------------------------------------
+# export
+
+
+def _active_tetraquad_poll(cls, context) -> bool:
+    obj = context.active_object
+    if obj is None:
+        cls.poll_message_set("No active object")
+        return False
+    if not storage.is_tetraquad(obj):
+        cls.poll_message_set(f"'{obj.name}' is not a TetraQuad object (build or import one first)")
+        return False
+    return True
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` then rename onto ``path`` (no partial file on failure)."""
+    if not path.parent.is_dir():
+        raise TetraQuadError(f"{path.name}: folder {path.parent} does not exist")
+    tmp = path.with_name(path.name + ".part" + path.suffix)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
+    """Export the active TetraQuad as a .npz file (exact, object space)"""
+
+    bl_idname = "tetraquad.export_npz"
+    bl_label = "Export TetraQuad (.npz)"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".npz"
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _active_tetraquad_poll(cls, context)
+
+    def execute(self, context):
+        from ..core.io import save_npz
+
+        path = Path(bpy.path.abspath(self.filepath))
+        if path.suffix.lower() != ".npz":
+            path = path.with_name(path.name + ".npz")
+        obj = context.active_object
+        try:
+            tq = storage.object_to_tetraquad(obj)
+            _atomic_write(path, lambda tmp: save_npz(tmp, tq))
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except OSError as exc:
+            self.report({"ERROR"}, f"{path.name}: cannot write ({_one_line(exc)})")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Exported {obj.name}: {tq.n_tets} tets, {tq.n_vertices} vertices to {path.name}")
+        return {"FINISHED"}
+
+
+def zero_set_of(obj: bpy.types.Object, subdivisions: int):
+    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space."""
+    from ..core.extract import extract_zero_set
+
+    tq = storage.object_to_tetraquad(obj)
+    verts, faces = extract_zero_set(tq, subdivisions=subdivisions)
+    verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        raise TetraQuadError(f"'{obj.name}': the zero set C = 0 is empty (the surface does not cross any tetrahedron)")
+    return verts, faces
+
+
+SUBDIVISIONS = IntProperty(
+    name="Subdivisions",
+    description="Subdivision level of each tetrahedron when extracting the zero set",
+    default=2,
+    min=0,
+    max=6,
+)
+
+
+class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
+    """Export the zero set of the active TetraQuad as a triangle mesh (PLY or OBJ)"""
+
+    bl_idname = "tetraquad.export_mesh"
+    bl_label = "Export TetraQuad Surface (.ply/.obj)"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".ply"
+    check_extension = None  # keep .obj when the user typed it
+    filter_glob: StringProperty(default="*.ply;*.obj", options={"HIDDEN"})
+    subdivisions: SUBDIVISIONS
+    use_world_space: BoolProperty(
+        name="World Space",
+        description="Apply the object's transform (otherwise write object-space coordinates, like the .npz)",
+        default=False,
+    )
+
+    @classmethod
+    def poll(cls, context):
+        return _active_tetraquad_poll(cls, context)
+
+    def execute(self, context):
+        import trimesh
+
+        path = Path(bpy.path.abspath(self.filepath))
+        ext = path.suffix.lower()
+        if ext not in MESH_EXPORT_EXTENSIONS:
+            self.report({"ERROR"}, f"{path.name}: mesh export writes {' or '.join(MESH_EXPORT_EXTENSIONS)}, not '{ext or 'no extension'}'")
+            return {"CANCELLED"}
+        obj = context.active_object
+        try:
+            verts, faces = zero_set_of(obj, self.subdivisions)
+            if self.use_world_space:
+                m = np.array(obj.matrix_world, dtype=np.float64)
+                verts = verts @ m[:3, :3].T + m[:3, 3]
+            mesh = trimesh.Trimesh(verts, faces, process=False)
+            _atomic_write(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]))
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            self.report({"ERROR"}, f"{path.name}: export failed ({_one_line(exc)})")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Exported the zero set of {obj.name}: {len(faces)} triangles to {path.name}")
+        return {"FINISHED"}
+
+
+def menu_import(self, context):
+    self.layout.operator(TETRAQUAD_OT_import_file.bl_idname, text="TetraQuad / Point Cloud (.npz .ply .obj .xyz ...)")
+
+
+def menu_export(self, context):
+    self.layout.operator(TETRAQUAD_OT_export_npz.bl_idname, text="TetraQuad (.npz)")
+    self.layout.operator(TETRAQUAD_OT_export_mesh.bl_idname, text="TetraQuad Surface (.ply .obj)")
+
+
+CLASSES = (TETRAQUAD_OT_import_file, TETRAQUAD_OT_export_npz, TETRAQUAD_OT_export_mesh)
