@@ -225,9 +225,8 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
         exact_q = _q.unpack(exact_q.reshape(n, 10))
         same = (exact_q.astype(np.float32) == q32).all(axis=(1, 2))
         quadrics[same] = exact_q[same]
-    # float32 edits can break the symmetry by rounding only if the user typed asymmetric
-    # values; keep the upper triangle's meaning by symmetrising edited entries.
-    quadrics = 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)) if not _symmetric(quadrics) else quadrics
+    if not _symmetric(quadrics):  # a hand-edited attribute: use its symmetric part
+        quadrics = 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2))
     try:
         return TetraQuad(vertices, tets, quadrics, get_metadata(mesh))
     except TetraQuadError as exc:
