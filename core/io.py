@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,6 +85,9 @@ def load_npz(path: str | os.PathLike) -> NpzContents:
     if not path.is_file():
         raise FormatError(f"{name}: not a file")
     if not zipfile.is_zipfile(path):
+        with open(path, "rb") as fh:
+            if fh.read(4) == b"PK\x03\x04":  # zip members but no central directory
+                raise FormatError(f"{name}: damaged or truncated file (zip archive without its central directory)")
         raise FormatError(f"{name}: not a TetraQuad .npz file (not a zip archive)")
     try:
         with zipfile.ZipFile(path) as zf:
@@ -108,7 +112,7 @@ def load_npz(path: str | os.PathLike) -> NpzContents:
         if "pickle" in str(exc).lower():
             raise FormatError(f"{name}: contains object arrays (pickled data), refusing to load") from None
         raise FormatError(f"{name}: unreadable array ({_first_line(exc)})") from None
-    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
         raise FormatError(f"{name}: damaged or truncated file ({_first_line(exc)})") from None
 
     q = data["quadrics"]
@@ -273,7 +277,7 @@ def _load_trimesh(path: Path) -> Geometry:
         return Geometry(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), None)
     if isinstance(loaded, trimesh.PointCloud):
         v = np.asarray(loaded.vertices, dtype=np.float64)
-        return Geometry(v, None, _ply_normals(path, len(v)))
+        return Geometry(v, None, _ply_normals(loaded, len(v)))
     raise FormatError(f"{name}: not a mesh or point cloud ({type(loaded).__name__})")
 
 
@@ -282,25 +286,21 @@ def _vertex_normals_attr(mesh: Any) -> NDArray[np.float64] | None:
     return None if n is None else np.asarray(n, dtype=np.float64)
 
 
-def _ply_normals(path: Path, count: int) -> NDArray[np.float64] | None:
-    """Per-vertex nx, ny, nz properties of a PLY point cloud, if present."""
-    if path.suffix.lower() != ".ply":
-        return None
-    try:
-        import trimesh
+def _ply_normals(cloud: Any, count: int) -> NDArray[np.float64] | None:
+    """Per-vertex nx, ny, nz properties of a PLY point cloud (ASCII or binary), if present.
 
-        with open(path, "rb") as fh:
-            elements, *_ = trimesh.exchange.ply._parse_header(fh)
-            trimesh.exchange.ply._ply_binary(elements, fh) if b"binary" in open(path, "rb").read(200) else None
-    except Exception:
-        elements = None
-    if elements is None:
-        return None
-    vx = elements.get("vertex", {}).get("data", {})
-    if all(k in vx for k in ("nx", "ny", "nz")):
+    trimesh keeps the parsed PLY elements in ``metadata['_ply_raw']``; the vertex data is
+    a dict of columns (ASCII) or a structured array (binary)."""
+    try:
+        vx = cloud.metadata["_ply_raw"]["vertex"]["data"]
+        names = set(vx.keys()) if isinstance(vx, dict) else set(vx.dtype.names or ())
+        if not {"nx", "ny", "nz"} <= names:
+            return None
         n = np.stack([np.asarray(vx[k], dtype=np.float64).ravel() for k in ("nx", "ny", "nz")], axis=1)
-        if len(n) == count:
-            ln = np.linalg.norm(n, axis=1)
-            if (ln > 1e-12).all():
-                return n / ln[:, None]
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
+    if len(n) == count:
+        ln = np.linalg.norm(n, axis=1)
+        if (ln > 1e-12).all():
+            return n / ln[:, None]
     return None
