@@ -244,7 +244,7 @@ SUBDIVISIONS = IntProperty(
     name="Subdivisions",
     description="Subdivision level of each tetrahedron when extracting the zero set",
     default=2,
-    min=0,
+    min=1,
     max=6,
 )
 
