@@ -1,0 +1,249 @@
+"""The one draw function of TetraQuads, shared by the viewport handler and screenshots.
+
+``draw(items, view, projection, viewport_size)`` ray casts each item (its GPU data, its
+model matrix, its display settings) into the currently bound framebuffer, depth-tested
+(LESS_EQUAL) and writing depth, so TetraQuads and ordinary geometry occlude each other.
+``render_offscreen`` wraps it in a float colour + DEPTH_COMPONENT32F framebuffer and reads
+back straight-alpha RGBA and window depth (row 0 = top, like core.camera's images).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import program
+from .gpu_data import GPUTetraQuad, upload
+
+SHADINGS = ("PHONG", "NORMAL", "FIELD")
+NORMAL_MODES = ("GRADIENT", "BLENDED")
+
+
+@dataclass
+class DisplaySettings:
+    """How one TetraQuad is drawn (mirrors ``Object.tetraquad_display``)."""
+
+    color: tuple[float, float, float, float] = (0.8, 0.76, 0.7, 1.0)
+    shading: str = "PHONG"  # 'PHONG' | 'NORMAL' | 'FIELD'
+    normal_mode: str = "GRADIENT"  # 'GRADIENT' (exact ∇C) | 'BLENDED' (seed's 2Q(p)[0:3,:]p̂)
+    show_wireframe: bool = False
+    wire_color: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.6)
+    newton_iterations: int = 4
+    bisection_iterations: int = 8
+
+    _FIELDS = ("color", "shading", "normal_mode", "show_wireframe", "wire_color", "newton_iterations", "bisection_iterations")
+
+    @classmethod
+    def from_object(cls, obj: Any) -> "DisplaySettings":
+        """Read ``obj.tetraquad_display``; defaults for whatever is missing."""
+        props = getattr(obj, "tetraquad_display", None)
+        s = cls()
+        if props is None:
+            return s
+        for name in cls._FIELDS:
+            value = getattr(props, name, None)
+            if value is None:
+                continue
+            if name in ("color", "wire_color"):
+                value = tuple(float(x) for x in value)
+            setattr(s, name, value)
+        return s
+
+
+Item = tuple  # (GPUTetraQuad, model_matrix 4×4, DisplaySettings)
+
+
+def _as_np(m: Any) -> NDArray[np.float64]:
+    return np.array([list(row) for row in m], dtype=np.float64) if not isinstance(m, np.ndarray) else np.asarray(m, dtype=np.float64)
+
+
+def _mathutils(m: NDArray[np.float64]):
+    from mathutils import Matrix
+
+    return Matrix(m.tolist())
+
+
+def _pack_params(
+    model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
+    perspective: bool, debug: bool = False,
+) -> NDArray[np.float32]:
+    """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major)."""
+    normal = np.eye(4)
+    normal[:3, :3] = np.linalg.inv(model_view[:3, :3]).T
+    shading = program.SHADING_IDS["DEBUG" if debug else settings.shading if settings.shading in SHADINGS else "PHONG"]
+    mode = np.array(
+        [shading, program.NORMAL_IDS.get(settings.normal_mode, 0), max(int(settings.bisection_iterations), 0),
+         max(int(settings.newton_iterations), 0)],
+        dtype=np.int32,
+    )
+    flags = np.array([int(to_fb), int(perspective), 0, 0], dtype=np.int32)
+    floats = np.concatenate([
+        model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
+        np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
+    ]).astype(np.float32)
+    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32)])
+    assert out.size == program.PARAMS_FLOATS
+    return out
+
+
+def _is_perspective(projection: NDArray) -> bool:
+    return abs(projection[3, 3]) < 0.5
+
+
+def draw(
+    items: Iterable[Item],
+    view_matrix: ArrayLike,
+    projection_matrix: ArrayLike,
+    viewport_size: Sequence[int],
+    to_framebuffer_space: bool = True,
+    *,
+    _debug: bool = False,
+) -> None:
+    """Ray cast every item into the bound framebuffer; restores gpu.state afterwards.
+
+    items: (GPUTetraQuad, model matrix, DisplaySettings) triples; matrices 4×4 (numpy or
+    mathutils), column-vector convention of core.camera.
+    """
+    import gpu
+
+    V = _as_np(view_matrix)
+    P = _as_np(projection_matrix)
+    items = [it for it in items if it[0] is not None and it[0].n_drawn > 0]
+    if not items:
+        return
+    shader = program.tetra_shader()
+    batch = program.corner_batch(shader)
+    vp = gpu.state.viewport_get()
+    viewport = (float(vp[0]), float(vp[1]), float(vp[2] or viewport_size[0]), float(vp[3] or viewport_size[1]))
+    depth_test = gpu.state.depth_test_get()
+    depth_mask = gpu.state.depth_mask_get()
+    blend = gpu.state.blend_get()
+    try:
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(True)
+        gpu.state.face_culling_set("NONE")
+        gpu.state.blend_set("NONE")
+        wire = []
+        for data, model, settings in items:
+            M = _as_np(model)
+            MV = V @ M
+            MVP = P @ MV
+            ubo = gpu.types.GPUUniformBuf(
+                gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
+                                 _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
+            )
+            data._ubo = ubo  # keep alive until the draw is flushed
+            shader.bind()
+            shader.uniform_float("mvp", _mathutils(MVP))
+            shader.uniform_block("params", ubo)
+            shader.uniform_sampler("positions", data.positions)
+            shader.uniform_sampler("quadrics", data.quadrics)
+            shader.uniform_sampler("tets", data.tets)
+            batch.draw_instanced(shader, instance_start=0, instance_count=data.n_drawn)
+            if settings.show_wireframe and not _debug:
+                wire.append((data, MV, settings))
+        if wire:
+            _draw_wireframe(wire, P, to_framebuffer_space)
+    finally:
+        gpu.state.depth_test_set(depth_test)
+        gpu.state.depth_mask_set(depth_mask)
+        gpu.state.blend_set(blend)
+
+
+def _draw_wireframe(wire, P: NDArray, to_fb: bool) -> None:
+    import gpu
+
+    shader = gpu.shader.from_builtin("UNIFORM_COLOR")
+    gpu.state.blend_set("ALPHA")
+    gpu.state.depth_mask_set(False)
+    with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+        gpu.matrix.load_projection_matrix(_mathutils(P))
+        for data, MV, settings in wire:
+            batch = data.edge_batch(shader)
+            if batch is None:
+                continue
+            gpu.matrix.load_matrix(_mathutils(MV))
+            shader.bind()
+            shader.uniform_float("color", tuple(settings.wire_color))
+            batch.draw(shader)
+
+
+# ---------------------------------------------------------------------------------------
+# offscreen
+
+
+def _read(fb, width: int, height: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    color = fb.read_color(0, 0, width, height, 4, 0, "FLOAT")
+    color.dimensions = width * height * 4
+    rgba = np.array(color, dtype=np.float32).reshape(height, width, 4)[::-1]
+    depth = fb.read_depth(0, 0, width, height)
+    depth.dimensions = width * height
+    z = np.array(depth, dtype=np.float32).reshape(height, width)[::-1]
+    return np.ascontiguousarray(rgba), np.ascontiguousarray(z)
+
+
+class OffscreenTarget:
+    """A float RGBA + DEPTH_COMPONENT32F framebuffer of a given size (reusable)."""
+
+    def __init__(self, width: int, height: int) -> None:
+        import gpu
+
+        self.width, self.height = int(width), int(height)
+        self.color = gpu.types.GPUTexture((self.width, self.height), format="RGBA32F")
+        self.depth = gpu.types.GPUTexture((self.width, self.height), format="DEPTH_COMPONENT32F")
+        self.framebuffer = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.color,))
+
+    def read(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        with self.framebuffer.bind():
+            return _read(self.framebuffer, self.width, self.height)
+
+
+def render_offscreen(
+    items: Iterable[Item],
+    view: ArrayLike,
+    projection: ArrayLike,
+    width: int,
+    height: int,
+    *,
+    before=None,
+    _debug: bool = False,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Render items offscreen → (rgba (H,W,4) float32 straight alpha on a transparent
+    background, depth (H,W) float32 window depth, 1.0 where empty), row 0 = top.
+
+    ``before(view, projection)``, when given, draws other geometry first (depth-tested
+    against it).  Initialises the GPU in background mode.
+    """
+    import gpu
+
+    from .gpu_init import ensure_gpu
+
+    ensure_gpu()
+    target = OffscreenTarget(width, height)
+    fb = target.framebuffer
+    with fb.bind():
+        gpu.state.viewport_set(0, 0, target.width, target.height)
+        fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+        if before is not None:
+            before(view, projection)
+        draw(items, view, projection, (target.width, target.height), to_framebuffer_space=False, _debug=_debug)
+        return _read(fb, target.width, target.height)
+
+
+def render_tetraquad(
+    tq, view: ArrayLike, projection: ArrayLike, width: int, height: int,
+    settings: DisplaySettings | None = None, model_matrix: ArrayLike | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Upload one TetraQuad and render it offscreen (see :func:`render_offscreen`)."""
+    from .gpu_init import ensure_gpu
+
+    ensure_gpu()
+    data = upload(tq)
+    try:
+        M = np.eye(4) if model_matrix is None else model_matrix
+        return render_offscreen([(data, M, settings or DisplaySettings())], view, projection, width, height)
+    finally:
+        data.free()

@@ -1,0 +1,114 @@
+"""TetraQuad → GPU data for the ray caster (vertex pulling from RGBA32F textures).
+
+Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at texel
+(i mod width, i div width)):
+
+- ``positions``: one texel per vertex (x, y, z, 0)            16 bytes / vertex
+- ``quadrics``: three texels per vertex, the packed (a..j, 0, 0) 48 bytes / vertex
+- ``tets``: one texel per drawn tetrahedron, its 4 vertex indices as floats (exact
+  below 2²⁴ vertices)                                           16 bytes / tet
+
+Only tetrahedra that may hold a piece of the surface are uploaded
+(:func:`core.projection.may_contain_surface`, exact: the others cannot produce a pixel),
+and only the vertices they use.  The tet-edge line batch of the wireframe overlay is
+built on first request.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..core.errors import TetraQuadError
+from ..core.projection import may_contain_surface
+
+#: Width of the data textures (llvmpipe's maximum is 16384).
+TEXTURE_WIDTH = 4096
+#: Largest vertex count whose indices survive the float storage exactly.
+MAX_VERTICES = 1 << 24
+
+
+def texture_layout(n: int, width: int = TEXTURE_WIDTH) -> tuple[int, int]:
+    """(width, height) of a 2D texture holding n texels."""
+    n = max(int(n), 1)
+    w = min(n, width)
+    return w, -(-n // w)
+
+
+def _texture(texels: NDArray[np.float32]):
+    import gpu
+
+    n = len(texels)
+    w, h = texture_layout(n)
+    data = np.zeros((h * w, 4), dtype=np.float32)
+    data[:n] = texels
+    buf = gpu.types.Buffer("FLOAT", data.size, data.ravel())
+    return gpu.types.GPUTexture((w, h), format="RGBA32F", data=buf), data.nbytes
+
+
+class GPUTetraQuad:
+    """GPU textures of one TetraQuad.
+
+    Attributes: ``n_tets`` (all), ``n_drawn`` (uploaded), ``n_vertices`` (uploaded),
+    ``nbytes`` (bytes of GPU memory held), ``bytes_per_tet`` (over all tets).
+    """
+
+    def __init__(self, tq, cull: bool = True) -> None:
+        import gpu  # noqa: F401  (raises in background mode before ensure_gpu)
+
+        if tq.n_vertices >= MAX_VERTICES:
+            raise TetraQuadError(f"too many vertices for the GPU ray caster: {tq.n_vertices} (at most {MAX_VERTICES - 1})")
+        keep = may_contain_surface(tq.vertices, tq.tets, tq.quadrics) if cull else np.ones(tq.n_tets, bool)
+        tets = tq.tets[keep]
+        used, local = np.unique(tets, return_inverse=True)
+        local = local.reshape(tets.shape)
+        self.n_tets = tq.n_tets
+        self.n_drawn = int(len(tets))
+        self.n_vertices = int(len(used))
+        self._edges_src = (tq.vertices[used], local)
+        self._edges = None
+        self.nbytes = 0
+        self.positions = self.quadrics = self.tets = None
+        if self.n_drawn == 0:
+            return
+        pos = np.zeros((len(used), 4), dtype=np.float32)
+        pos[:, :3] = tq.vertices[used]
+        q = np.zeros((len(used), 12), dtype=np.float32)
+        q[:, :10] = tq.packed_quadrics()[used]
+        self.positions, b0 = _texture(pos)
+        self.quadrics, b1 = _texture(q.reshape(-1, 4))
+        self.tets, b2 = _texture(local.astype(np.float32))
+        self.nbytes = b0 + b1 + b2
+
+    @property
+    def bytes_per_tet(self) -> float:
+        return self.nbytes / max(self.n_tets, 1)
+
+    def edge_batch(self, shader):
+        """LINES batch of the unique edges of the drawn tetrahedra (built once)."""
+        if self._edges is None and self.n_drawn:
+            import gpu
+            from gpu_extras.batch import batch_for_shader
+
+            verts, local = self._edges_src
+            pairs = np.concatenate([local[:, [a, b]] for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))])
+            pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+            self._edges = batch_for_shader(
+                shader, "LINES", {"pos": verts.astype(np.float32)}, indices=pairs.astype(np.int32)
+            )
+            self._edges_bytes = int(verts.size * 4 + pairs.size * 4)
+            self.nbytes += self._edges_bytes
+            del gpu
+        return self._edges
+
+    def free(self) -> None:
+        """Drop the GPU resources (Blender frees them with the Python objects)."""
+        self.positions = self.quadrics = self.tets = None
+        self._edges = None
+        self.nbytes = 0
+        self.n_drawn = 0
+
+
+def upload(tq, cull: bool = True) -> GPUTetraQuad:
+    """Upload a TetraQuad (textures); needs a GPU context (ensure_gpu in background)."""
+    return GPUTetraQuad(tq, cull=cull)

@@ -1,0 +1,113 @@
+"""Assembly of the ray-casting program from ``tetra_*.glsl`` with ``GPUShaderCreateInfo``.
+
+All resources are declared here (nothing in the GLSL files), so the sources stay
+portable to Blender's Vulkan and Metal back ends:
+
+- push constants ``mvp`` (mat4: object → clip) and ``srgbTarget`` (bool, set by Blender
+  when the framebuffer is sRGB): 68 of 128 bytes;
+- uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
+- samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
+- vertex attribute ``corner_slot`` (0..11, the corner of the tetrahedron's triangles);
+- varyings: p_in, Q_in smooth (13 floats), p_out / w, Q_out / w, 1 / w no_perspective
+  (14 floats), tetrahedron id and case flat (2 ints): 29 of llvmpipe's 128.
+
+The shader is built on first use and cached (never at import or register time).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+
+#: std140 layout of the uniform buffer; the Python side packs the same order
+#: (shaders/draw.py ``_pack_params``).
+PARAMS_STRUCT = """
+struct TetraParams {
+  mat4 model_view;
+  mat4 inv_mvp;
+  mat4 normal_matrix;
+  vec4 color;
+  vec4 viewport;
+  ivec4 mode;
+  ivec4 flags;
+};
+"""
+#: floats in the packed TetraParams (3 mat4 + 4 vec4)
+PARAMS_FLOATS = 3 * 16 + 4 * 4
+
+#: Shading ids of params.mode.x (tetra_common.glsl).
+SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2, "DEBUG": 3}
+NORMAL_IDS = {"GRADIENT": 0, "BLENDED": 1}
+
+_cache: dict[str, object] = {}
+
+
+def glsl_source(name: str) -> str:
+    return (_HERE / name).read_text(encoding="utf-8")
+
+
+def tetra_shader():
+    """The cached GPUShader of the TetraQuad ray caster (built on first call)."""
+    shader = _cache.get("tetra")
+    if shader is None:
+        shader = _build()
+        _cache["tetra"] = shader
+    return shader
+
+
+def _build():
+    import gpu
+
+    from ..core.projection import AREA_EPSILON
+
+    iface = gpu.types.GPUStageInterfaceInfo("tetraquad_interface")
+    iface.smooth("VEC3", "v_p_in")
+    iface.smooth("VEC4", "v_q_in_0")
+    iface.smooth("VEC4", "v_q_in_1")
+    iface.smooth("VEC2", "v_q_in_2")
+    iface.no_perspective("VEC3", "v_p_out_w")
+    iface.no_perspective("VEC4", "v_q_out_0")
+    iface.no_perspective("VEC4", "v_q_out_1")
+    iface.no_perspective("VEC2", "v_q_out_2")
+    iface.no_perspective("FLOAT", "v_inv_w_out")
+    iface.flat("INT", "v_tet")
+    iface.flat("INT", "v_case")
+
+    info = gpu.types.GPUShaderCreateInfo()
+    info.typedef_source(PARAMS_STRUCT)
+    info.push_constant("MAT4", "mvp")
+    info.push_constant("BOOL", "srgbTarget")  # set by Blender on bind (sRGB targets)
+    info.uniform_buf(0, "TetraParams", "params")
+    info.sampler(0, "FLOAT_2D", "positions")
+    info.sampler(1, "FLOAT_2D", "quadrics")
+    info.sampler(2, "FLOAT_2D", "tets")
+    info.define("AREA_EPSILON", repr(float(AREA_EPSILON)))
+    info.vertex_in(0, "FLOAT", "corner_slot")
+    info.vertex_out(iface)
+    info.fragment_out(0, "VEC4", "frag_color")
+    info.depth_write("GREATER")
+    common = glsl_source("tetra_common.glsl")
+    info.vertex_source(common + glsl_source("tetra_vert.glsl"))
+    info.fragment_source(common + glsl_source("tetra_frag.glsl"))
+    return gpu.shader.create_from_info(info)
+
+
+def corner_batch(shader):
+    """The 12-vertex batch (attribute corner_slot = 0..11) drawn once per tetrahedron."""
+    batch = _cache.get("corners")
+    if batch is None:
+        import gpu
+
+        fmt = gpu.types.GPUVertFormat()
+        fmt.attr_add(id="corner_slot", comp_type="F32", len=1, fetch_mode="FLOAT")
+        vbo = gpu.types.GPUVertBuf(fmt, 12)
+        vbo.attr_fill("corner_slot", [float(i) for i in range(12)])
+        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+        _cache["corners"] = batch
+    return batch
+
+
+def clear_cache() -> None:
+    """Forget the compiled program and batch (they are rebuilt on the next draw)."""
+    _cache.clear()

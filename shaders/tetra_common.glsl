@@ -1,0 +1,67 @@
+/* Shared by both stages (prepended to each): data pulling and quadric algebra.
+ *
+ * Receives (declared in shaders/program.py): samplers `positions` (one RGBA32F texel per
+ * vertex: x, y, z, 0), `quadrics` (three texels per vertex: the packed coefficients
+ * a..j of core/quadric.py, then two zeros), `tets` (one texel per tetrahedron: its four
+ * vertex indices stored as floats); push constants `mvp` (object -> clip) and Blender's `srgbTarget`; uniform
+ * buffer `params` (struct TetraParams).
+ * Emits nothing: helper functions only.
+ */
+
+#define CASE_DEGENERATE 0
+#define CASE_FOUR 1
+#define CASE_THREE_FRONT 2
+#define CASE_THREE_BACK 3
+#define CASE_NEAR 4
+
+#define SHADING_PHONG 0
+#define SHADING_NORMAL 1
+#define SHADING_FIELD 2
+#define SHADING_DEBUG 3
+
+ivec2 texel_of(int i, int width)
+{
+  return ivec2(i % width, i / width);
+}
+
+vec3 fetch_position(int v)
+{
+  return texelFetch(positions, texel_of(v, textureSize(positions, 0).x), 0).xyz;
+}
+
+ivec4 fetch_tet(int m)
+{
+  return ivec4(texelFetch(tets, texel_of(m, textureSize(tets, 0).x), 0) + 0.5);
+}
+
+/* The 10 packed coefficients of vertex v's quadric as (a b c d), (e f g h), (i j). */
+void fetch_quadric(int v, out vec4 k0, out vec4 k1, out vec2 k2)
+{
+  int w = textureSize(quadrics, 0).x;
+  k0 = texelFetch(quadrics, texel_of(3 * v, w), 0);
+  k1 = texelFetch(quadrics, texel_of(3 * v + 1, w), 0);
+  k2 = texelFetch(quadrics, texel_of(3 * v + 2, w), 0).xy;
+}
+
+/* Q = [[a,d,e,g],[d,b,f,h],[e,f,c,i],[g,h,i,j]] (symmetric, so rows = columns). */
+mat4 unpack_quadric(vec4 k0, vec4 k1, vec2 k2)
+{
+  return mat4(vec4(k0.x, k0.w, k1.x, k1.z),
+              vec4(k0.w, k0.y, k1.y, k1.w),
+              vec4(k1.x, k1.y, k0.z, k2.x),
+              vec4(k1.z, k1.w, k2.x, k2.y));
+}
+
+/* Blender's blender_srgb_to_framebuffer_space (gpu_shader_colorspace_lib.glsl): the
+ * builtin push constant srgbTarget is set by Blender when the bound framebuffer
+ * stores sRGB; then the sRGB colour is linearised. */
+vec4 srgb_to_framebuffer_space(vec4 color)
+{
+  if (srgbTarget) {
+    vec3 c = max(color.rgb, vec3(0.0));
+    vec3 c1 = c * (1.0 / 12.92);
+    vec3 c2 = pow((c + 0.055) * (1.0 / 1.055), vec3(2.4));
+    color.rgb = mix(c1, c2, step(vec3(0.04045), c));
+  }
+  return color;
+}

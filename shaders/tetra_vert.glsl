@@ -1,0 +1,234 @@
+/* Vertex stage = the seed's geometry stage (brief §2.2; CPU twin: core/projection.py).
+ *
+ * Receives: one instance per tetrahedron (gl_InstanceID = position in the `tets`
+ * texture) and the vertex attribute `corner` (0..11 = triangle * 3 + corner of the
+ * tetrahedron's four screen triangles); the textures and `mvp` of tetra_common.glsl.
+ * Every invocation projects its tetrahedron's four vertices, sorts them (lowest first,
+ * then counter-clockwise from [1, 0]), picks the four-triangle case (v1v3 crosses v2v4)
+ * or the three-triangle case, and emits its own corner.
+ * Emits: gl_Position = clip position of p_in; smooth p_in, Q_in (exact under
+ * perspective: linear over the front triangle); no_perspective p_out / w_out,
+ * Q_out / w_out and 1 / w_out (linear over the back triangle, divided in the fragment
+ * stage); flat tetrahedron id and case.  Degenerate triangles collapse to a point.
+ * Tetrahedra crossing the near plane (CASE_NEAR) emit instead a screen rectangle
+ * bounding their part beyond the near plane, ray cast with ray/tet clipping.
+ */
+
+vec4 unit_weight(int i)
+{
+  return vec4(equal(ivec4(0, 1, 2, 3), ivec4(i)));
+}
+
+float cross2(vec2 a, vec2 b)
+{
+  return a.x * b.y - a.y * b.x;
+}
+
+void emit_nothing()
+{
+  gl_Position = vec4(2.0, 2.0, 2.0, 1.0); /* the same point for all corners: no area */
+  v_p_in = vec3(0.0);
+  v_q_in_0 = vec4(0.0);
+  v_q_in_1 = vec4(0.0);
+  v_q_in_2 = vec2(0.0);
+  v_p_out_w = vec3(0.0);
+  v_q_out_0 = vec4(0.0);
+  v_q_out_1 = vec4(0.0);
+  v_q_out_2 = vec2(0.0);
+  v_inv_w_out = 1.0;
+}
+
+void main()
+{
+  int m = gl_InstanceID;
+  int corner = int(corner_slot + 0.5);
+  int tri = corner / 3;
+  int k = corner - 3 * tri;
+
+  ivec4 vid = fetch_tet(m);
+  vec3 V[4];
+  vec4 c[4];
+  bool near = false;
+  for (int i = 0; i < 4; i++) {
+    V[i] = fetch_position(vid[i]);
+    c[i] = mvp * vec4(V[i], 1.0);
+    near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
+  }
+  v_tet = m;
+
+  if (near) {
+    /* Screen rectangle of the tetrahedron clipped to the far side of the near plane:
+     * its vertices beyond the plane plus the edges' crossings (z + w = 0). */
+    vec2 lo = vec2(1e30), hi = vec2(-1e30);
+    for (int i = 0; i < 4; i++) {
+      float di = c[i].z + c[i].w;
+      if (di >= 0.0 && c[i].w > 0.0) {
+        vec2 s = c[i].xy / c[i].w;
+        lo = min(lo, s);
+        hi = max(hi, s);
+      }
+      for (int j = i + 1; j < 4; j++) {
+        float dj = c[j].z + c[j].w;
+        if ((di < 0.0) != (dj < 0.0)) {
+          vec4 x = mix(c[i], c[j], di / (di - dj));
+          if (x.w > 0.0) {
+            vec2 s = x.xy / x.w;
+            lo = min(lo, s);
+            hi = max(hi, s);
+          }
+        }
+      }
+    }
+    lo = max(lo, vec2(-1.0));
+    hi = min(hi, vec2(1.0));
+    emit_nothing();
+    v_case = CASE_NEAR;
+    if (tri < 2 && lo.x < hi.x && lo.y < hi.y) {
+      /* rect corners: tri 0 = (lo,lo) (hi,lo) (hi,hi); tri 1 = (lo,lo) (hi,hi) (lo,hi) */
+      int q = (tri == 0) ? k : ((k == 0) ? 0 : k + 1);
+      vec2 s = vec2((q == 1 || q == 2) ? hi.x : lo.x, (q >= 2) ? hi.y : lo.y);
+      gl_Position = vec4(s, -1.0 + 1e-6, 1.0);
+    }
+    return;
+  }
+
+  /* --- sort: lowest first (min y, then min x), then counter-clockwise from [1, 0] */
+  vec2 s[4];
+  for (int i = 0; i < 4; i++) {
+    s[i] = c[i].xy / c[i].w;
+  }
+  int low = 0;
+  for (int i = 1; i < 4; i++) {
+    if (s[i].y < s[low].y || (s[i].y == s[low].y && s[i].x < s[low].x)) {
+      low = i;
+    }
+  }
+  int o[4];
+  o[0] = low;
+  int n = 1;
+  for (int i = 0; i < 4; i++) {
+    if (i != low) {
+      o[n++] = i;
+    }
+  }
+  float ang[4];
+  for (int i = 0; i < 4; i++) {
+    vec2 d = s[i] - s[low];
+    ang[i] = atan(d.y, d.x);
+  }
+  /* stable 3-element bubble sort of o[1..3] by angle */
+  for (int pass = 0; pass < 2; pass++) {
+    for (int i = 1; i < 3 - pass; i++) {
+      if (ang[o[i + 1]] < ang[o[i]]) {
+        int tmp = o[i];
+        o[i] = o[i + 1];
+        o[i + 1] = tmp;
+      }
+    }
+  }
+  vec2 s1 = s[o[0]], s2 = s[o[1]], s3 = s[o[2]], s4 = s[o[3]];
+  float w1 = c[o[0]].w, w2 = c[o[1]].w, w3 = c[o[2]].w, w4 = c[o[3]].w;
+  vec4 E1 = unit_weight(o[0]), E2 = unit_weight(o[1]), E3 = unit_weight(o[2]),
+       E4 = unit_weight(o[3]);
+
+  /* --- four triangles when v1v3 and v2v4 cross: v1 + t (v3 - v1) = v2 + u (v4 - v2) */
+  vec2 d13 = s3 - s1, d24 = s4 - s2, r = s2 - s1;
+  float denom = cross2(d13, d24);
+  float t = cross2(r, d24) / denom;
+  float u = cross2(r, d13) / denom;
+  bool four = denom != 0.0 && t > 0.0 && t < 1.0 && u > 0.0 && u < 1.0;
+
+  vec4 c_in, c_out; /* weights over the tet's vertices of the centre corner */
+  int tcase;
+  float area;
+  if (four) {
+    /* perspective-correct lifts of the crossing onto edges v1v3 and v2v4 */
+    float a13 = (t / w3) / ((1.0 - t) / w1 + t / w3);
+    float a24 = (u / w4) / ((1.0 - u) / w2 + u / w4);
+    vec4 W13 = (1.0 - a13) * E1 + a13 * E3;
+    vec4 W24 = (1.0 - a24) * E2 + a24 * E4;
+    vec4 x13 = mat4(c[0], c[1], c[2], c[3]) * W13;
+    vec4 x24 = mat4(c[0], c[1], c[2], c[3]) * W24;
+    bool front13 = x13.z / x13.w <= x24.z / x24.w;
+    c_in = front13 ? W13 : W24;
+    c_out = front13 ? W24 : W13;
+    tcase = CASE_FOUR;
+    area = 0.5 * abs(denom);
+  }
+  else {
+    /* v3 inside triangle v1 v2 v4: its partner on face v1 v2 v4 */
+    float tden = cross2(s2 - s1, s4 - s1);
+    float b2 = cross2(s3 - s1, s4 - s1) / tden;
+    float b4 = cross2(s2 - s1, s3 - s1) / tden;
+    float b1 = 1.0 - b2 - b4;
+    vec3 pb = vec3(b1 / w1, b2 / w2, b4 / w4);
+    pb /= (pb.x + pb.y + pb.z);
+    vec4 Wf = pb.x * E1 + pb.y * E2 + pb.z * E4;
+    vec4 xf = mat4(c[0], c[1], c[2], c[3]) * Wf;
+    vec4 x3 = c[o[2]];
+    bool v3_front = x3.z / x3.w <= xf.z / xf.w;
+    c_in = v3_front ? E3 : Wf;
+    c_out = v3_front ? Wf : E3;
+    tcase = v3_front ? CASE_THREE_FRONT : CASE_THREE_BACK;
+    area = 0.5 * abs(tden);
+    if (b1 < 0.0 || b2 < 0.0 || b4 < 0.0) {
+      area = 0.0;
+    }
+  }
+  v_case = tcase;
+  if (!(area > AREA_EPSILON) || (!four && tri == 3)) {
+    emit_nothing();
+    v_case = CASE_DEGENERATE;
+    return;
+  }
+
+  /* --- this invocation's corner: the centre (in/out) or a silhouette vertex */
+  vec4 w_in, w_out;
+  if (k == 0) {
+    w_in = c_in;
+    w_out = c_out;
+  }
+  else {
+    int ring_pos = (tri + k - 1);
+    vec4 ring;
+    if (four) {
+      ring_pos = ring_pos % 4;
+      ring = (ring_pos == 0) ? E1 : (ring_pos == 1) ? E2 : (ring_pos == 2) ? E3 : E4;
+    }
+    else {
+      ring_pos = ring_pos % 3;
+      ring = (ring_pos == 0) ? E1 : (ring_pos == 1) ? E2 : E4;
+    }
+    w_in = ring;
+    w_out = ring;
+  }
+
+  mat4 C = mat4(c[0], c[1], c[2], c[3]);
+  mat4x3 P = mat4x3(V[0], V[1], V[2], V[3]);
+  vec4 qi0 = vec4(0.0), qi1 = vec4(0.0), qo0 = vec4(0.0), qo1 = vec4(0.0);
+  vec2 qi2 = vec2(0.0), qo2 = vec2(0.0);
+  for (int i = 0; i < 4; i++) {
+    vec4 k0, k1;
+    vec2 k2;
+    fetch_quadric(vid[i], k0, k1, k2);
+    qi0 += w_in[i] * k0;
+    qi1 += w_in[i] * k1;
+    qi2 += w_in[i] * k2;
+    qo0 += w_out[i] * k0;
+    qo1 += w_out[i] * k1;
+    qo2 += w_out[i] * k2;
+  }
+  float w_o = dot(vec4(c[0].w, c[1].w, c[2].w, c[3].w), w_out);
+  float iw = 1.0 / w_o;
+
+  gl_Position = C * w_in;
+  v_p_in = P * w_in;
+  v_q_in_0 = qi0;
+  v_q_in_1 = qi1;
+  v_q_in_2 = qi2;
+  v_p_out_w = (P * w_out) * iw;
+  v_q_out_0 = qo0 * iw;
+  v_q_out_1 = qo1 * iw;
+  v_q_out_2 = qo2 * iw;
+  v_inv_w_out = iw;
+}
