@@ -1,0 +1,331 @@
+"""core.tetraquad: validation (one test per fault, checking its message), orientation,
+barycentric coordinates, point location, and the field C and its gradients."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from tetraquads.core import quadric as q
+from tetraquads.core.errors import TetraQuadError
+from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, orient_tets, tet_grid, tet_volumes
+
+UNIT_TET = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+
+
+def two_tets():
+    """Two positively oriented tets sharing the face (1, 2, 3)."""
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]])
+    t = np.array([[0, 1, 2, 3], [4, 1, 3, 2]])
+    assert (tet_volumes(v, t) > 0).all()
+    return v, t
+
+
+def sphere_quadrics(n):
+    return np.broadcast_to(q.sphere((0.1, 0.2, 0.3), 0.5), (n, 4, 4)).copy()
+
+
+def random_quadrics(rng, n):
+    A = rng.normal(size=(n, 4, 4))
+    return 0.5 * (A + np.swapaxes(A, 1, 2))
+
+
+def raises(message):
+    """pytest.raises(TetraQuadError) whose one-line message contains ``message``."""
+    return pytest.raises(TetraQuadError, match=re.escape(message))
+
+
+# -- validation -------------------------------------------------------------------------
+
+
+def test_valid_construction_keeps_the_arrays():
+    v, t = two_tets()
+    Q = sphere_quadrics(5)
+    tq = TetraQuad(v, t, Q, {"note": "x"})
+    assert tq.vertices.dtype == np.float64 and tq.tets.dtype == np.int64 and tq.quadrics.dtype == np.float64
+    assert (tq.n_vertices, tq.n_tets) == (5, 2)
+    np.testing.assert_array_equal(tq.quadrics, Q)
+    assert tq.metadata == {"note": "x"}
+    np.testing.assert_array_equal(q.unpack(tq.packed_quadrics()), Q)
+    lo, hi = tq.bounds()
+    np.testing.assert_array_equal(lo, [0, 0, 0])
+    np.testing.assert_array_equal(hi, [1, 1, 1])
+    np.testing.assert_allclose(tq.volumes(), [1 / 6, 1 / 3])
+    c = tq.copy()
+    c.vertices[0, 0] = 9.0
+    assert tq.vertices[0, 0] == 0.0
+
+
+@pytest.mark.parametrize(
+    "vertices, tets, quadrics, message",
+    [
+        (np.zeros((4, 2)), [[0, 1, 2, 3]], np.zeros((4, 4, 4)), "vertices must have shape (N, 3), got (4, 2)"),
+        (np.zeros(12), [[0, 1, 2, 3]], np.zeros((4, 4, 4)), "vertices must have shape (N, 3), got (12,)"),
+        (UNIT_TET, [[0, 1, 2]], np.zeros((4, 4, 4)), "tets must have shape (M, 4), got (1, 3)"),
+        (UNIT_TET, [0, 1, 2, 3], np.zeros((4, 4, 4)), "tets must have shape (M, 4), got (4,)"),
+        (UNIT_TET, [[0, 1, 2, 3]], np.zeros((4, 3, 3)), "quadrics must have shape (N, 4, 4), got (4, 3, 3)"),
+        (UNIT_TET, [[0, 1, 2, 3]], np.zeros((4, 10)), "quadrics must have shape (N, 4, 4), got (4, 10)"),
+        (np.zeros((0, 3)), np.zeros((0, 4), int), np.zeros((0, 4, 4)), "empty TetraQuad: 0 vertices and 0 tets"),
+        (UNIT_TET, np.zeros((0, 4), int), np.zeros((4, 4, 4)), "empty TetraQuad: 4 vertices and 0 tets"),
+        (UNIT_TET, [[0, 1, 2, 3]], np.zeros((3, 4, 4)), "quadrics must have one entry per vertex: 3 quadrics for 4 vertices"),
+        (UNIT_TET, [[0, 1, 2, 4]], np.zeros((4, 4, 4)), "tet vertex indices out of range: tet 0 is [0, 1, 2, 4], valid indices are 0..3"),
+        (UNIT_TET, [[0, -1, 2, 3]], np.zeros((4, 4, 4)), "tet vertex indices out of range: tet 0 is [0, -1, 2, 3]"),
+    ],
+)
+def test_shape_count_and_index_faults(vertices, tets, quadrics, message):
+    with raises(message) as info:
+        TetraQuad(vertices, tets, quadrics)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_vertices(bad):
+    v = UNIT_TET.copy()
+    v[2, 1] = bad
+    with raises("vertices contain NaN or infinite values (1 vertices, first at index 2)"):
+        TetraQuad(v, [[0, 1, 2, 3]], sphere_quadrics(4))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_quadrics(bad):
+    Q = sphere_quadrics(4)
+    Q[3, 0, 0] = bad
+    Q[1, 2, 3] = Q[1, 3, 2] = bad
+    with raises("quadrics contain NaN or infinite values (2 quadrics, first at index 1)"):
+        TetraQuad(UNIT_TET, [[0, 1, 2, 3]], Q)
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("vertices", np.array([["a", "b", "c"]] * 4), "vertices must be a real numeric array, got dtype <U1"),
+        ("vertices", UNIT_TET.astype(complex), "vertices must be a real numeric array, got dtype complex128"),
+        ("vertices", UNIT_TET.astype(object), "vertices must be a real numeric array, got dtype object"),
+        ("quadrics", sphere_quadrics(4).astype(complex), "quadrics must be a real numeric array, got dtype complex128"),
+        ("tets", np.array([[0.0, 1.0, 2.0, 3.5]]), "tets must be an integer array, got dtype float64"),
+        ("tets", np.array([[True, False, True, False]]), "tets must be an integer array, got dtype bool"),
+        ("tets", np.array([["0", "1", "2", "3"]]), "tets must be an integer array, got dtype <U1"),
+    ],
+)
+def test_wrong_dtypes(field, value, message):
+    args = {"vertices": UNIT_TET, "tets": [[0, 1, 2, 3]], "quadrics": sphere_quadrics(4)}
+    args[field] = value
+    with raises(message):
+        TetraQuad(**args)
+
+
+def test_integral_float_tets_are_accepted():
+    tq = TetraQuad(UNIT_TET, np.array([[0.0, 1.0, 2.0, 3.0]]), sphere_quadrics(4))
+    assert tq.tets.dtype == np.int64
+
+
+def test_non_symmetric_quadric():
+    Q = sphere_quadrics(4)
+    Q[1, 0, 3] += 0.25
+    with raises("quadrics must be symmetric: quadric 1 differs from its transpose by 0.25 (1 quadrics)"):
+        TetraQuad(UNIT_TET, [[0, 1, 2, 3]], Q)
+    Q = sphere_quadrics(4)
+    Q[2, 0, 1] += 1e-13  # rounding-level asymmetry is tolerated
+    TetraQuad(UNIT_TET, [[0, 1, 2, 3]], Q)
+
+
+def test_zero_volume_tets():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]])
+    with raises("1 tets have zero volume (first: tet 1, vertices [0, 1, 2, 3])"):
+        TetraQuad(v, [[0, 1, 2, 4], [0, 1, 2, 3]], sphere_quadrics(5))
+    with raises("have zero volume"):  # a repeated vertex
+        TetraQuad(v, [[0, 1, 1, 4]], sphere_quadrics(5))
+
+
+def test_inverted_tets_are_rejected_and_from_arrays_flips_them():
+    v, t = two_tets()
+    bad = t.copy()
+    bad[1, [2, 3]] = bad[1, [3, 2]]
+    with raises("1 tets are inverted (negative volume; first: tet 1); use TetraQuad.from_arrays(..., orient=True)"):
+        TetraQuad(v, bad, sphere_quadrics(5))
+    tq = TetraQuad.from_arrays(v, bad, sphere_quadrics(5))
+    assert (tq.volumes() > 0).all()
+    assert sorted(tq.tets[1]) == sorted(bad[1])  # same vertices, re-ordered
+    np.testing.assert_array_equal(tq.tets[0], bad[0])
+    with raises("are inverted"):
+        TetraQuad.from_arrays(v, bad, sphere_quadrics(5), orient=False)
+
+
+def test_from_arrays_checks_indices_before_orienting():
+    with raises("tet vertex indices out of range: tet 0 is [0, 1, 2, 9]"):
+        TetraQuad.from_arrays(UNIT_TET, [[0, 1, 2, 9]], sphere_quadrics(4))
+
+
+def test_from_arrays_accepts_packed_quadrics(rng):
+    v, t = two_tets()
+    Q = random_quadrics(rng, 5)
+    tq = TetraQuad.from_arrays(v, t, q.pack(Q))
+    np.testing.assert_allclose(tq.quadrics, Q)
+
+
+def test_orient_tets_flips_only_negative_ones(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=3)
+    flip = rng.uniform(size=len(t)) < 0.5
+    t2 = t.copy()
+    t2[flip, 0], t2[flip, 1] = t[flip, 1], t[flip, 0]
+    assert (tet_volumes(v, t2)[flip] < 0).all()
+    fixed = orient_tets(v, t2)
+    assert (tet_volumes(v, fixed) > 0).all()
+    np.testing.assert_array_equal(fixed[~flip], t2[~flip])
+    np.testing.assert_array_equal(np.sort(fixed, axis=1), np.sort(t2, axis=1))
+
+
+# -- procedural grids -----------------------------------------------------------------
+
+
+def test_tet_grid_is_conforming_and_fills_the_box():
+    lo, hi = np.array([-1.0, 0.0, 2.0]), np.array([1.0, 3.0, 2.5])
+    v, t = tet_grid(lo, hi, 3, jitter=0.2, seed=1)
+    assert len(t) == 6 * 27 and len(v) == 64
+    vol = tet_volumes(v, t)
+    assert (vol > 0).all()
+    np.testing.assert_allclose(vol.sum(), np.prod(hi - lo), rtol=1e-12)
+    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    _, counts = np.unique(faces, axis=0, return_counts=True)
+    assert set(counts.tolist()) == {1, 2}
+    assert (counts == 1).sum() == 6 * 2 * 9  # boundary: two triangles per boundary square
+    boundary = np.isclose(v, lo).any(axis=1) | np.isclose(v, hi).any(axis=1)
+    grid_v, _ = tet_grid(lo, hi, 3)
+    np.testing.assert_array_equal(v[boundary], grid_v[boundary])  # jitter only moves interior vertices
+    assert not np.allclose(v[~boundary], grid_v[~boundary])
+
+
+# -- barycentric coordinates and location --------------------------------------------
+
+
+def test_barycentric_coordinates_recover_the_weights(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=4)
+    tq = TetraQuad(v, t, sphere_quadrics(len(v)))
+    ids = rng.integers(0, len(t), 100)
+    lam = rng.dirichlet(np.ones(4), 100)
+    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    np.testing.assert_allclose(tq.barycentric(p, ids), lam, atol=1e-12)
+
+
+def test_barycentric_gradients_are_dual_to_the_edges():
+    v, t = tet_grid((0, 0, 0), (1, 2, 1), 2, jitter=0.2, seed=5)
+    tq = TetraQuad(v, t, sphere_quadrics(len(v)))
+    g = tq.barycentric_gradients()  # (M, 4, 3)
+    tv = v[t]  # (M, 4, 3)
+    # λ_i(v_j) − λ_i(v_0) = ∇λ_i · (v_j − v_0) = δ_ij − δ_i0
+    d = np.einsum("mid,mjd->mij", g, tv - tv[:, :1])
+    expected = np.eye(4)[None] - np.eye(4)[:, :1][None]
+    np.testing.assert_allclose(d, np.broadcast_to(expected, d.shape), atol=1e-12)
+    np.testing.assert_allclose(g.sum(axis=1), 0.0, atol=1e-12)
+
+
+def test_locate_inside_and_outside(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 4, jitter=0.2, seed=6)
+    tq = TetraQuad(v, t, sphere_quadrics(len(v)))
+    ids = rng.integers(0, len(t), 300)
+    lam = rng.dirichlet(np.ones(4), 300) * 0.98 + 0.005  # strictly inside
+    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    found = tq.locate(p)
+    np.testing.assert_array_equal(found, ids)
+    outside = np.array([[1.5, 0.5, 0.5], [-0.01, 0.5, 0.5], [0.5, 0.5, 7.0]])
+    np.testing.assert_array_equal(tq.locate(outside), [-1, -1, -1])
+    assert np.isnan(tq.field(outside)).all()
+    assert np.isnan(tq.gradient(outside)).all()
+
+
+def test_locate_points_on_shared_faces_and_vertices():
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2)
+    tq = TetraQuad(v, t, sphere_quadrics(len(v)))
+    p = np.array([[0.5, 0.5, 0.5], [0.25, 0.25, 0.25], [1.0, 1.0, 1.0]])
+    found = tq.locate(p)
+    assert (found >= 0).all()
+    assert (tq.barycentric(p, found) >= -1e-9).all()
+
+
+# -- the field ----------------------------------------------------------------------
+
+
+def test_constant_quadric_field_is_that_quadric(rng):
+    Q = q.ellipsoid((0.1, 0.0, -0.1), (0.6, 0.4, 0.5))
+    tq = constant_tetraquad(Q, n=3, jitter=0.2)
+    p = rng.uniform(-0.95, 0.95, (200, 3))
+    np.testing.assert_allclose(tq.field(p), q.evaluate(Q, p), atol=1e-13)
+    for mode in ("exact", "blended"):
+        np.testing.assert_allclose(tq.gradient(p, mode=mode), q.gradient(Q, p), atol=1e-12)
+
+
+def test_field_at_vertices_is_the_vertex_quadric(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=7)
+    Q = random_quadrics(rng, len(v))
+    tq = TetraQuad(v, t, Q)
+    ids = np.repeat(np.arange(len(t)), 4)
+    corners = t.ravel()
+    np.testing.assert_allclose(tq.field(v[corners], ids), q.evaluate(Q[corners], v[corners]), atol=1e-12)
+
+
+def test_field_is_the_barycentric_blend(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=8)
+    Q = random_quadrics(rng, len(v))
+    tq = TetraQuad(v, t, Q)
+    ids = rng.integers(0, len(t), 50)
+    lam = rng.dirichlet(np.ones(4), 50)
+    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    ph = np.concatenate([p, np.ones((50, 1))], axis=1)
+    expected = [ph[k] @ sum(lam[k, i] * Q[t[ids[k], i]] for i in range(4)) @ ph[k] for k in range(50)]
+    np.testing.assert_allclose(tq.field(p, ids), expected, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(tq.field(p), expected, rtol=1e-10, atol=1e-12)  # located
+
+
+def test_exact_gradient_matches_finite_differences(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=9)
+    tq = TetraQuad(v, t, random_quadrics(rng, len(v)))
+    ids = rng.integers(0, len(t), 100)
+    lam = rng.dirichlet(np.ones(4), 100)
+    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    h = 1e-6
+    fd = np.stack(
+        [(tq.field(p + h * e, ids) - tq.field(p - h * e, ids)) / (2 * h) for e in np.eye(3)], axis=1
+    )
+    np.testing.assert_allclose(tq.gradient(p, ids, mode="exact"), fd, rtol=1e-6, atol=1e-6)
+
+
+def test_blended_gradient_differs_from_exact_by_the_barycentric_term(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=10)
+    Q = random_quadrics(rng, len(v))
+    tq = TetraQuad(v, t, Q)
+    ids = rng.integers(0, len(t), 60)
+    lam = rng.dirichlet(np.ones(4), 60)
+    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    exact = tq.gradient(p, ids, mode="exact")
+    blended = tq.gradient(p, ids, mode="blended")
+    # blended = 2 Q(p)[0:3, :] p̂ (the seed's normal)
+    Qp = np.einsum("pk,pkij->pij", lam, Q[t[ids]])
+    np.testing.assert_allclose(blended, q.gradient(Qp, p), atol=1e-10)
+    # exact − blended = Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i
+    vals = q.evaluate(Q[t[ids]], p[:, None, :])
+    extra = np.einsum("pk,pkd->pd", vals, tq.barycentric_gradients()[ids])
+    np.testing.assert_allclose(exact - blended, extra, atol=1e-9)
+    assert np.linalg.norm(extra, axis=1).min() > 1e-3  # they really differ here
+    with pytest.raises(ValueError, match="mode must be"):
+        tq.gradient(p, ids, mode="seed")
+
+
+def test_field_is_continuous_across_shared_faces(rng):
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 3, jitter=0.2, seed=11)
+    tq = TetraQuad(v, t, random_quadrics(rng, len(v)))
+    local = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    faces = np.sort(t[:, local].reshape(-1, 3), axis=1)
+    owner = np.repeat(np.arange(len(t)), 4)
+    order = np.lexsort(faces.T[::-1])
+    fs, os_ = faces[order], owner[order]
+    same = (fs[1:] == fs[:-1]).all(axis=1)
+    pairs = np.flatnonzero(same)
+    assert len(pairs) > 100
+    w = rng.dirichlet(np.ones(3), len(pairs))
+    p = np.einsum("pk,pkd->pd", w, v[fs[pairs]])
+    a = tq.field(p, os_[pairs])
+    b = tq.field(p, os_[pairs + 1])
+    np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
+    assert np.abs(a).max() > 1e-2  # not trivially zero
