@@ -1,0 +1,206 @@
+"""Projected-tetrahedra classification (core/projection.py), case by case, and the
+exactness of the chords it produces under perspective."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from tetraquads.core import camera
+from tetraquads.core import projection as pr
+from tetraquads.core import quadric as q
+from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
+
+# With mvp = identity the clip position is (x, y, z, 1): screen = (x, y), depth = z
+# (smaller z = nearer the viewer).
+IDENTITY = np.eye(4)
+
+
+def clip_of(points) -> np.ndarray:
+    return q.homogeneous(np.asarray(points, dtype=np.float64))[None]
+
+
+def ndc(clip):
+    return clip[..., :3] / clip[..., 3:4]
+
+
+def triangle_area(a, b, c):
+    return 0.5 * abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+
+def check_corners(clip: np.ndarray, proj: pr.Projection, m: int = 0) -> None:
+    """Independent checks of one tet's corners: in/out project to the same screen point,
+    in is nearer, both lie on the tet (weights ≥ 0, sum 1), and the triangles tile the
+    projected convex hull without overlap."""
+    c = clip[m]
+    tris = proj.triangles(m)
+    total = 0.0
+    for tri in tris:
+        screen = []
+        for w_in, w_out in tri:
+            assert np.all(w_in >= -1e-12) and np.all(w_out >= -1e-12)
+            assert w_in.sum() == pytest.approx(1.0) and w_out.sum() == pytest.approx(1.0)
+            a, b = ndc(w_in @ c), ndc(w_out @ c)
+            np.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
+            assert a[2] <= b[2] + 1e-12
+            screen.append(a[:2])
+        total += triangle_area(*screen)
+    hull = ConvexHull(ndc(c)[:, :2])
+    assert total == pytest.approx(hull.volume, rel=1e-9)
+
+
+def test_four_triangles_crossing_edges():
+    # edge 0-1 along x at depth 0 (nearer), edge 2-3 along y at depth 0.5
+    pts = [(-0.5, 0, 0), (0.5, 0, 0), (0, -0.5, 0.5), (0, 0.5, 0.5)]
+    clip = clip_of(pts)
+    proj = pr.classify(clip)
+    assert proj.case[0] == pr.FOUR
+    assert len(proj.triangles(0)) == 4
+    # centre corner: c_in = midpoint of edge 0-1, c_out = midpoint of edge 2-3
+    np.testing.assert_allclose(proj.w_in[0, 0], [0.5, 0.5, 0, 0])
+    np.testing.assert_allclose(proj.w_out[0, 0], [0, 0, 0.5, 0.5])
+    # lowest vertex first (vertex 2 at y = -0.5), then counter-clockwise: 1, 3, 0
+    assert proj.order[0].tolist() == [2, 1, 3, 0]
+    check_corners(clip, proj)
+
+
+def test_three_triangles_inner_vertex_in_front():
+    pts = [(-0.5, -0.5, 0.5), (0.5, -0.5, 0.5), (0, 0.5, 0.5), (0.0, 0.0, -0.5)]
+    clip = clip_of(pts)
+    proj = pr.classify(clip)
+    assert proj.case[0] == pr.THREE_FRONT
+    assert len(proj.triangles(0)) == 3
+    assert proj.order[0, 2] == 3  # v3 after the sort is the inner vertex
+    np.testing.assert_allclose(proj.w_in[0, 0], [0, 0, 0, 1])
+    # partner: the point (0, 0) of the base triangle: barycentrics (1/4, 1/4, 1/2)
+    np.testing.assert_allclose(proj.w_out[0, 0], [0.25, 0.25, 0.5, 0])
+    assert not proj.corner_ok[0, 9:].any()  # the fourth triangle is dropped
+    check_corners(clip, proj)
+
+
+def test_three_triangles_inner_vertex_behind():
+    pts = [(-0.5, -0.5, 0.0), (0.5, -0.5, 0.0), (0, 0.5, 0.0), (0.0, 0.0, 0.8)]
+    clip = clip_of(pts)
+    proj = pr.classify(clip)
+    assert proj.case[0] == pr.THREE_BACK
+    np.testing.assert_allclose(proj.w_out[0, 0], [0, 0, 0, 1])
+    np.testing.assert_allclose(proj.w_in[0, 0], [0.25, 0.25, 0.5, 0])
+    check_corners(clip, proj)
+
+
+def test_degenerate_projection_is_dropped():
+    # all four vertices project onto one line (a tet seen exactly edge-on in clip space)
+    clip = np.array([[[0, 0, 0, 1], [1, 0, 0.2, 1], [0.3, 0, 0.5, 1], [0.6, 0, 0.9, 1]]], dtype=float)
+    proj = pr.classify(clip)
+    assert proj.case[0] == pr.DEGENERATE
+    assert proj.triangles(0) == []
+
+
+def test_near_plane_crossing_is_its_own_case():
+    pts = [(-0.5, -0.5, 0.5), (0.5, -0.5, 0.5), (0, 0.5, 0.5), (0.0, 0.0, -1.5)]  # z < -w
+    proj = pr.classify(clip_of(pts))
+    assert proj.case[0] == pr.NEAR
+    assert proj.triangles(0) == []
+
+
+def random_tets(rng, n, spread=0.4):
+    centres = rng.uniform(-0.5, 0.5, (n, 1, 3))
+    return centres + rng.normal(0, spread / 3, (n, 4, 3))
+
+
+def test_random_tets_tile_their_projection_under_perspective(rng):
+    V = camera.look_at((0.3, -3.0, 1.2), (0, 0, 0))
+    P = camera.perspective(np.radians(45), 1.3, 0.5, 10.0)
+    pts = random_tets(rng, 300)
+    clip = q.homogeneous(pts) @ (P @ V).T
+    proj = pr.classify(clip)
+    assert set(np.unique(proj.case)) <= {pr.FOUR, pr.THREE_FRONT, pr.THREE_BACK}
+    assert (proj.case == pr.FOUR).any() and (proj.case == pr.THREE_FRONT).any() and (proj.case == pr.THREE_BACK).any()
+    for m in range(len(pts)):
+        check_corners(clip, proj, m)
+
+
+def test_chords_are_exact_pixel_rays_under_perspective(rng):
+    """Interpolating p_in perspective-correctly and p_out with the 1/w trick over each
+    screen triangle gives exactly the ray/tet clipping of that pixel's ray."""
+    V = camera.look_at((0.5, -2.5, 1.0), (0, 0, 0))
+    P = camera.perspective(np.radians(50), 1.0, 0.3, 8.0)
+    MVP = P @ V
+    pts = random_tets(rng, 60, spread=0.8)
+    clip = q.homogeneous(pts) @ MVP.T
+    proj = pr.classify(clip)
+    inv = np.linalg.inv(MVP)
+    for m in range(len(pts)):
+        c = clip[m]
+        E = np.linalg.inv((pts[m, 1:] - pts[m, 0]).T)
+        for tri in proj.triangles(m):
+            w_in = np.array([a for a, _ in tri])
+            w_out = np.array([b for _, b in tri])
+            cl_in = w_in @ c  # (3,4) clip of the corners' p_in
+            s = cl_in[:, :2] / cl_in[:, 3:]
+            w_o = w_out @ c[:, 3]
+            b = rng.dirichlet((2, 2, 2))  # screen-space barycentrics of a pixel
+            pix = b @ s
+            # perspective-correct (smooth) interpolation of p_in
+            k = b / cl_in[:, 3]
+            p_in = (k / k.sum()) @ (w_in @ pts[m])
+            # no_perspective interpolation of p_out / w_out and 1 / w_out
+            p_out = (b @ ((w_out @ pts[m]) / w_o[:, None])) / (b @ (1.0 / w_o))
+            # reference: the pixel's ray clipped by the tet
+            near = inv @ np.array([*pix, -1, 1])
+            far = inv @ np.array([*pix, 1, 1])
+            r0, r1 = near[:3] / near[3], far[:3] / far[3]
+            l0 = E @ (r0 - pts[m, 0])
+            l1 = E @ (r1 - pts[m, 0])
+            l0 = np.array([1 - l0.sum(), *l0])
+            l1 = np.array([1 - l1.sum(), *l1])
+            d = l1 - l0
+            s_in = max(-l0[i] / d[i] for i in range(4) if d[i] > 0)
+            s_out = min(-l0[i] / d[i] for i in range(4) if d[i] < 0)
+            scale = np.linalg.norm(r1 - r0)
+            np.testing.assert_allclose(p_in, r0 + s_in * (r1 - r0), atol=1e-9 * scale)
+            np.testing.assert_allclose(p_out, r0 + s_out * (r1 - r0), atol=1e-9 * scale)
+
+
+def test_corner_attributes_interpolate_the_quadrics(rng):
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 2, jitter=0.1)
+    Q = q.unpack(rng.normal(size=(len(v), 10)))
+    tq = TetraQuad(v, t, Q)
+    V = camera.look_at((2.0, -3.0, 1.5), (0, 0, 0))
+    P = camera.perspective(np.radians(40), 1.0, 0.5, 10.0)
+    proj = pr.classify_tetraquad(tq, P @ V)
+    p_in, p_out, Q_in, Q_out = pr.corner_attributes(tq, proj)
+    m, c = 5, 0
+    np.testing.assert_allclose(p_in[m, c], proj.w_in[m, c] @ v[t[m]])
+    np.testing.assert_allclose(Q_out[m, c], np.einsum("k,kij->ij", proj.w_out[m, c], Q[t[m]]))
+
+
+# ---------------------------------------------------------------------------------------
+# culling
+
+
+def test_bernstein_coefficients_reproduce_the_field(rng):
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 2, jitter=0.2)
+    Q = q.unpack(rng.normal(size=(len(v), 10)))
+    tq = TetraQuad(v, t, Q)
+    S = pr.bernstein_coefficients(v, t, Q)
+    lam = rng.dirichlet((1, 1, 1, 1), size=len(t))
+    p = np.einsum("mk,mkd->md", lam, v[t])
+    expected = tq.field(p, np.arange(len(t)))
+    got = np.einsum("mijk,mi,mj,mk->m", S, lam, lam, lam)
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10)
+
+
+def test_culling_keeps_every_tet_with_a_sign_change(rng):
+    tq = constant_tetraquad(q.sphere((0.05, 0, 0), 0.6), n=8, jitter=0.2)
+    keep = pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
+    lam = rng.dirichlet((1, 1, 1, 1), size=(200,))
+    pts = np.einsum("sk,mkd->msd", lam, tq.vertices[tq.tets])  # 200 samples per tet
+    dist = np.linalg.norm(pts - [0.05, 0, 0], axis=2) - 0.6
+    crosses = (dist.min(axis=1) < 0) & (dist.max(axis=1) > 0)
+    assert keep[crosses].all()
+    # tets far from the sphere are culled: a band remains
+    centre_dist = np.abs(np.linalg.norm(tq.vertices[tq.tets].mean(axis=1) - [0.05, 0, 0], axis=1) - 0.6)
+    assert not keep[centre_dist > 0.6].any()
+    assert 0.05 < keep.mean() < 0.6
