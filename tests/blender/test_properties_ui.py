@@ -1,0 +1,281 @@
+"""Properties (object, scene, window manager, preferences) and the sidebar panel."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+import pytest
+
+import tetraquads
+from tetraquads import properties, storage, ui
+from tetraquads.core import quadric
+from tetraquads.core.tetraquad import constant_tetraquad
+from tetraquads.ui import panel
+
+DISPLAY = {
+    "color": "FLOAT",
+    "shading": "ENUM",
+    "normal_mode": "ENUM",
+    "show_wireframe": "BOOLEAN",
+    "wire_color": "FLOAT",
+    "newton_iterations": "INT",
+    "bisection_iterations": "INT",
+}
+BUILD = (
+    "resolution", "samples", "method", "seed", "value_weight", "gradient_weight",
+    "smoothness_weight", "refinement_steps", "max_tets",
+)
+SCREENSHOT = ("filepath", "width", "height", "use_scene_camera", "composite_scene")
+
+
+def rna(owner, name):
+    return owner.bl_rna.properties[name]
+
+
+def sphere_object(name="Ball"):
+    obj = storage.create_tetraquad_object(bpy.context, constant_tetraquad(quadric.sphere((0, 0, 0), 0.5), n=3), name)
+    bpy.context.view_layer.objects.active = obj
+    return obj
+
+
+# ---------------------------------------------------------------------------------------
+# properties
+
+
+def test_display_properties():
+    group = rna(bpy.types.Object, "tetraquad_display").fixed_type
+    for name, kind in DISPLAY.items():
+        assert group.properties[name].type == kind, name
+    color = group.properties["color"]
+    assert (color.subtype, color.array_length) == ("COLOR_GAMMA", 4)
+    r, g, b, a = color.default_array
+    assert 0.6 < min(r, g, b) and max(r, g, b) < 0.95 and r >= b and a == 1.0  # warm light grey
+    assert group.properties["wire_color"].array_length == 4
+    assert {i.identifier for i in group.properties["shading"].enum_items} == {"PHONG", "NORMAL", "FIELD"}
+    assert {i.identifier for i in group.properties["normal_mode"].enum_items} == {"GRADIENT", "BLENDED"}
+    newton = group.properties["newton_iterations"]
+    assert (newton.default, newton.hard_min, newton.hard_max) == (4, 0, 16)
+    bisect = group.properties["bisection_iterations"]
+    assert (bisect.default, bisect.hard_min, bisect.hard_max) == (8, 1, 32)
+
+
+def test_display_values_clamp_and_redraw_callback_runs():
+    obj = sphere_object()
+    d = obj.tetraquad_display
+    d.newton_iterations = 99
+    assert d.newton_iterations == 16
+    d.bisection_iterations = 0
+    assert d.bisection_iterations == 1
+    d.shading = "NORMAL"
+    d.color = (0.1, 0.2, 0.3, 0.4)
+    assert tuple(round(c, 5) for c in d.color) == (0.1, 0.2, 0.3, 0.4)
+    with pytest.raises(TypeError):
+        d.shading = "SHINY"
+
+
+def test_build_properties_defaults():
+    obj = bpy.data.objects.new("Holder", None)
+    b = obj.tetraquad_build
+    assert b.resolution == pytest.approx(0.03)
+    assert b.samples == 100_000
+    assert b.method == "LOCAL"
+    assert {i.identifier for i in rna(b, "method").enum_items} == {"LOCAL", "GLOBAL"}
+    assert set(b.as_dict()) == set(BUILD)
+    assert set(properties.BUILD_FIELDS) == set(BUILD)
+
+
+def test_screenshot_properties():
+    s = bpy.context.scene.tetraquad_screenshot
+    assert {p.identifier for p in s.bl_rna.properties} >= set(SCREENSHOT)
+    assert rna(s, "filepath").subtype == "FILE_PATH"
+    assert s.width > 0 and s.height > 0 and isinstance(s.use_scene_camera, bool)
+
+
+def test_window_manager_progress_is_idle_by_default():
+    wm = bpy.context.window_manager
+    assert wm.tetraquad_progress == -1.0
+    assert wm.tetraquad_progress_text == ""
+    assert panel.build_progress(bpy.context) is None
+    wm.tetraquad_progress = 0.25
+    wm.tetraquad_progress_text = "Fitting quadrics"
+    try:
+        assert panel.build_progress(bpy.context) == (0.25, "Fitting quadrics")
+        wm.tetraquad_progress_text = ""
+        assert panel.build_progress(bpy.context) == (0.25, "25 %")
+    finally:
+        wm.tetraquad_progress = -1.0
+
+
+def test_settings_are_saved_in_the_blend(tmp_path):
+    obj = sphere_object("Saved")
+    obj.tetraquad_display.shading = "FIELD"
+    obj.tetraquad_display.newton_iterations = 7
+    obj.tetraquad_build.method = "GLOBAL"
+    obj.tetraquad_build.samples = 12345
+    bpy.context.scene.tetraquad_screenshot.width = 333
+    path = tmp_path / "settings.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    obj = bpy.data.objects["Saved"]
+    assert (obj.tetraquad_display.shading, obj.tetraquad_display.newton_iterations) == ("FIELD", 7)
+    assert (obj.tetraquad_build.method, obj.tetraquad_build.samples) == ("GLOBAL", 12345)
+    assert bpy.context.scene.tetraquad_screenshot.width == 333
+
+
+def test_preferences_and_defaults():
+    prefs_cls = properties.preferences.TETRAQUAD_AP_preferences
+    assert prefs_cls.is_registered
+    assert prefs_cls.bl_idname == tetraquads.__name__ == "tetraquads"
+    for field in BUILD:
+        assert field in prefs_cls.bl_rna.properties, field
+    # registered directly (not enabled through the preferences) there is no entry: the
+    # static defaults apply
+    expected = {f: spec["default"] for f, spec in properties.BUILD_FIELDS.items()}
+    if properties.addon_preferences() is None:
+        assert properties.build_defaults() == expected
+    obj = bpy.data.objects.new("Holder", None)
+    bpy.context.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.tetraquad_build.samples = 5
+    obj.tetraquad_build.method = "GLOBAL"
+    assert bpy.ops.tetraquad.reset_build_settings() == {"FINISHED"}
+    assert obj.tetraquad_build.samples == properties.build_defaults()["samples"]
+    assert obj.tetraquad_build.method == properties.build_defaults()["method"]
+
+
+def test_reset_build_settings_polls():
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="No active object"):
+        bpy.ops.tetraquad.reset_build_settings()
+
+
+def test_preferences_when_enabled_as_addon():
+    """Enabled through Blender's add-on system, the preferences exist under the package
+    name and supply the defaults."""
+    import addon_utils  # noqa: F401  (Blender's module)
+
+    addons = bpy.context.preferences.addons
+    if "tetraquads" in addons:
+        pytest.skip("already enabled by another test")
+    entry = addons.new()
+    entry.module = "tetraquads"
+    try:
+        prefs = properties.addon_preferences()
+        assert prefs is not None and isinstance(prefs, properties.preferences.TETRAQUAD_AP_preferences)
+        prefs.samples = 4321
+        prefs.method = "GLOBAL"
+        assert properties.build_defaults()["samples"] == 4321
+        obj = bpy.data.objects.new("Holder", None)
+        properties.apply_build_defaults(obj.tetraquad_build)
+        assert (obj.tetraquad_build.samples, obj.tetraquad_build.method) == (4321, "GLOBAL")
+    finally:
+        addons.remove(entry)
+    assert properties.addon_preferences() is None
+
+
+# ---------------------------------------------------------------------------------------
+# panel
+
+
+def test_panels_are_registered_in_the_sidebar():
+    main = bpy.types.TETRAQUAD_PT_main
+    assert (main.bl_space_type, main.bl_region_type, main.bl_category) == ("VIEW_3D", "UI", "TetraQuad")
+    for name in ("build", "display", "statistics", "screenshot"):
+        sub = getattr(bpy.types, f"TETRAQUAD_PT_{name}")
+        assert sub.bl_parent_id == "TETRAQUAD_PT_main" and sub.bl_category == "TetraQuad"
+
+
+def test_panel_buttons_follow_registration():
+    buttons = {b.idname: b for b in panel.panel_buttons()}
+    assert set(buttons) == {"tetraquad.build", "tetraquad.rebuild", "tetraquad.convert_to_mesh", "tetraquad.render_screenshot"}
+    for idname, button in buttons.items():
+        module, _, name = idname.partition(".")
+        registered = True
+        try:
+            getattr(getattr(bpy.ops, module), name).get_rna_type()
+        except KeyError:
+            registered = False
+        assert button.available == registered, idname
+    assert buttons["tetraquad.convert_to_mesh"].available
+    assert not panel.operator_available("tetraquad.no_such_operator")
+
+
+def test_panel_polls_depend_on_the_active_object():
+    ctx = bpy.context
+    ctx.view_layer.objects.active = None
+    assert not bpy.types.TETRAQUAD_PT_build.poll(ctx)
+    assert not bpy.types.TETRAQUAD_PT_display.poll(ctx)
+    bpy.ops.mesh.primitive_cube_add()
+    assert bpy.types.TETRAQUAD_PT_build.poll(ctx)
+    assert not bpy.types.TETRAQUAD_PT_statistics.poll(ctx)
+    sphere_object()
+    assert bpy.types.TETRAQUAD_PT_display.poll(ctx) and bpy.types.TETRAQUAD_PT_statistics.poll(ctx)
+    # the convert button greys out with a reason on a plain mesh
+    bpy.ops.mesh.primitive_cube_add()
+    assert not bpy.ops.tetraquad.convert_to_mesh.poll()
+
+
+def test_statistics_of_a_tetraquad():
+    obj = sphere_object()
+    storage.set_metadata(obj, {"residual": 0.00123, "build_seconds": 2.5, "source_object": "Bunny"})
+    rows = dict(panel.statistics(obj))
+    assert rows["Tets"] == f"{len(obj.data.polygons):,}" == f"{6 * 27:,}"
+    assert rows["Vertices"] == f"{4 ** 3:,}"
+    assert rows["Residual"] == "0.00123"
+    assert rows["Build Time"] == "2.50 s"
+    assert rows["Source"] == "Bunny"
+    assert rows["GPU Memory"] == "n/a" or rows["GPU Memory"].split()[-1] in {"B", "KiB", "MiB", "GiB"}
+    storage.set_metadata(obj, {})
+    rows = dict(panel.statistics(obj))
+    assert rows["Residual"] == "n/a" and rows["Build Time"] == "n/a" and "Source" not in rows
+    bpy.ops.mesh.primitive_cube_add()
+    assert panel.statistics(bpy.context.active_object) == []
+    assert panel.statistics(None) == []
+
+
+def test_format_bytes():
+    assert panel.format_bytes(512) == "512 B"
+    assert panel.format_bytes(2048) == "2.0 KiB"
+    assert panel.format_bytes(3 * 1024**2) == "3.0 MiB"
+    assert panel.format_bytes(5 * 1024**4) == "5120.0 GiB"
+
+
+# ---------------------------------------------------------------------------------------
+# registration of these parts
+
+
+def _our_state():
+    props = [
+        f"{owner.__name__}.{p}"
+        for owner in (bpy.types.Object, bpy.types.Scene, bpy.types.WindowManager)
+        for p in ("tetraquad_display", "tetraquad_build", "tetraquad_screenshot", "tetraquad_progress", "tetraquad_progress_text")
+        if p in owner.bl_rna.properties
+    ]
+    classes = [c.__name__ for c in properties.CLASSES + ui.CLASSES if getattr(c, "is_registered", False)]
+    menus = [
+        f.__name__
+        for m in (bpy.types.TOPBAR_MT_file_import, bpy.types.TOPBAR_MT_file_export)
+        for f in m._dyn_ui_initialize()
+        if f.__name__ in ("menu_import", "menu_export")
+    ]
+    return props, classes, menus
+
+
+def test_register_unregister_register_of_properties_and_ui():
+    props, classes, menus = _our_state()
+    assert len(props) == 5 and len(classes) == len(properties.CLASSES + ui.CLASSES) and menus == ["menu_import", "menu_export"]
+    try:
+        tetraquads.unregister()
+        assert _our_state() == ([], [], [])
+        for name in ("TETRAQUAD_PT_main", "TETRAQUAD_PG_display", "TETRAQUAD_PG_build", "TETRAQUAD_OT_import_file"):
+            assert not hasattr(bpy.types, name), name
+        assert not properties.preferences.TETRAQUAD_AP_preferences.is_registered
+    finally:
+        tetraquads.register()
+    tetraquads.register()  # idempotent
+    properties.register()
+    ui.register()
+    assert _our_state() == (props, classes, menus)
+    obj = bpy.data.objects.new("After", None)
+    assert obj.tetraquad_display.newton_iterations == 4
