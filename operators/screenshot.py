@@ -1,3 +1,402 @@
-"""(being written)"""
+"""``bpy.ops.tetraquad.render_screenshot``: an offscreen picture of the scene's TetraQuads.
 
-CLASSES: tuple = ()
+The TetraQuads are ray cast offscreen by the same draw function as the viewport
+(``shaders.draw.render_offscreen``) from the scene camera — view = camera.matrix_world⁻¹,
+projection = ``camera.calc_matrix_camera`` — or from an automatic framing of their
+bounds (``core.camera.frame_bounds``) when there is none.  The background is transparent.
+
+With *composite scene* the rest of the scene is rendered by Workbench from the same
+camera (colour) and rasterised offscreen into a depth buffer with the same matrices
+(depth); a TetraQuad pixel is kept where its window depth is in front of the scene's,
+and composited "over" the Workbench image.
+
+The helpers (``frame_objects``, ``camera_matrices``, ``render_objects``, ``write_png``)
+are also used by ``batch.py render``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, IntProperty, StringProperty
+from numpy.typing import NDArray
+
+from .. import storage
+from ..core.camera import frame_bounds
+from ..core.errors import TetraQuadError
+
+#: object types whose evaluated mesh takes part in the composite's depth buffer
+SCENE_GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
+
+
+# ---------------------------------------------------------------------------------------
+# helpers shared with batch.py
+
+
+def tetraquad_objects(context: bpy.types.Context, visible_only: bool = True) -> list[bpy.types.Object]:
+    """The scene's TetraQuad objects (those visible in the view layer by default)."""
+    objects = [o for o in context.scene.objects if storage.is_tetraquad(o)]
+    if visible_only:
+        objects = [o for o in objects if o.visible_get(view_layer=context.view_layer)]
+    return objects
+
+
+def world_bounds(objects: Iterable[bpy.types.Object]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Axis-aligned world bounds of the objects' local bounding boxes."""
+    corners = []
+    for obj in objects:
+        box = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)  # (8, 3) local
+        M = np.array(obj.matrix_world, dtype=np.float64)
+        corners.append(box @ M[:3, :3].T + M[:3, 3])
+    if not corners:
+        raise TetraQuadError("no TetraQuad objects to frame")
+    pts = np.concatenate(corners)
+    return pts.min(axis=0), pts.max(axis=0)
+
+
+def frame_objects(objects: Sequence[bpy.types.Object], aspect: float) -> tuple[NDArray, NDArray]:
+    """(view, projection) of the automatic framing of the objects (core.camera.frame_bounds)."""
+    lo, hi = world_bounds(objects)
+    return frame_bounds(lo, hi, aspect=aspect)
+
+
+def camera_matrices(
+    context: bpy.types.Context, camera: bpy.types.Object, width: int, height: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(view, projection) of a Blender camera object for a width×height image."""
+    render = context.scene.render
+    depsgraph = context.evaluated_depsgraph_get()
+    view = np.array(camera.matrix_world.inverted(), dtype=np.float64)
+    projection = np.array(
+        camera.calc_matrix_camera(
+            depsgraph, x=width, y=height, scale_x=render.pixel_aspect_x, scale_y=render.pixel_aspect_y
+        ),
+        dtype=np.float64,
+    )
+    return view, projection
+
+
+def render_objects(
+    objects: Sequence[bpy.types.Object], view: NDArray, projection: NDArray, width: int, height: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Ray cast the TetraQuad objects (each with its world matrix and display settings)
+    offscreen; returns (rgba (H,W,4), window depth (H,W)), row 0 = top."""
+    from ..shaders import draw
+
+    uploads = []
+    try:
+        items = []
+        for obj in objects:
+            gpu_tq = draw.upload(storage.object_to_tetraquad(obj))
+            uploads.append(gpu_tq)
+            items.append(_draw_item(draw, gpu_tq, obj))
+        return draw.render_offscreen(items, view, projection, width, height)
+    finally:
+        for gpu_tq in uploads:
+            gpu_tq.free()
+
+
+def _draw_item(draw, gpu_tq, obj: bpy.types.Object):
+    return (gpu_tq, np.array(obj.matrix_world, dtype=np.float64), draw.DisplaySettings.from_object(obj))
+
+
+def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
+    """Write an (H, W, 4) float image (row 0 = top, values in [0, 1]) as an 8-bit RGBA PNG."""
+    rgba = np.clip(np.asarray(rgba, dtype=np.float32), 0.0, 1.0)
+    height, width = rgba.shape[:2]
+    image = bpy.data.images.new("tetraquad_screenshot", width=width, height=height, alpha=True, float_buffer=False)
+    try:
+        image.alpha_mode = "STRAIGHT"
+        image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).ravel())
+        image.filepath_raw = str(path)
+        image.file_format = "PNG"
+        image.save()
+    finally:
+        bpy.data.images.remove(image)
+
+
+def read_png(path: str | os.PathLike) -> NDArray[np.float32]:
+    """(H, W, 4) float32 pixels of an image file, row 0 = top."""
+    image = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        width, height = image.size
+        channels = image.channels
+        px = np.empty(width * height * channels, dtype=np.float32)
+        image.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(image)
+    px = px.reshape(height, width, channels)[::-1]
+    if channels == 3:
+        px = np.concatenate([px, np.ones_like(px[..., :1])], axis=-1)
+    return np.ascontiguousarray(px)
+
+
+# ---------------------------------------------------------------------------------------
+# the rest of the scene (composite)
+
+
+def scene_depth(
+    context: bpy.types.Context,
+    exclude: Iterable[bpy.types.Object],
+    view: NDArray,
+    projection: NDArray,
+    width: int,
+    height: int,
+) -> NDArray[np.float32]:
+    """Window depth (H, W), row 0 = top, of the visible renderable objects other than
+    ``exclude``, rasterised offscreen with the same matrices as the TetraQuads."""
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+
+    skip = {o.name for o in exclude}
+    depsgraph = context.evaluated_depsgraph_get()
+    triangles = []
+    for obj in context.scene.objects:
+        if obj.name in skip or obj.type not in SCENE_GEOMETRY_TYPES or obj.hide_render:
+            continue
+        if not obj.visible_get(view_layer=context.view_layer):
+            continue
+        ob_eval = obj.evaluated_get(depsgraph)
+        try:
+            mesh = ob_eval.to_mesh()
+        except RuntimeError:
+            continue
+        try:
+            if mesh is None or len(mesh.polygons) == 0:
+                continue
+            mesh.calc_loop_triangles()
+            co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+            mesh.vertices.foreach_get("co", co)
+            tri = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
+            mesh.loop_triangles.foreach_get("vertices", tri)
+            M = np.array(ob_eval.matrix_world, dtype=np.float64)
+            world = co.reshape(-1, 3).astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+            triangles.append(world[tri].astype(np.float32))
+        finally:
+            ob_eval.to_mesh_clear()
+    depth = np.ones((height, width), dtype=np.float32)
+    if not triangles:
+        return depth
+    positions = np.concatenate(triangles)
+    shader = gpu.shader.from_builtin("UNIFORM_COLOR")
+    batch = batch_for_shader(shader, "TRIS", {"pos": positions})
+    offscreen = gpu.types.GPUOffScreen(width, height)
+    try:
+        with offscreen.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            gpu.state.face_culling_set("NONE")
+            with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+                gpu.matrix.load_matrix(_mathutils_matrix(view))
+                gpu.matrix.load_projection_matrix(_mathutils_matrix(projection))
+                shader.uniform_float("color", (1.0, 1.0, 1.0, 1.0))
+                batch.draw(shader)
+            buf = fb.read_depth(0, 0, width, height)
+            depth = np.array(buf.to_list(), dtype=np.float32).reshape(height, width)[::-1]
+            gpu.state.depth_test_set("NONE")
+            gpu.state.depth_mask_set(False)
+    finally:
+        offscreen.free()
+    return np.ascontiguousarray(depth)
+
+
+def _mathutils_matrix(a: NDArray):
+    from mathutils import Matrix
+
+    return Matrix(np.asarray(a, dtype=np.float64).tolist())
+
+
+def workbench_image(
+    context: bpy.types.Context, camera: bpy.types.Object, hide: Iterable[bpy.types.Object], width: int, height: int
+) -> NDArray[np.float32]:
+    """The scene rendered by Workbench from ``camera`` without the objects ``hide``
+    (transparent film), as display-referred (H, W, 4) floats, row 0 = top.  Every
+    render setting touched is restored."""
+    scene = context.scene
+    render = scene.render
+    hidden = [(o, o.hide_render) for o in hide]
+    saved = {
+        "engine": render.engine,
+        "resolution_x": render.resolution_x,
+        "resolution_y": render.resolution_y,
+        "resolution_percentage": render.resolution_percentage,
+        "film_transparent": render.film_transparent,
+        "use_border": render.use_border,
+    }
+    image_settings = render.image_settings
+    saved_image = {"file_format": image_settings.file_format, "color_mode": image_settings.color_mode}
+    saved_camera = scene.camera
+    tmpdir = tempfile.mkdtemp(prefix="tetraquad_composite_")
+    path = os.path.join(tmpdir, "scene.png")
+    try:
+        for obj, _ in hidden:
+            obj.hide_render = True
+        render.engine = "BLENDER_WORKBENCH"
+        render.resolution_x, render.resolution_y = width, height
+        render.resolution_percentage = 100
+        render.film_transparent = True
+        render.use_border = False
+        image_settings.file_format = "PNG"
+        image_settings.color_mode = "RGBA"
+        scene.camera = camera
+        bpy.ops.render.render(write_still=False, scene=scene.name)
+        result = next((img for img in bpy.data.images if img.type == "RENDER_RESULT"), None)
+        if result is None:
+            raise TetraQuadError("the Workbench render of the scene produced no image")
+        result.save_render(path, scene=scene)
+        return read_png(path)
+    finally:
+        scene.camera = saved_camera
+        for key, value in saved.items():
+            setattr(render, key, value)
+        for key, value in saved_image.items():
+            setattr(image_settings, key, value)
+        for obj, flag in hidden:
+            obj.hide_render = flag
+        for name in os.listdir(tmpdir):
+            os.unlink(os.path.join(tmpdir, name))
+        os.rmdir(tmpdir)
+
+
+def composite_over(
+    tq_rgba: NDArray, tq_depth: NDArray, scene_rgba: NDArray, depth_of_scene: NDArray
+) -> NDArray[np.float32]:
+    """TetraQuad pixels in front of the scene (window depth test), alpha-composited over
+    the scene image; elsewhere the scene image."""
+    tq_rgba = np.asarray(tq_rgba, dtype=np.float32)
+    scene_rgba = np.asarray(scene_rgba, dtype=np.float32)
+    front = (np.asarray(tq_depth) < 1.0) & (np.asarray(tq_depth) <= np.asarray(depth_of_scene))
+    a = np.where(front, tq_rgba[..., 3], 0.0)[..., None]
+    out_a = a + scene_rgba[..., 3:4] * (1.0 - a)
+    premult = tq_rgba[..., :3] * a + scene_rgba[..., :3] * scene_rgba[..., 3:4] * (1.0 - a)
+    rgb = np.divide(premult, out_a, out=np.zeros_like(premult), where=out_a > 1e-8)
+    return np.concatenate([rgb, out_a], axis=-1).astype(np.float32)
+
+
+def _temporary_camera(context: bpy.types.Context, view: NDArray, projection: NDArray) -> bpy.types.Object:
+    """A perspective camera object equivalent to (view, projection) of frame_bounds."""
+    from mathutils import Matrix
+
+    P = np.asarray(projection, dtype=np.float64)
+    near = P[2, 3] / (P[2, 2] - 1.0)
+    far = P[2, 3] / (P[2, 2] + 1.0)
+    data = bpy.data.cameras.new("tetraquad_screenshot_camera")
+    data.sensor_fit = "VERTICAL"
+    data.angle_y = 2.0 * np.arctan(1.0 / P[1, 1])
+    data.clip_start, data.clip_end = float(near), float(far)
+    cam = bpy.data.objects.new("tetraquad_screenshot_camera", data)
+    context.scene.collection.objects.link(cam)
+    cam.matrix_world = Matrix(np.linalg.inv(np.asarray(view, dtype=np.float64)).tolist())
+    context.view_layer.update()
+    return cam
+
+
+def _remove_camera(cam: bpy.types.Object) -> None:
+    data = cam.data
+    bpy.data.objects.remove(cam)
+    if data is not None and data.users == 0:
+        bpy.data.cameras.remove(data)
+
+
+# ---------------------------------------------------------------------------------------
+# the operator
+
+
+def _check_output_path(filepath: str) -> Path:
+    if not filepath:
+        raise TetraQuadError("no output file path set for the screenshot")
+    path = Path(bpy.path.abspath(filepath)).expanduser()
+    if path.suffix.lower() != ".png":
+        path = path.with_name(path.name + ".png")
+    if path.is_dir():
+        raise TetraQuadError(f"cannot write screenshot: {path} is a folder")
+    if not path.parent.is_dir():
+        raise TetraQuadError(f"cannot write screenshot {path}: folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise TetraQuadError(f"cannot write screenshot {path}: permission denied")
+    return path
+
+
+class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
+    """Render the visible TetraQuads offscreen to a PNG with a transparent background"""
+
+    bl_idname = "tetraquad.render_screenshot"
+    bl_label = "Render Screenshot"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="File", description="PNG file to write (default: the scene's screenshot settings)", subtype="FILE_PATH")
+    width: IntProperty(name="Width", description="Image width in pixels", default=1280, min=16, max=16384)
+    height: IntProperty(name="Height", description="Image height in pixels", default=720, min=16, max=16384)
+    use_scene_camera: BoolProperty(name="Scene Camera", description="Render from the scene camera when there is one (otherwise frame the TetraQuads)", default=True)
+    composite_scene: BoolProperty(name="Composite Scene", description="Composite the TetraQuads by depth over a Workbench render of the rest of the scene", default=False)
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        if context.scene is None:
+            cls.poll_message_set("No scene")
+            return False
+        if not tetraquad_objects(context, visible_only=False):
+            cls.poll_message_set("The scene has no TetraQuad objects (build one first)")
+            return False
+        return True
+
+    def _settings(self, context: bpy.types.Context) -> dict:
+        """Operator properties, with the ones not set explicitly taken from the scene's
+        screenshot settings (``Scene.tetraquad_screenshot``)."""
+        scene_settings = getattr(context.scene, "tetraquad_screenshot", None)
+        values = {}
+        for key in ("filepath", "width", "height", "use_scene_camera", "composite_scene"):
+            if not self.properties.is_property_set(key) and scene_settings is not None:
+                values[key] = getattr(scene_settings, key)
+            else:
+                values[key] = getattr(self, key)
+        return values
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        try:
+            path, width, height = self._render(context)
+        except (TetraQuadError, RuntimeError) as exc:
+            self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Saved {width}x{height} screenshot to {path}")
+        return {"FINISHED"}
+
+    def _render(self, context: bpy.types.Context) -> tuple[Path, int, int]:
+        from ..shaders.gpu_init import ensure_gpu
+
+        s = self._settings(context)
+        width, height = int(s["width"]), int(s["height"])
+        objects = tetraquad_objects(context)
+        if not objects:
+            raise TetraQuadError("no visible TetraQuad objects to render")
+        path = _check_output_path(s["filepath"])
+        ensure_gpu()
+        camera = context.scene.camera if s["use_scene_camera"] else None
+        temporary = None
+        try:
+            if camera is None and s["composite_scene"]:
+                # Workbench needs a camera object: one equivalent to the automatic framing
+                temporary = camera = _temporary_camera(context, *frame_objects(objects, width / height))
+            if camera is not None:
+                view, projection = camera_matrices(context, camera, width, height)
+            else:
+                view, projection = frame_objects(objects, width / height)
+            rgba, depth = render_objects(objects, view, projection, width, height)
+            if s["composite_scene"]:
+                scene_rgba = workbench_image(context, camera, objects, width, height)
+                rgba = composite_over(rgba, depth, scene_rgba, scene_depth(context, objects, view, projection, width, height))
+        finally:
+            if temporary is not None:
+                _remove_camera(temporary)
+        write_png(path, rgba)
+        return path, width, height
+
+
+CLASSES = (TETRAQUAD_OT_render_screenshot,)
