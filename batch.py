@@ -1,17 +1,47 @@
-"""Command line for TetraQuads (being written).
+"""Command line for TetraQuads: build, render, inspect, demo.
 
-    python batch.py build|render|info|demo ...
-    blender -b -P batch.py -- build|render|info|demo ...
+    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
+                          [--image OUT.png] [--samples N] [--resolution F]
+                          [--method local|global] [--seed N] [--max-tets N]
+    python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
+                           [--resolution W H] [--camera CAMERA.npz]
+    python batch.py info FILE.npz
+    python batch.py demo OUTDIR
+
+The same commands run inside Blender: ``blender -b -P batch.py -- build ...`` (the
+arguments after ``--``).  ``bpy`` is imported only by the commands that need it
+(``render``, ``demo``, ``build --blend/--image``).
+
+Exit status: 0 on success; 2 with one line on stderr for bad input (missing or
+unreadable file, a file that is not a mesh, NaN coordinates, a flat mesh, more
+tetrahedra than the budget...), in which case no output file is left behind.  Progress
+of the long stages is printed on stderr; results on stdout.
+
+Camera files (``--camera``) hold ``view_matrix`` and ``projection_matrix`` (4×4, column
+vectors, OpenGL clip space, window depth = 0.5·ndc_z + 0.5).  Depth files (``--depth``)
+hold ``depth`` (H×W float32 window depth, 1.0 where there is no surface, row 0 = top of
+the image) and the ``view_matrix`` / ``projection_matrix`` used.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
+import os
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
 PACKAGE = "tetraquads"
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+DEFAULT_RESOLUTION = (800, 600)
+#: the demo's embedded shape and its (fast) build parameters
+DEMO_SHAPE = dict(major_radius=1.0, minor_radius=0.42, major_sections=96, minor_sections=48)
+DEMO_SAMPLES = 20_000
+DEMO_RESOLUTION = 0.06
 
 
 def load_package():
@@ -25,3 +55,513 @@ def load_package():
     sys.modules[PACKAGE] = module
     spec.loader.exec_module(module)
     return module
+
+
+# ---------------------------------------------------------------------------------------
+# errors, progress, outputs
+
+
+class BadInput(Exception):
+    """A user error found by the command line itself (reported in one line, exit 2)."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from tetraquads.core.errors import TetraQuadError
+
+    return (BadInput, TetraQuadError)
+
+
+def _say(message: str) -> None:
+    print(f"[tetraquads] {message}", file=sys.stderr, flush=True)
+
+
+class StderrProgress:
+    """``progress(stage, fraction)`` callback of the core: one line per stage change or
+    per 10 % step, on stderr."""
+
+    def __init__(self) -> None:
+        self._last: tuple[str, int] | None = None
+        self._t0 = time.perf_counter()
+
+    def __call__(self, stage: str, fraction: float = 0.0) -> None:
+        key = (str(stage), int(max(0.0, min(1.0, float(fraction))) * 10))
+        if key != self._last:
+            self._last = key
+            _say(f"{time.perf_counter() - self._t0:7.1f} s  {key[1] * 10:3d} %  {stage}")
+
+
+class Outputs:
+    """Output files written under temporary names next to their destination and moved
+    into place only when every output of the command succeeded (``commit``); on failure
+    (``discard``) nothing is left behind."""
+
+    def __init__(self) -> None:
+        self._staged: list[tuple[Path, Path]] = []
+
+    def stage(self, path: str | os.PathLike, suffixes: tuple[str, ...], what: str) -> Path:
+        """Check ``path`` (extension, writable folder, not a folder) and return the
+        temporary path to write it to."""
+        path = Path(path).expanduser().absolute()
+        if suffixes and path.suffix.lower() not in suffixes:
+            raise BadInput(f"{what} file {path.name} must end in {' or '.join(suffixes)}")
+        if path.is_dir():
+            raise BadInput(f"{what} path {path} is a folder, not a file")
+        parent = path.parent
+        if not parent.is_dir():
+            raise BadInput(f"cannot write {what} file {path}: folder {parent} does not exist")
+        if not os.access(parent, os.W_OK):
+            raise BadInput(f"cannot write {what} file {path}: folder {parent} is not writable")
+        if any(final == path for final, _ in self._staged):
+            raise BadInput(f"{path.name} is given for two outputs")
+        tmp = parent / f".{path.stem}.part{os.getpid()}{path.suffix}"
+        self._staged.append((path, tmp))
+        return tmp
+
+    def commit(self) -> list[Path]:
+        for final, tmp in self._staged:
+            if not tmp.is_file():
+                raise RuntimeError(f"internal error: {final.name} was not written")
+        for final, tmp in self._staged:
+            os.replace(tmp, final)
+        done = [final for final, _ in self._staged]
+        self._staged = []
+        return done
+
+    def discard(self) -> None:
+        for _final, tmp in self._staged:
+            for p in (tmp, tmp.with_name(tmp.name + "1")):  # Blender's .blend1 backup
+                try:
+                    p.unlink()
+                except FileNotFoundError:
+                    pass
+        self._staged = []
+
+
+# ---------------------------------------------------------------------------------------
+# Blender access (lazy)
+
+
+def _blender():
+    """Import bpy and register the add-on (once); return (bpy, package)."""
+    import bpy
+
+    pkg = load_package()
+    if not hasattr(bpy.types, "TETRAQUAD_OT_build"):
+        pkg.register()
+    return bpy, pkg
+
+
+def _empty_scene():
+    bpy, _pkg = _blender()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return bpy
+
+
+def _ensure_gpu() -> None:
+    from tetraquads.shaders.gpu_init import ensure_gpu
+
+    try:
+        ensure_gpu()
+    except RuntimeError as exc:
+        raise RuntimeError(f"cannot render: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------
+# build
+
+
+def _build_params(args: argparse.Namespace):
+    from tetraquads.core.build import BuildParams
+
+    values = {
+        "samples": args.samples,
+        "resolution": args.resolution,
+        "method": args.method,
+        "seed": args.seed,
+        "max_tets": args.max_tets,
+    }
+    if args.samples is not None and args.samples < 1:
+        raise BadInput(f"--samples must be positive, got {args.samples}")
+    if args.resolution is not None and not (0.0 < args.resolution < 1.0):
+        raise BadInput(f"--resolution must be in (0, 1) (edge length / bounding-box diagonal), got {args.resolution}")
+    if args.max_tets is not None and args.max_tets < 1:
+        raise BadInput(f"--max-tets must be positive, got {args.max_tets}")
+    return BuildParams(**{k: v for k, v in values.items() if v is not None})
+
+
+def _run_build(vertices, faces, normals, params, label: str):
+    """Build from a mesh (faces given) or a point cloud; returns the core's BuildResult."""
+    from tetraquads.core import build as core_build
+
+    progress = StderrProgress()
+    _say(f"building TetraQuads from {label}")
+    if faces is not None and len(faces):
+        return core_build.build_from_mesh(vertices, faces, params, progress=progress)
+    return core_build.build_from_points(vertices, normals, params, progress=progress)
+
+
+def _summary(result) -> str:
+    tq = result.tetraquad
+    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
+    residual = getattr(result, "residual", None)
+    if isinstance(residual, dict):
+        for key in ("rms", "value_rms", "mean"):
+            if key in residual:
+                parts.append(f"residual {key} {float(residual[key]):.3g}")
+                break
+    elif residual is not None:
+        parts.append(f"residual {float(residual):.3g}")
+    seconds = getattr(result, "seconds", None)
+    if seconds is not None:
+        parts.append(f"{float(seconds):.1f} s")
+    return ", ".join(parts)
+
+
+def _write_mesh(path: Path, tq, file_type: str) -> None:
+    import trimesh
+
+    from tetraquads.core.extract import extract_zero_set
+
+    verts, faces = extract_zero_set(tq)
+    if len(faces) == 0:
+        raise BadInput("the fitted TetraQuad has no zero set to export (C = 0 nowhere in the band)")
+    trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
+
+
+def _save_blend(path: Path, tq, name: str) -> None:
+    bpy = _empty_scene()
+    from tetraquads import storage
+
+    obj = storage.create_tetraquad_object(bpy.context.scene.collection, tq, name)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+
+
+def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None):
+    """Render ``tq`` (auto-framed unless ``camera`` = (view, projection)) to ``path``;
+    return (rgba, depth, view, projection)."""
+    _blender()
+    _ensure_gpu()
+    from tetraquads.core.camera import frame_bounds
+    from tetraquads.operators.screenshot import write_png
+    from tetraquads.shaders import draw
+
+    if camera is None:
+        lo, hi = tq.bounds()
+        view, projection = frame_bounds(lo, hi, aspect=width / height)
+    else:
+        view, projection = camera
+    rgba, depth = draw.render_tetraquad(tq, view, projection, width, height)
+    write_png(path, rgba)
+    return rgba, depth, view, projection
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from tetraquads.core.io import load_geometry, save_npz
+
+    outputs = Outputs()
+    try:
+        npz_path = outputs.stage(args.tetraquad, (".npz",), "TetraQuad")
+        mesh_path = outputs.stage(args.mesh, (".ply", ".obj", ".stl", ".off", ".glb"), "mesh") if args.mesh else None
+        blend_path = outputs.stage(args.blend, (".blend",), "blend") if args.blend else None
+        image_path = outputs.stage(args.image, (".png",), "image") if args.image else None
+        params = _build_params(args)
+        geometry = load_geometry(args.input)
+        result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
+        tq = result.tetraquad
+        _say("writing outputs")
+        save_npz(npz_path, tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        if mesh_path is not None:
+            _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
+        if blend_path is not None:
+            _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
+        if image_path is not None:
+            _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION)
+        written = outputs.commit()
+    except BaseException:
+        outputs.discard()
+        raise
+    print(f"built {_summary(result)}")
+    for warning in getattr(result, "warnings", None) or ():
+        _say(f"warning: {warning}")
+    for path in written:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
+# render
+
+
+def _blend_tetraquads(path: Path):
+    """Open a .blend; return its visible TetraQuad objects (raises BadInput if none)."""
+    bpy, _pkg = _blender()
+    from tetraquads import storage
+
+    if not path.is_file():
+        raise BadInput(f"{path.name}: file not found")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    except RuntimeError as exc:
+        raise BadInput(f"{path.name}: not a readable .blend file ({str(exc).strip().splitlines()[-1]})") from None
+    objects = [o for o in bpy.context.scene.objects if storage.is_tetraquad(o) and o.visible_get()]
+    if not objects:
+        raise BadInput(f"{path.name}: contains no visible TetraQuad object")
+    return objects
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tetraquads.core.camera import load_camera
+
+    width, height = args.resolution
+    if not (1 <= width <= 16384 and 1 <= height <= 16384):
+        raise BadInput(f"--resolution must be between 1 and 16384 pixels, got {width} {height}")
+    source = Path(args.input)
+    suffix = source.suffix.lower()
+    if suffix not in (".npz", ".blend"):
+        raise BadInput(f"{source.name}: render reads a TetraQuad .npz or a .blend file")
+    outputs = Outputs()
+    try:
+        image_path = outputs.stage(args.image, (".png",), "image")
+        depth_path = outputs.stage(args.depth, (".npz",), "depth") if args.depth else None
+        camera = load_camera(args.camera) if args.camera else None
+        if suffix == ".npz":
+            from tetraquads.core.io import load_npz
+
+            tq = load_npz(source).tetraquad
+            _say(f"rendering {tq.n_tets} tets at {width}x{height}")
+            _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera)
+        else:
+            objects = _blend_tetraquads(source)
+            _ensure_gpu()
+            from tetraquads.operators import screenshot
+
+            if camera is None:
+                view, projection = screenshot.frame_objects(objects, width / height)
+            else:
+                view, projection = camera
+            _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
+            rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
+            screenshot.write_png(image_path, rgba)
+        if depth_path is not None:
+            with open(depth_path, "wb") as fh:
+                np.savez(
+                    fh,
+                    depth=np.ascontiguousarray(depth, dtype=np.float32),
+                    view_matrix=np.asarray(view, dtype=np.float64),
+                    projection_matrix=np.asarray(projection, dtype=np.float64),
+                )
+        written = outputs.commit()
+    except BaseException:
+        outputs.discard()
+        raise
+    covered = int((np.asarray(depth) < 1.0).sum())
+    print(f"rendered {width}x{height}, {covered} pixels on the surface")
+    for path in written:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
+# info
+
+
+def tetraquad_statistics(contents) -> list[tuple[str, str]]:
+    """(label, value) lines describing a loaded TetraQuad file."""
+    import json
+
+    import numpy as np
+
+    from tetraquads.core import quadric as _q
+
+    tq = contents.tetraquad
+    lo, hi = tq.bounds()
+    vol = tq.volumes() if callable(getattr(tq, "volumes", None)) else None
+    c_vertex = _q.evaluate(tq.quadrics, tq.vertices)  # C at each vertex (its own quadric)
+    fmt = lambda a: "[" + ", ".join(f"{x:.6g}" for x in np.asarray(a, dtype=float)) + "]"  # noqa: E731
+    rows = [
+        ("vertices", str(tq.n_vertices)),
+        ("tets", str(tq.n_tets)),
+        ("bounds min", fmt(lo)),
+        ("bounds max", fmt(hi)),
+        ("bounding-box diagonal", f"{float(np.linalg.norm(hi - lo)):.6g}"),
+    ]
+    if vol is not None:
+        rows.append(("tet volume", f"total {float(vol.sum()):.6g}, min {float(vol.min()):.3g}, max {float(vol.max()):.3g}"))
+    rows.append(("field at vertices", f"min {float(c_vertex.min()):.6g}, max {float(c_vertex.max()):.6g}"))
+    inside = int((c_vertex < 0).sum())
+    rows.append(("vertices inside (C < 0)", f"{inside} of {tq.n_vertices}"))
+    if contents.samples is not None:
+        c = np.abs(tq.field(contents.samples))
+        diag = max(float(np.linalg.norm(hi - lo)), 1e-300)
+        rows.append(("samples", str(len(contents.samples))))
+        rows.append(("|C| at samples", f"mean {float(c.mean()):.3g}, max {float(c.max()):.3g} (diagonal {diag:.3g})"))
+    if contents.normals is not None:
+        rows.append(("normals", str(len(contents.normals))))
+    for key, value in sorted(tq.metadata.items()):
+        text = value if isinstance(value, str) else json.dumps(value, sort_keys=True, default=str)
+        rows.append((f"metadata.{key}", text if len(text) <= 200 else text[:197] + "..."))
+    return rows
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from tetraquads.core.io import load_npz
+
+    path = Path(args.file)
+    if path.suffix.lower() != ".npz":
+        raise BadInput(f"{path.name}: info reads a TetraQuad .npz file")
+    contents = load_npz(path)
+    rows = tetraquad_statistics(contents)
+    width = max(len(label) for label, _ in rows)
+    print(f"{path}")
+    for label, value in rows:
+        print(f"  {label.ljust(width)}  {value}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
+# demo
+
+
+def demo_shape():
+    """The demo's embedded input: a torus (genus one, curved everywhere), as (V, F)."""
+    import numpy as np
+    import trimesh
+
+    mesh = trimesh.creation.torus(**DEMO_SHAPE)
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tetraquads.core.build import BuildParams
+    from tetraquads.core.io import save_npz
+
+    outdir = Path(args.outdir).expanduser().absolute()
+    if outdir.exists() and not outdir.is_dir():
+        raise BadInput(f"{outdir} exists and is not a folder")
+    outdir.mkdir(parents=True, exist_ok=True)
+    outputs = Outputs()
+    try:
+        paths = {
+            "npz": outputs.stage(outdir / "demo.npz", (".npz",), "TetraQuad"),
+            "blend": outputs.stage(outdir / "demo.blend", (".blend",), "blend"),
+            "png": outputs.stage(outdir / "demo.png", (".png",), "image"),
+            "ply": outputs.stage(outdir / "demo_mesh.ply", (".ply",), "mesh"),
+        }
+        vertices, faces = demo_shape()
+        params = BuildParams(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0)
+        result = _run_build(vertices, faces, None, params, "the demo torus")
+        tq = result.tetraquad
+        _say("writing outputs")
+        save_npz(paths["npz"], tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        _write_mesh(paths["ply"], tq, "ply")
+        _save_blend(paths["blend"], tq, "Demo_TetraQuad")
+        _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
+        written = outputs.commit()
+    except BaseException:
+        outputs.discard()
+        raise
+    print(f"demo: built {_summary(result)}")
+    for path in written:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------
+# argument parsing
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors in one line (exit 2)."""
+
+    def error(self, message: str) -> None:  # noqa: D401
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="batch.py",
+        description="TetraQuads from the command line (python batch.py ... or blender -b -P batch.py -- ...).",
+        epilog="Exit status: 0 on success, 2 with a one-line message on bad input (no output is left behind).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    b = sub.add_parser(
+        "build",
+        help="fit TetraQuads to a mesh or point cloud",
+        description="Fit TetraQuads to INPUT; every output is in INPUT's coordinates.",
+    )
+    b.add_argument("input", metavar="INPUT", help="mesh (OBJ incl. UV seams, PLY, STL, OFF, GLB) or point cloud (PLY, XYZ, PTS)")
+    b.add_argument("--tetraquad", metavar="OUT.npz", required=True, help="write the TetraQuad (.npz: vertices, tets, quadrics, samples, normals, metadata)")
+    b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
+    b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
+    b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
+    b.add_argument("--samples", type=_positive_int, metavar="N", help="number of surface samples (default: the core's, 100000)")
+    b.add_argument("--resolution", type=float, metavar="F", help="tetrahedron edge length relative to the bounding-box diagonal (default: the core's)")
+    b.add_argument("--method", choices=("local", "global"), help="least-squares fit: fast per-vertex 'local' or sparse 'global' (default: the core's)")
+    b.add_argument("--seed", type=int, metavar="N", help="random seed of the sampling (default 0)")
+    b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help="tetrahedron budget; the build fails rather than exceed it (default: the core's)")
+    b.set_defaults(func=cmd_build)
+
+    r = sub.add_parser(
+        "render",
+        help="render a TetraQuad file to a PNG (and a depth image)",
+        description="Render the TetraQuad(s) of INPUT by GPU ray casting, transparent background.",
+    )
+    r.add_argument("input", metavar="INPUT", help="a TetraQuad .npz or a .blend with TetraQuad objects")
+    r.add_argument("--image", metavar="OUT.png", required=True, help="write the RGBA screenshot here")
+    r.add_argument("--depth", metavar="OUT.npz", help="also write depth (HxW float32 window depth, 1.0 = no surface, row 0 = top) with view_matrix and projection_matrix")
+    r.add_argument("--resolution", type=_positive_int, nargs=2, metavar=("W", "H"), default=list(DEFAULT_RESOLUTION), help=f"image size in pixels (default {DEFAULT_RESOLUTION[0]} {DEFAULT_RESOLUTION[1]})")
+    r.add_argument("--camera", metavar="CAMERA.npz", help="view_matrix and projection_matrix (4x4, column vectors, OpenGL clip space); default: frame the object automatically")
+    r.set_defaults(func=cmd_render)
+
+    i = sub.add_parser("info", help="print statistics of a TetraQuad .npz", description="Print vertices, tets, bounds, volume, field range, samples and metadata of FILE.")
+    i.add_argument("file", metavar="FILE.npz", help="a TetraQuad .npz file")
+    i.set_defaults(func=cmd_info)
+
+    d = sub.add_parser(
+        "demo",
+        help="build, save and render the embedded demo shape (no input needed)",
+        description="Build TetraQuads of an embedded torus and write OUTDIR/demo.npz, demo.blend, demo.png and demo_mesh.ply.",
+    )
+    d.add_argument("outdir", metavar="OUTDIR", help="folder for the outputs (created if missing)")
+    d.set_defaults(func=cmd_demo)
+    return parser
+
+
+def script_arguments(argv: list[str]) -> list[str]:
+    """The command's arguments: those after ``--`` inside Blender, else argv[1:]."""
+    if "bpy" in sys.modules and "--" in argv:
+        return argv[argv.index("--") + 1 :]
+    return argv[1:]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
+    load_package()
+    try:
+        return args.func(args)
+    except _user_errors() as exc:
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"batch.py {args.command}: error: {message}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
