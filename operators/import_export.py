@@ -18,8 +18,8 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, IntProperty, StringProperty
-from bpy_extras.io_utils import ExportHelper, ImportHelper
+from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper, poll_file_object_drop
 
 from .. import storage
 from ..core.errors import TetraQuadError
@@ -99,30 +99,53 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
         max=256,
     )
 
+    files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
+    directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
+
+    def invoke(self, context, event):
+        # dropped on the viewport (FileHandler): confirm; from the menu: file browser
+        return self.invoke_popup(context)
+
+    def _paths(self) -> list[Path]:
+        names = [f.name for f in self.files if f.name]
+        if self.directory and names:
+            return [Path(bpy.path.abspath(self.directory)) / n for n in names]
+        return [Path(bpy.path.abspath(self.filepath))]
+
     def execute(self, context):
-        path = Path(bpy.path.abspath(self.filepath))
-        ext = path.suffix.lower()
-        if ext not in IMPORT_EXTENSIONS:
-            self.report({"ERROR"}, f"{path.name}: unsupported file type '{ext}' (supported: {' '.join(IMPORT_EXTENSIONS)})")
-            return {"CANCELLED"}
         if context.collection is None:
             self.report({"ERROR"}, "No active collection to import into")
             return {"CANCELLED"}
-        try:
-            if ext == ".npz":
-                obj, warning = self._import_npz(context, path), None
-            else:
-                obj, warning = self._import_geometry(context, path)
-        except TetraQuadError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        except Exception as exc:  # anything unexpected still gets one line
-            self.report({"ERROR"}, f"{path.name}: import failed ({_one_line(exc)})")
-            return {"CANCELLED"}
-        if warning:
-            self.report({"WARNING"}, warning)
+        created: list[bpy.types.Object] = []
+        warnings: list[str] = []
+        for path in self._paths():
+            try:
+                ext = path.suffix.lower()
+                if ext not in IMPORT_EXTENSIONS:
+                    raise TetraQuadError(f"{path.name}: unsupported file type '{ext}' (supported: {' '.join(IMPORT_EXTENSIONS)})")
+                if ext == ".npz":
+                    obj, warning = self._import_npz(context, path), None
+                else:
+                    obj, warning = self._import_geometry(context, path)
+            except Exception as exc:
+                # all or nothing: remove what this call already added
+                for obj in created:
+                    mesh = obj.data
+                    bpy.data.objects.remove(obj)
+                    if mesh is not None and mesh.users == 0:
+                        bpy.data.meshes.remove(mesh)
+                msg = str(exc) if isinstance(exc, TetraQuadError) else f"{path.name}: import failed ({_one_line(exc)})"
+                self.report({"ERROR"}, msg)
+                return {"CANCELLED"}
+            created.append(obj)
+            if warning:
+                warnings.append(warning)
+        for obj in created:
+            obj.select_set(True)
+        if warnings:
+            self.report({"WARNING"}, "; ".join(warnings))
         else:
-            self.report({"INFO"}, f"Imported {obj.name} from {path.name}")
+            self.report({"INFO"}, f"Imported {', '.join(o.name for o in created)}")
         return {"FINISHED"}
 
     def _import_npz(self, context, path: Path) -> bpy.types.Object:
@@ -296,6 +319,20 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
+class TETRAQUAD_FH_import(bpy.types.FileHandler):
+    """Drag and drop of TetraQuads and text point clouds onto the viewport (meshes keep
+    Blender's own handlers)."""
+
+    bl_idname = "TETRAQUAD_FH_import"
+    bl_label = "TetraQuad"
+    bl_import_operator = "tetraquad.import_file"
+    bl_file_extensions = ".npz;.xyz;.pts"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return poll_file_object_drop(context)
+
+
 def menu_import(self, context):
     self.layout.operator(TETRAQUAD_OT_import_file.bl_idname, text="TetraQuad / Point Cloud (.npz .ply .obj .xyz ...)")
 
@@ -305,4 +342,4 @@ def menu_export(self, context):
     self.layout.operator(TETRAQUAD_OT_export_mesh.bl_idname, text="TetraQuad Surface (.ply .obj)")
 
 
-CLASSES = (TETRAQUAD_OT_import_file, TETRAQUAD_OT_export_npz, TETRAQUAD_OT_export_mesh)
+CLASSES = (TETRAQUAD_OT_import_file, TETRAQUAD_OT_export_npz, TETRAQUAD_OT_export_mesh, TETRAQUAD_FH_import)

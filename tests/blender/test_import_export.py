@@ -306,3 +306,30 @@ def test_operators_are_in_the_file_menus():
     assert "menu_import" in imports and "menu_export" in exports
     glob = bpy.ops.tetraquad.import_file.get_rna_type().properties["filter_glob"].default
     assert set(glob.split(";")) == {"*.npz", "*.ply", "*.obj", "*.off", "*.stl", "*.glb", "*.xyz", "*.pts"}
+
+
+def test_import_several_files_at_once(tmp_path, rng):
+    pts, nrm = sphere_points(rng)
+    np.savetxt(tmp_path / "a.xyz", np.hstack([pts, nrm]))
+    save_npz(tmp_path / "b.npz", random_tetraquad(rng))
+    files = [{"name": "a.xyz"}, {"name": "b.npz"}]
+    assert bpy.ops.tetraquad.import_file(directory=str(tmp_path), files=files) == {"FINISHED"}
+    assert {"a", "b"} <= set(bpy.data.objects.keys())
+    assert storage.is_tetraquad(bpy.data.objects["b"]) and not storage.is_tetraquad(bpy.data.objects["a"])
+    assert bpy.data.objects["a"].select_get() and bpy.data.objects["b"].select_get()
+
+
+def test_several_files_are_all_or_nothing(tmp_path, rng):
+    save_npz(tmp_path / "good.npz", random_tetraquad(rng))
+    (tmp_path / "bad.npz").write_bytes(b"nope")
+    before = scene_state()
+    with pytest.raises(RuntimeError, match="bad.npz"):
+        bpy.ops.tetraquad.import_file(directory=str(tmp_path), files=[{"name": "good.npz"}, {"name": "bad.npz"}])
+    assert scene_state() == before
+    assert not [m for m in bpy.data.meshes if m.users == 0]
+
+
+def test_drag_and_drop_handler_is_registered():
+    handler = bpy.types.TETRAQUAD_FH_import
+    assert handler.bl_import_operator == "tetraquad.import_file"
+    assert set(handler.bl_file_extensions.split(";")) == {".npz", ".xyz", ".pts"}
