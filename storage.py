@@ -190,6 +190,20 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
     label = getattr(obj, "name", "object")
     if mesh is None or not is_tetraquad(mesh):
         raise TetraQuadError(f"'{label}' is not a TetraQuad object (no '{QUADRIC_ATTRIBUTE}' point attribute)")
+    if mesh.is_editmode:
+        # edit-mode changes live in the BMesh, whose attributes are not readable through
+        # the mesh: sync them, then read a temporary copy
+        if isinstance(obj, bpy.types.Object):
+            obj.update_from_editmode()
+        copy = mesh.copy()
+        try:
+            return _read_mesh(copy, label)
+        finally:
+            bpy.data.meshes.remove(copy)
+    return _read_mesh(mesh, label)
+
+
+def _read_mesh(mesh: bpy.types.Mesh, label: str) -> TetraQuad:
     n, m = len(mesh.vertices), len(mesh.polygons)
     if n == 0 or m == 0:
         raise TetraQuadError(f"'{label}' is an empty TetraQuad ({n} vertices, {m} tets)")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import bpy
-import numpy as np
 import pytest
 
 import tetraquads
@@ -153,8 +152,6 @@ def test_reset_build_settings_polls():
 def test_preferences_when_enabled_as_addon():
     """Enabled through Blender's add-on system, the preferences exist under the package
     name and supply the defaults."""
-    import addon_utils  # noqa: F401  (Blender's module)
-
     addons = bpy.context.preferences.addons
     if "tetraquads" in addons:
         pytest.skip("already enabled by another test")

@@ -165,3 +165,23 @@ def test_invalid_stored_tetraquad_gives_one_line(rng):
     with pytest.raises(TetraQuadError, match="Broken.*NaN") as info:
         storage.object_to_tetraquad(obj)
     assert "\n" not in str(info.value)
+
+
+def test_edit_mode_changes_are_read(rng):
+    tq = random_tetraquad(rng)
+    obj = storage.create_tetraquad_object(bpy.context, tq, "Editing")
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        import bmesh
+
+        bm = bmesh.from_edit_mesh(obj.data)
+        bm.verts.ensure_lookup_table()
+        bm.verts[7].co.x += 1e-3
+        bmesh.update_edit_mesh(obj.data)
+        back = storage.object_to_tetraquad(obj)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert back.vertices[7, 0] == pytest.approx(tq.vertices[7, 0] + 1e-3, abs=1e-6)
+    assert np.array_equal(back.vertices[8:], tq.vertices[8:])
+    assert np.array_equal(back.quadrics, tq.quadrics)
