@@ -16,9 +16,10 @@ projection (Shirley–Tuchman):
    v3's partner is the point of face v1 v2 v4 behind (or in front of) it, with the
    barycentric coordinates of v3 in the projected triangle; the nearer of the two is
    c_in.  The case is THREE_FRONT when v3 is the nearer one, THREE_BACK otherwise.
-4. Projections of (almost) zero area are DEGENERATE and dropped; tetrahedra with a
-   vertex in front of the near plane cannot be projected: they are NEAR and are ray cast
-   with fragment-side ray/tet clipping instead.
+4. Projections of (almost) zero area are DEGENERATE and dropped.  Tetrahedra with a
+   vertex in front of the near plane (or behind the eye) cannot be projected: they are
+   NEAR and are ray cast with fragment-side ray/tet clipping instead (the pixel's ray
+   from the near to the far plane clipped by the tet's barycentric coordinates).
 5. At the silhouette corners p_in = p_out = the vertex, Q_in = Q_out = its quadric.
 
 Correction to the seed: screen-space parameters are not 3D parameters under
@@ -159,13 +160,15 @@ def classify(clip: ArrayLike) -> Projection:
     b4 = _cross2(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0]) / tden
     b1 = 1.0 - b2 - b4
     pb = np.stack([b1 / wo[:, 0], b2 / wo[:, 1], b4 / wo[:, 3]], axis=1)
-    pb = pb / pb.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pb = pb / pb.sum(axis=1, keepdims=True)
     w_face = pb[:, :1] * E[:, 0] + pb[:, 1:2] * E[:, 1] + pb[:, 2:3] * E[:, 3]
     w_v3 = E[:, 2]
 
     def depth_of(weights: NDArray) -> NDArray:
         cl = np.einsum("mk,mkj->mj", weights, c)
-        return cl[:, 2] / cl[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return cl[:, 2] / cl[:, 3]
 
     # centre corner: (in, out)
     front13 = depth_of(w13) <= depth_of(w24)

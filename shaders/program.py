@@ -8,8 +8,9 @@ portable to Blender's Vulkan and Metal back ends:
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
 - samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
 - vertex attribute ``corner_slot`` (0..11, the corner of the tetrahedron's triangles);
-- varyings: p_in, Q_in smooth (13 floats), p_out / w, Q_out / w, 1 / w no_perspective
-  (14 floats), tetrahedron id and case flat (2 ints): 29 of llvmpipe's 128.
+- varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
+  the exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl),
+  tetrahedron id and case flat (2 ints): 29 of llvmpipe's 128.
 
 The shader is built on first use and cached (never at import or register time).
 """
@@ -66,11 +67,11 @@ def _build():
     iface.smooth("VEC4", "v_q_in_0")
     iface.smooth("VEC4", "v_q_in_1")
     iface.smooth("VEC2", "v_q_in_2")
-    iface.no_perspective("VEC3", "v_p_out_w")
-    iface.no_perspective("VEC4", "v_q_out_0")
-    iface.no_perspective("VEC4", "v_q_out_1")
-    iface.no_perspective("VEC2", "v_q_out_2")
-    iface.no_perspective("FLOAT", "v_inv_w_out")
+    iface.smooth("VEC3", "v_p_out_k")
+    iface.smooth("VEC4", "v_q_out_0")
+    iface.smooth("VEC4", "v_q_out_1")
+    iface.smooth("VEC2", "v_q_out_2")
+    iface.smooth("FLOAT", "v_k_out")
     iface.flat("INT", "v_tet")
     iface.flat("INT", "v_case")
 

@@ -1,7 +1,8 @@
 /* Fragment stage: the chord cubic and its first root (brief §2.4-2.5).
  *
- * Receives: from tetra_vert.glsl p_in, Q_in (perspective-correct), p_out / w_out,
- * Q_out / w_out, 1 / w_out (no_perspective), the flat tetrahedron id and case; for
+ * Receives: from tetra_vert.glsl p_in, Q_in, k p_out, k Q_out and k = w_in / w_out
+ * (all perspective-correct; p_out = (k p_out) / k is exact, see tetra_vert.glsl), the
+ * flat tetrahedron id and case; for
  * CASE_NEAR rectangles the chord is found here by clipping the pixel's ray (near plane
  * to far plane, from params.inv_mvp) against the tetrahedron's barycentric coordinates.
  * Along p(t) = t p_in + (1 - t) p_out, Q(t) = t Q_in + (1 - t) Q_out, solves
@@ -185,8 +186,8 @@ void main()
   else {
     p_in = v_p_in;
     Q_in = unpack_quadric(v_q_in_0, v_q_in_1, v_q_in_2);
-    float w_out = 1.0 / v_inv_w_out;
-    p_out = v_p_out_w * w_out;
+    float w_out = 1.0 / v_k_out;
+    p_out = v_p_out_k * w_out;
     Q_out = unpack_quadric(v_q_out_0 * w_out, v_q_out_1 * w_out, v_q_out_2 * w_out);
   }
 

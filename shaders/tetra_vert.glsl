@@ -6,10 +6,19 @@
  * Every invocation projects its tetrahedron's four vertices, sorts them (lowest first,
  * then counter-clockwise from [1, 0]), picks the four-triangle case (v1v3 crosses v2v4)
  * or the three-triangle case, and emits its own corner.
- * Emits: gl_Position = clip position of p_in; smooth p_in, Q_in (exact under
- * perspective: linear over the front triangle); no_perspective p_out / w_out,
- * Q_out / w_out and 1 / w_out (linear over the back triangle, divided in the fragment
- * stage); flat tetrahedron id and case.  Degenerate triangles collapse to a point.
+ * Emits: gl_Position = clip position of p_in; p_in, Q_in (perspective-correct: linear
+ * over the front triangle); k p_out, k Q_out and k with k = w_in / w_out (p_out, Q_out
+ * are linear over the back triangle, whose corners have other clip w: the fragment
+ * stage divides by k, see below); flat tetrahedron id and case.  Degenerate triangles
+ * collapse to a point.
+ *
+ * Exact chords (brief §3): p_out / w_out and 1 / w_out are affine in screen space, i.e.
+ * no_perspective-interpolated.  A screen-affine f equals smooth(w_in f) / smooth(w_in)
+ * (screen barycentrics = 3D barycentrics × w_in / w_in(pixel)), so
+ * p_out = smooth(w_in p_out / w_out) / smooth(w_in / w_out) — the same quotient with
+ * perspective-correct attributes only.  That form survives the rasteriser's clipping
+ * at the screen edges, where llvmpipe's clipper interpolated the no_perspective form
+ * wrongly (measured: a missed strip of roots along the image border).
  * Tetrahedra crossing the near plane (CASE_NEAR) emit instead a screen rectangle
  * bounding their part beyond the near plane, ray cast with ray/tet clipping.
  */
@@ -31,11 +40,11 @@ void emit_nothing()
   v_q_in_0 = vec4(0.0);
   v_q_in_1 = vec4(0.0);
   v_q_in_2 = vec2(0.0);
-  v_p_out_w = vec3(0.0);
+  v_p_out_k = vec3(0.0);
   v_q_out_0 = vec4(0.0);
   v_q_out_1 = vec4(0.0);
   v_q_out_2 = vec2(0.0);
-  v_inv_w_out = 1.0;
+  v_k_out = 1.0;
 }
 
 void main()
@@ -218,17 +227,17 @@ void main()
     qo1 += w_out[i] * k1;
     qo2 += w_out[i] * k2;
   }
-  float w_o = dot(vec4(c[0].w, c[1].w, c[2].w, c[3].w), w_out);
-  float iw = 1.0 / w_o;
-
   gl_Position = C * w_in;
+  float w_o = dot(vec4(c[0].w, c[1].w, c[2].w, c[3].w), w_out);
+  float iw = gl_Position.w / w_o; /* k = w_in / w_out */
+
   v_p_in = P * w_in;
   v_q_in_0 = qi0;
   v_q_in_1 = qi1;
   v_q_in_2 = qi2;
-  v_p_out_w = (P * w_out) * iw;
+  v_p_out_k = (P * w_out) * iw;
   v_q_out_0 = qo0 * iw;
   v_q_out_1 = qo1 * iw;
   v_q_out_2 = qo2 * iw;
-  v_inv_w_out = iw;
+  v_k_out = iw;
 }

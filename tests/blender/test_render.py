@@ -1,0 +1,281 @@
+"""The GPU ray caster (real shaders on Mesa llvmpipe) against the CPU reference
+(core.raycast) and analytic surfaces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tetraquads.core import camera
+from tetraquads.core import projection as pr
+from tetraquads.core import quadric as q
+from tetraquads.core.raycast import raycast
+from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
+
+pytestmark = pytest.mark.gpu
+
+SIZE = 80
+COVERAGE_LIMIT = 0.005
+MEDIAN_LIMIT = 1e-5
+P99_LIMIT = 1e-3
+
+
+@pytest.fixture
+def draw_module(gpu_ready):
+    from tetraquads.shaders import draw
+
+    return draw
+
+
+def assert_matches(depth_gpu, hit_ref, depth_ref, label=""):
+    hit_gpu = depth_gpu < 1.0
+    disagree = float(np.mean(hit_gpu != hit_ref))
+    both = hit_gpu & hit_ref
+    assert both.sum() > 0.05 * hit_ref.size, f"{label}: too few hits to compare ({both.sum()})"
+    err = np.abs(depth_gpu[both].astype(np.float64) - depth_ref[both])
+    assert disagree <= COVERAGE_LIMIT, f"{label}: coverage disagreement {disagree:.4%}"
+    assert np.median(err) <= MEDIAN_LIMIT, f"{label}: median depth error {np.median(err):.3g}"
+    assert np.percentile(err, 99) <= P99_LIMIT, f"{label}: p99 depth error {np.percentile(err, 99):.3g}"
+
+
+def sphere_depth(V, P, width, height, centre, radius):
+    """Analytic first hit of the pixel rays with a sphere: (hit, window depth)."""
+    p_near, _, d = camera.pixel_rays(V, P, width, height)
+    oc = p_near - np.asarray(centre)
+    b = (oc * d).sum(-1)
+    disc = b * b - ((oc * oc).sum(-1) - radius**2)
+    hit = disc > 0
+    s = -b - np.sqrt(np.where(hit, disc, 0.0))
+    depth = camera.window_depth(p_near + s[..., None] * d, V, P)
+    return hit, np.where(hit, depth, 1.0)
+
+
+def test_sphere_quadric_on_jittered_grid(draw_module):
+    centre, radius = (0.1, -0.05, 0.0), 0.7
+    tq = constant_tetraquad(q.sphere(centre, radius), n=6, jitter=0.2)
+    V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.8)
+    rgba, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    assert rgba.shape == (SIZE, SIZE, 4) and depth.shape == (SIZE, SIZE)
+    assert rgba.dtype == np.float32 and depth.dtype == np.float32
+    hit, zd = sphere_depth(V, P, SIZE, SIZE, centre, radius)
+    assert_matches(depth, hit, zd, "analytic sphere")
+    ref = raycast(tq, V, P, SIZE, SIZE)
+    assert_matches(depth, ref.hit, ref.depth, "CPU reference")
+    # transparent, straight-alpha background; opaque surface
+    assert np.all(rgba[~(depth < 1)] == 0.0)
+    assert np.allclose(rgba[depth < 1, 3], 1.0)
+
+
+def varying_quadrics(rng, vertices):
+    """Spatially varying general quadrics: an ellipsoid plus position-dependent terms
+    with cross (xy, xz, yz) and linear coefficients."""
+    base = q.pack(q.ellipsoid((0.05, 0.0, -0.05), (0.75, 0.6, 0.65)))
+    A, B, C = (rng.normal(0, 1, 10) for _ in range(3))
+    x, y, z = vertices.T
+    k = base + 0.06 * (x[:, None] * A + y[:, None] * B + z[:, None] * C) + 0.02 * rng.normal(0, 1, (len(x), 10))
+    return q.unpack(k)
+
+
+@pytest.fixture(scope="module")
+def general_tq():
+    rng = np.random.default_rng(7)
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 5, jitter=0.2, seed=3)
+    return TetraQuad(v, t, varying_quadrics(rng, v))
+
+
+CAMERAS = {
+    "front": lambda: (camera.look_at((0.6, -3.2, 1.4), (0, 0, 0)), camera.perspective(np.radians(40), 1.0, 1.0, 6.0)),
+    "below": lambda: (camera.look_at((-2.0, 1.5, -2.2), (0.1, 0, 0)), camera.perspective(np.radians(45), 1.0, 0.5, 8.0)),
+    "ortho": lambda: (camera.look_at((3.0, 2.0, 1.0), (0, 0, 0)), camera.orthographic(1.1, 1.0, 0.5, 8.0)),
+    # inside the tets' bounding box, just outside the surface: tets holding the surface
+    # cross the near plane
+    "inside_box": lambda: (camera.look_at((0.0, -0.75, 0.1), (0.3, 0.2, 0.1)), camera.perspective(np.radians(70), 1.0, 0.05, 5.0)),
+    "inside_box_corner": lambda: (camera.look_at((0.92, -0.9, 0.55), (0, 0, 0)), camera.perspective(np.radians(70), 1.0, 0.05, 5.0)),
+    # inside the surface itself: the rays leave it
+    "inside_surface": lambda: (camera.look_at((0.0, 0.0, 0.0), (1.0, 0.3, 0.2)), camera.perspective(np.radians(60), 1.0, 0.02, 5.0)),
+}
+
+
+@pytest.mark.parametrize("name", list(CAMERAS))
+def test_general_quadrics_against_reference(draw_module, general_tq, name):
+    V, P = CAMERAS[name]()
+    _, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE)
+    ref = raycast(general_tq, V, P, SIZE, SIZE)
+    assert_matches(depth, ref.hit, ref.depth, name)
+
+
+def test_inside_box_camera_really_uses_the_near_path(general_tq):
+    V, P = CAMERAS["inside_box"]()
+    proj = pr.classify_tetraquad(general_tq, P @ V)
+    keep = pr.may_contain_surface(general_tq.vertices, general_tq.tets, general_tq.quadrics)
+    assert ((proj.case == pr.NEAR) & keep).sum() > 0
+
+
+def test_model_matrix_and_non_square_image(draw_module, general_tq):
+    from mathutils import Matrix
+
+    M = np.array(Matrix.LocRotScale((0.3, -0.2, 0.1), Matrix.Rotation(0.6, 4, (1, 1, 0)).to_quaternion(), (1.2, 0.8, 1.0)))
+    V = camera.look_at((0.5, -3.5, 1.5), (0.3, -0.2, 0.1))
+    P = camera.perspective(np.radians(40), 1.5, 1.0, 7.0)
+    from tetraquads.shaders.gpu_data import upload
+
+    data = upload(general_tq)
+    _, depth = draw_module.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, 90, 60)
+    ref = raycast(general_tq, V, P, 90, 60, model_matrix=M)
+    assert depth.shape == (60, 90)
+    assert_matches(depth, ref.hit, ref.depth, "model matrix")
+
+
+@pytest.mark.parametrize("mode", ["GRADIENT", "BLENDED"])
+def test_normals_match_reference(draw_module, general_tq, mode):
+    V, P = CAMERAS["front"]()
+    s = draw_module.DisplaySettings(shading="NORMAL", normal_mode=mode)
+    rgba, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    ref = raycast(general_tq, V, P, SIZE, SIZE)
+    n_ref = ref.normal_exact if mode == "GRADIENT" else ref.normal_blended
+    both = (depth < 1) & ref.hit
+    n_eye = n_ref[both] @ V[:3, :3].T
+    p_eye = ref.points[both] @ V[:3, :3].T + V[:3, 3]
+    n_eye *= np.where((n_eye * -p_eye).sum(1) < 0, -1.0, 1.0)[:, None]  # facing the viewer
+    n_gpu = rgba[both, :3].astype(np.float64) * 2 - 1
+    cos = (n_gpu * n_eye).sum(1) / np.linalg.norm(n_gpu, axis=1)
+    assert np.median(cos) > 0.99999
+    assert np.percentile(cos, 5) > 0.999
+
+
+def test_exact_and_blended_normals_differ(draw_module, general_tq):
+    V, P = CAMERAS["front"]()
+    a, _ = draw_module.render_tetraquad(general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL"))
+    b, _ = draw_module.render_tetraquad(
+        general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL", normal_mode="BLENDED")
+    )
+    assert np.abs(a - b).max() > 1e-3
+
+
+def test_phong_is_brighter_facing_the_light(draw_module):
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.7), n=5, jitter=0.1)
+    V = camera.look_at((0, -3, 0), (0, 0, 0))
+    P = camera.perspective(np.radians(40), 1.0, 1.0, 5.0)
+    rgba, depth = draw_module.render_tetraquad(tq, V, P, 64, 64, settings=draw_module.DisplaySettings(color=(0.5, 0.5, 0.5, 1)))
+    centre, rim = rgba[32, 32, 0], rgba[32, 32 + 13, 0]
+    assert depth[32, 45] < 1 and centre > rim > 0.05
+
+
+def test_gpu_classification_matches_cpu(draw_module, rng):
+    """Debug output of the vertex stage (case id, tet id per pixel) vs core.projection."""
+    from tetraquads.shaders.gpu_data import upload
+
+    V = camera.look_at((0.2, -3.0, 0.8), (0, 0, 0))
+    P = camera.perspective(np.radians(50), 1.0, 0.5, 8.0)
+    n = 40
+    centres = rng.uniform(-0.9, 0.9, (n, 1, 3)) * [1, 0.3, 1]
+    pts = centres + rng.normal(0, 0.12, (n, 4, 3))
+    pts[0] = [(-0.3, -2.8, -0.2), (0.3, -2.8, -0.2), (0.0, -2.2, 0.3), (0.0, -2.1, -0.3)]  # crosses the near plane
+    v = pts.reshape(-1, 3)
+    t = np.arange(4 * n).reshape(n, 4)
+    tq = TetraQuad.from_arrays(v, t, np.broadcast_to(q.sphere((0, 0, 0), 0.1), (len(v), 4, 4)))
+    clip = pr.clip_positions(tq.vertices, tq.tets, P @ V)
+    cpu = pr.classify(clip).case
+    stable = (pr.classify(clip * (1 + 1e-4 * rng.normal(size=clip.shape))).case == cpu) & (
+        pr.classify(clip * (1 + 1e-4 * rng.normal(size=clip.shape))).case == cpu
+    )
+    data = upload(tq, cull=False)
+    rgba, _ = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
+    covered = rgba[..., 3] > 0
+    case_gpu = np.rint(rgba[..., 0]).astype(int)[covered]
+    tet_gpu = np.rint(rgba[..., 1]).astype(int)[covered]
+    ok = stable[tet_gpu]
+    assert ok.mean() > 0.9
+    np.testing.assert_array_equal(case_gpu[ok], cpu[tet_gpu[ok]])
+    seen = set(case_gpu.tolist())
+    assert {pr.FOUR, pr.THREE_FRONT, pr.THREE_BACK, pr.NEAR} <= seen
+    assert pr.DEGENERATE not in seen
+
+
+def cube_batch(shader, lo, hi):
+    from gpu_extras.batch import batch_for_shader
+
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] for i in range(8)], dtype=np.float32)
+    faces = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+    tris = [(a, b, c) for f in faces for (a, b, c) in ((f[0], f[1], f[2]), (f[0], f[2], f[3]))]
+    return batch_for_shader(shader, "TRIS", {"pos": corners}, indices=tris)
+
+
+def test_draw_depth_tests_against_a_cube_drawn_first(draw_module):
+    """Viewport-like use: mathutils matrices, a cube drawn with a builtin shader first,
+    then draw(); each pixel shows whichever surface is nearer."""
+    import gpu
+    from mathutils import Matrix
+
+    from tetraquads.shaders.gpu_data import upload
+
+    centre, radius = (0.0, 0.0, 0.0), 0.6
+    tq = constant_tetraquad(q.sphere(centre, radius), n=5, jitter=0.15)
+    Vn = camera.look_at((0.4, -3.0, 0.9), (0, 0, 0))
+    Pn = camera.perspective(np.radians(40), 1.0, 1.0, 6.0)
+    V, P = Matrix(Vn.tolist()), Matrix(Pn.tolist())
+    lo, hi = (-0.1, -0.9, -0.1), (0.8, 0.1, 0.8)  # pokes through the sphere
+    shader = gpu.shader.from_builtin("UNIFORM_COLOR")
+    batch = cube_batch(shader, lo, hi)
+
+    def before(view, projection):
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(True)
+        with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+            gpu.matrix.load_matrix(view)
+            gpu.matrix.load_projection_matrix(projection)
+            shader.bind()
+            shader.uniform_float("color", (0.0, 0.0, 1.0, 1.0))
+            batch.draw(shader)
+        gpu.state.depth_test_set("NONE")
+        gpu.state.depth_mask_set(False)
+
+    settings = draw_module.DisplaySettings(color=(1.0, 0.0, 0.0, 1.0))
+    data = upload(tq)
+    rgba, depth = draw_module.render_offscreen([(data, Matrix.Identity(4), settings)], V, P, SIZE, SIZE, before=before)
+    assert gpu.state.depth_test_get() == "NONE"  # state restored
+
+    hit_s, z_s = sphere_depth(Vn, Pn, SIZE, SIZE, centre, radius)
+    # cube depth: CPU slab test of the pixel rays
+    p_near, _, d = camera.pixel_rays(Vn, Pn, SIZE, SIZE)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.asarray(lo) - p_near) / d
+        t1 = (np.asarray(hi) - p_near) / d
+    t_enter = np.minimum(t0, t1).max(-1)
+    t_exit = np.maximum(t0, t1).min(-1)
+    hit_c = t_enter < t_exit
+    z_c = np.where(hit_c, camera.window_depth(p_near + t_enter[..., None] * d, Vn, Pn), 1.0)
+    cube_front = hit_c & (z_c < z_s - 1e-4)
+    sphere_front = hit_s & (z_s < z_c - 1e-4)
+    assert cube_front.sum() > 50 and sphere_front.sum() > 50
+    is_blue = (rgba[..., 2] > 0.9) & (rgba[..., 0] < 0.1)
+    is_red = rgba[..., 0] > 0.1
+    assert is_blue[cube_front].mean() > 0.99
+    assert is_red[sphere_front].mean() > 0.99
+    expect = np.minimum(z_s, z_c)
+    assert np.median(np.abs(depth - expect)[hit_s | hit_c]) < 1e-5
+
+
+def test_wireframe_overlay_draws_edges(draw_module):
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=4, jitter=0.1)
+    V, P = camera.frame_bounds(*tq.bounds(), 1.0)
+    plain, _ = draw_module.render_tetraquad(tq, V, P, 64, 64)
+    s = draw_module.DisplaySettings(show_wireframe=True, wire_color=(0.0, 1.0, 0.0, 1.0))
+    wired, _ = draw_module.render_tetraquad(tq, V, P, 64, 64, settings=s)
+    green = (wired[..., 1] > 0.9) & (wired[..., 0] < 0.2)
+    assert green.sum() > 30 and not ((plain[..., 1] > 0.9) & (plain[..., 0] < 0.2)).any()
+
+
+def test_upload_bytes_per_tet(gpu_ready):
+    from tetraquads.shaders.gpu_data import upload
+
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=8)
+    full = upload(tq, cull=False)
+    culled = upload(tq)
+    # 16 B per tet + 64 B per vertex (positions + quadrics), padded to the texture rows
+    assert full.nbytes >= 16 * tq.n_tets + 64 * tq.n_vertices
+    assert full.bytes_per_tet <= 64
+    assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
+    culled.free()
+    assert culled.nbytes == 0
