@@ -1,0 +1,127 @@
+"""The viewport handler's side: which objects it draws, its GPU cache and its updates.
+
+Draw handlers never fire in background mode, so the tests call the same pieces the
+callback calls (``visible_items`` + the shared ``draw``) inside an offscreen buffer."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+import pytest
+from mathutils import Matrix
+
+from tetraquads import storage
+from tetraquads.core import camera
+from tetraquads.core import quadric as q
+from tetraquads.core.raycast import raycast
+from tetraquads.core.tetraquad import constant_tetraquad
+from tetraquads.shaders import viewport
+
+pytestmark = pytest.mark.gpu
+
+SIZE = 64
+
+
+@pytest.fixture
+def sphere_tq():
+    return constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 0.6), n=4, jitter=0.15)
+
+
+def render_view(V, P, items):
+    from tetraquads.shaders.draw import render_offscreen
+
+    return render_offscreen(items, V, P, SIZE, SIZE)
+
+
+def test_handler_and_app_handlers_are_registered():
+    names = {fn.__name__ for fn in bpy.app.handlers.load_post}
+    assert "_on_load_post" in names
+    assert viewport._on_undo_redo in bpy.app.handlers.undo_post
+    assert viewport._on_depsgraph_update in bpy.app.handlers.depsgraph_update_post
+    assert viewport._handle is not None
+
+
+def test_visible_objects_drawn_with_their_world_matrices(gpu_ready, sphere_tq):
+    a = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "A", Matrix.Translation((-0.8, 0, 0)))
+    b = bpy.data.objects.new("B", a.data)  # linked duplicate
+    b.matrix_world = Matrix.Translation((0.8, 0, 0.2)) @ Matrix.Diagonal((0.7, 0.7, 0.7, 1.0))
+    bpy.context.scene.collection.objects.link(b)
+    hidden = bpy.data.objects.new("Hidden", a.data)
+    bpy.context.scene.collection.objects.link(hidden)
+    hidden.hide_set(True)
+    plain = bpy.data.objects.new("Plain", bpy.data.meshes.new("Plain"))
+    bpy.context.scene.collection.objects.link(plain)
+    bpy.context.view_layer.update()
+
+    items = viewport.visible_items(bpy.context)
+    assert len(items) == 2  # A and B; not the hidden one nor the plain mesh
+    assert items[0][0] is items[1][0]  # one upload for the shared mesh
+    assert viewport.gpu_memory_bytes(a) == items[0][0].nbytes > 0
+    assert viewport.gpu_memory_bytes(plain) == 0
+
+    V = camera.look_at((0.0, -4.0, 1.0), (0, 0, 0))
+    P = camera.perspective(np.radians(45), 1.0, 1.0, 8.0)
+    _, depth = render_view(V, P, items)
+    ref_a = raycast(sphere_tq, V, P, SIZE, SIZE, model_matrix=np.array(a.matrix_world))
+    ref_b = raycast(sphere_tq, V, P, SIZE, SIZE, model_matrix=np.array(b.matrix_world))
+    ref = np.minimum(ref_a.depth, ref_b.depth)
+    assert np.mean((depth < 1) != (ref < 1)) < 0.005
+    both = (depth < 1) & (ref < 1)
+    assert np.median(np.abs(depth[both] - ref[both])) < 1e-5
+
+
+def test_cache_rebuilt_on_data_change_and_freed_on_delete(gpu_ready, sphere_tq):
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    bpy.context.view_layer.update()
+    first = viewport.visible_items(bpy.context)[0][0]
+    again = viewport.visible_items(bpy.context)[0][0]
+    assert again is first  # cached
+
+    bigger = constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 0.8), n=5)
+    storage.tetraquad_to_mesh(bigger, mesh=obj.data)
+    obj.data.update()
+    bpy.context.view_layer.update()
+    rebuilt = viewport.visible_items(bpy.context)[0][0]
+    assert rebuilt is not first and rebuilt.n_tets == bigger.n_tets
+    assert first.nbytes == 0  # the old upload was freed
+
+    key = int(obj.data.session_uid)
+    mesh = obj.data
+    bpy.data.objects.remove(obj)
+    bpy.data.meshes.remove(mesh)
+    bpy.context.view_layer.update()
+    assert key not in viewport._cache
+
+
+def test_undo_load_and_unregister_free_everything(gpu_ready, sphere_tq):
+    storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    bpy.context.view_layer.update()
+    data = viewport.visible_items(bpy.context)[0][0]
+    viewport._on_undo_redo(bpy.context.scene)
+    assert viewport._cache == {} and data.nbytes == 0
+    viewport.visible_items(bpy.context)
+    assert viewport._cache
+    bpy.ops.wm.read_homefile(use_empty=True)  # load_post
+    assert viewport._cache == {}
+    storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    viewport.visible_items(bpy.context)
+    viewport.unregister()
+    try:
+        assert viewport._cache == {} and viewport._handle is None
+        assert viewport._on_depsgraph_update not in bpy.app.handlers.depsgraph_update_post
+    finally:
+        viewport.register()
+    assert viewport._handle is not None
+
+
+def test_display_settings_from_object(sphere_tq):
+    from tetraquads.shaders.draw import DisplaySettings
+
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    obj.tetraquad_display.shading = "NORMAL"
+    obj.tetraquad_display.newton_iterations = 7
+    obj.tetraquad_display.color = (0.1, 0.2, 0.3, 1.0)
+    s = DisplaySettings.from_object(obj)
+    assert s.shading == "NORMAL" and s.newton_iterations == 7
+    assert s.color == pytest.approx((0.1, 0.2, 0.3, 1.0))
+    assert DisplaySettings.from_object(object()) == DisplaySettings()
