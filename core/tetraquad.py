@@ -230,6 +230,11 @@ class TetraQuad:
             if k == self.n_tets:
                 break
         if len(todo):
+            # Points outside the bounding box are in no tet: skip the slow search for them.
+            lo, hi = self.bounds()
+            margin = tolerance * float(np.linalg.norm(hi - lo))
+            todo = todo[((p[todo] >= lo - margin) & (p[todo] <= hi + margin)).all(axis=1)]
+        if len(todo):
             # Rare (very uneven tets): every tet whose bounding sphere holds the point.
             for idx in todo:
                 d, cand = tree.query(p[idx], k=self.n_tets, distance_upper_bound=self._cache["radius"])
