@@ -1,0 +1,286 @@
+"""Surface samples for reconstruction (brief §5, issue "Build TetraQuads", item 1).
+
+* :func:`sample_surface` — area-uniform points on a triangle mesh with their unit face
+  normals (seedable, deterministic).
+* :func:`estimate_normals` — normals for bare point clouds: PCA over the k nearest
+  neighbours, oriented consistently by propagation along a minimum spanning tree of the
+  kNN graph (Hoppe et al. 1992) and flipped outward per connected component.
+* :class:`Normalization` — the similarity p' = s (p − c) that maps the input into a box
+  of unit diagonal, so every tolerance of the pipeline is relative to the diagonal, and
+  its inverse for vertices and quadrics, so results come back in the input's units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import BuildError
+
+#: Relative thickness (smallest principal extent ÷ bounding-box diagonal) below which an
+#: input counts as flat: it encloses no volume, so it cannot become a watertight TetraQuad.
+FLAT_TOLERANCE = 1e-6
+
+
+# ---------------------------------------------------------------------------------------
+# validation
+
+
+def _as_points(points: ArrayLike, name: str = "points") -> NDArray[np.float64]:
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BuildError(f"{name} must be a numeric (N, 3) array") from None
+    if p.size == 0:
+        raise BuildError(f"the input is empty: no {name}")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise BuildError(f"{name} must have shape (N, 3), got {p.shape}")
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        raise BuildError(
+            f"{name} contain NaN or infinite coordinates ({int(bad.sum())} of {len(p)}, first at index {int(np.argmax(bad))})"
+        )
+    return np.ascontiguousarray(p)
+
+
+def _thickness(points: NDArray[np.float64]) -> tuple[float, float]:
+    """(smallest principal extent, bounding-box diagonal) of a point set."""
+    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    if diag == 0.0 or len(points) < 4:
+        return 0.0, diag
+    centred = points - points.mean(axis=0)
+    # the smallest singular direction of the centred points is the plane normal
+    _, _, vt = np.linalg.svd(centred[:: max(1, len(points) // 20000)], full_matrices=False)
+    proj = centred @ vt[-1]
+    return float(proj.max() - proj.min()), diag
+
+
+def check_not_flat(points: ArrayLike, what: str = "the input") -> None:
+    """Raise BuildError when all points lie (nearly) in one plane or on one line."""
+    p = _as_points(points)
+    thick, diag = _thickness(p)
+    if diag == 0.0:
+        raise BuildError(f"{what} has zero size: all {len(p)} points coincide")
+    if thick <= FLAT_TOLERANCE * diag:
+        raise BuildError(
+            f"{what} is flat (all points lie in one plane, thickness {thick:.3g} for a diagonal of {diag:.3g}), so it encloses no volume"
+        )
+
+
+# ---------------------------------------------------------------------------------------
+# sampling
+
+
+def face_areas_normals(
+    vertices: NDArray[np.float64], faces: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Areas |(b − a) × (c − a)| / 2 and unit normals of triangles (zero normal if degenerate)."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(cross, axis=1)
+    normals = np.zeros_like(cross)
+    ok = norm > 0
+    normals[ok] = cross[ok] / norm[ok, None]
+    return 0.5 * norm, normals
+
+
+def sample_surface(
+    vertices: ArrayLike,
+    faces: ArrayLike,
+    count: int = 100_000,
+    seed: int | None = 0,
+    allow_flat: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Area-uniform random points on a triangle mesh and their unit face normals.
+
+    Faces are drawn with probability area / total area; within a face the point is
+    a + u (b − a) + v (c − a) with (u, v) uniform on the unit triangle (reflected
+    when u + v > 1).  The normal is the face's (b − a) × (c − a), normalised.  The same
+    ``seed`` gives the same samples.
+
+    Raises BuildError (one line) for: no vertices, no faces, NaN/inf coordinates,
+    face indices out of range, zero total area, a single triangle, or — unless
+    ``allow_flat`` — a flat mesh (all vertices in one plane: it encloses no volume).
+
+    Returns (points (count, 3), normals (count, 3)), float64.
+    """
+    v = _as_points(vertices, "vertices")
+    if faces is None:
+        raise BuildError("the mesh has no faces (a point cloud needs estimate_normals instead)")
+    f = np.asarray(faces)
+    if f.size == 0:
+        raise BuildError("the mesh has no faces")
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise BuildError(f"faces must be an integer (F, 3) array of triangles, got shape {f.shape} and dtype {f.dtype}")
+    f = f.astype(np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise BuildError(f"face indices out of range: valid vertex indices are 0..{len(v) - 1}")
+    count = int(count)
+    if count < 1:
+        raise BuildError(f"the sample count must be at least 1, got {count}")
+    areas, normals = face_areas_normals(v, f)
+    total = float(areas.sum())
+    used = v[np.unique(f)]
+    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    if not np.isfinite(total) or total <= (1e-12 * diag * diag if diag > 0 else 0.0) or total == 0.0:
+        raise BuildError(f"the mesh has zero surface area ({len(f)} degenerate faces)")
+    if int((areas > 0).sum()) == 1 and not allow_flat:
+        raise BuildError("the mesh is a single triangle, so it encloses no volume")
+    if not allow_flat:
+        check_not_flat(used, "the mesh")
+
+    rng = np.random.default_rng(seed)
+    cdf = np.cumsum(areas)
+    face = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    face = np.minimum(face, len(f) - 1)
+    uv = rng.random((count, 2))
+    flip = uv.sum(axis=1) > 1.0
+    uv[flip] = 1.0 - uv[flip]
+    tri = v[f[face]]
+    points = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+    return points, normals[face].copy()
+
+
+# ---------------------------------------------------------------------------------------
+# normals of point clouds
+
+
+def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
+    """Unit normals of a point cloud, consistently oriented and pointing outward.
+
+    1. PCA: the normal at p is the eigenvector of the smallest eigenvalue of the
+       covariance of its k nearest neighbours (scipy cKDTree).
+    2. Consistent orientation: propagate signs along a minimum spanning tree of the
+       symmetric kNN graph with weights 1 − |n_i · n_j| (Hoppe 1992), so the sign
+       travels across nearly parallel neighbours first.  The product of the edge signs
+       along each tree path is computed by pointer jumping (vectorised).
+    3. Outward: per connected component, the points extreme along ±x, ±y, ±z vote —
+       at the point of largest x the outward normal has n_x > 0, and so on; the
+       component is flipped when the weighted vote is negative.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+    from scipy.spatial import cKDTree
+
+    p = _as_points(points)
+    n = len(p)
+    if n < 3:
+        raise BuildError(f"need at least 3 points to estimate normals, got {n}")
+    k = int(max(3, min(k, n)))
+    tree = cKDTree(p)
+    _, nbr = tree.query(p, k=k)
+    nbr = nbr.reshape(n, k)
+    local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", local, local)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0].copy()  # eigenvalues ascending
+
+    # MST over the kNN graph, weight 1 − |cos| (+ tiny term so weights are > 0)
+    rows = np.repeat(np.arange(n), k - 1)
+    cols = nbr[:, 1:].ravel()
+    cosang = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
+    w = 1.0 - cosang + 1e-9
+    graph = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
+    graph = graph.maximum(graph.T)
+    mst = minimum_spanning_tree(graph)
+    mst = mst + mst.T
+    ncomp, labels = connected_components(mst, directed=False)
+
+    parent = np.arange(n)
+    for c in range(ncomp):
+        members = np.flatnonzero(labels == c)
+        root = int(members[0])
+        _, pred = breadth_first_order(mst, root, directed=False, return_predecessors=True)
+        sel = pred[members] >= 0
+        parent[members[sel]] = pred[members[sel]]
+    # relative sign of each node to its tree parent, then products to the root
+    sign = np.where(np.einsum("ij,ij->i", normals, normals[parent]) < 0, -1.0, 1.0)
+    ptr = parent.copy()
+    while True:
+        moving = ptr != ptr[ptr]
+        if not moving.any():
+            break
+        sign = sign * np.where(moving, sign[ptr], 1.0)
+        ptr = np.where(moving, ptr[ptr], ptr)
+    # sign now holds the product along the path to the root except the root's own (1)
+    normals *= sign[:, None]
+
+    # outward per component
+    for c in range(ncomp):
+        members = np.flatnonzero(labels == c)
+        q = p[members]
+        vote = 0.0
+        for axis in range(3):
+            hi = members[int(np.argmax(q[:, axis]))]
+            lo = members[int(np.argmin(q[:, axis]))]
+            vote += normals[hi, axis] - normals[lo, axis]
+        if vote < 0:
+            normals[members] *= -1.0
+    return normals
+
+
+# ---------------------------------------------------------------------------------------
+# normalisation
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """The similarity p' = s (p − c): centre c of the bounding box, scale s = 1 / diagonal.
+
+    Quadrics: with T = [[s I, −s c], [0ᵀ, 1]] the homogeneous map p̂' = T p̂.  A field
+    C'(p') = p̂' Q' p̂'ᵀ that is a signed distance in normalised units (|∇'C'| = 1) is a
+    signed distance in input units after dividing by s, so
+
+        C(p) = C'(s (p − c)) / s   ⇔   Q = Tᵀ Q' T / s,
+
+    which keeps |∇C| = |∇'C'| = 1 and puts C in the input's units (:meth:`inverse_quadrics`).
+    """
+
+    center: tuple[float, float, float]
+    scale: float
+
+    @classmethod
+    def from_points(cls, points: ArrayLike) -> "Normalization":
+        """Centre of the bounding box and s = 1 / its diagonal (BuildError if zero size)."""
+        p = _as_points(points)
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        diag = float(np.linalg.norm(hi - lo))
+        if not np.isfinite(diag) or diag <= 0.0:
+            raise BuildError(f"the input has zero size: all {len(p)} points coincide")
+        c = 0.5 * (lo + hi)
+        return cls(center=(float(c[0]), float(c[1]), float(c[2])), scale=1.0 / diag)
+
+    @property
+    def c(self) -> NDArray[np.float64]:
+        return np.asarray(self.center, dtype=np.float64)
+
+    def matrix(self) -> NDArray[np.float64]:
+        """The 4×4 T with p̂' = T p̂."""
+        T = np.eye(4)
+        T[:3, :3] *= self.scale
+        T[:3, 3] = -self.scale * self.c
+        return T
+
+    def forward(self, points: ArrayLike) -> NDArray[np.float64]:
+        """p' = s (p − c)."""
+        return (np.asarray(points, dtype=np.float64) - self.c) * self.scale
+
+    def inverse(self, points: ArrayLike) -> NDArray[np.float64]:
+        """p = p' / s + c."""
+        return np.asarray(points, dtype=np.float64) / self.scale + self.c
+
+    def forward_quadrics(self, quadrics: ArrayLike) -> NDArray[np.float64]:
+        """Q' = s T⁻ᵀ Q T⁻¹ (input-unit field → normalised-unit field), (..., 4, 4)."""
+        Tinv = np.linalg.inv(self.matrix())
+        return self.scale * np.einsum("ki,...kl,lj->...ij", Tinv, np.asarray(quadrics, dtype=np.float64), Tinv)
+
+    def inverse_quadrics(self, quadrics: ArrayLike) -> NDArray[np.float64]:
+        """Q = Tᵀ Q' T / s (normalised-unit field → field in input units), (..., 4, 4)."""
+        T = self.matrix()
+        return np.einsum("ki,...kl,lj->...ij", T, np.asarray(quadrics, dtype=np.float64), T) / self.scale
+
+    def forward_normals(self, normals: ArrayLike) -> NDArray[np.float64]:
+        """Normals are unchanged by a uniform scale and a translation."""
+        return np.asarray(normals, dtype=np.float64).copy()

@@ -1,0 +1,607 @@
+"""The band tetrahedral mesh around a sampled surface (brief §5, issue "Build TetraQuads",
+item 2), and conforming refinement of tetrahedra.
+
+The TetraQuad surface must cross tetrahedron *interiors*, so the input surface is never
+given to the mesher.  :func:`band_tets` instead
+
+1. normalises the samples to a box of unit diagonal (:class:`core.sampling.Normalization`);
+2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* ideal edge
+   length H₀ = h·2^L (h = ``resolution``) — fTetWild's time grows quickly with the number
+   of tets it makes, so it only ever sees 12 triangles and makes a few thousand tets;
+3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
+   midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
+   by construction — culling, before each subdivision, the tets that cannot hold band
+   tets (lower bound of the distance to the samples, |c_T − p| − ρ_T, too large);
+4. keeps the *band*: tets whose bounding sphere comes within ``band`` × h of a sample,
+   plus the *closure* of the band — the morphological closing of {d < r} with a ball,
+   computed on a voxel grid with Euclidean distance transforms — so holes in the input
+   (the bunny's base) stay spanned by tets and the fit can close them.  With normals,
+   closure tets that cannot hold the surface (every corner on the same side of the
+   nearest sample's tangent plane, farther than r from it: concave crevices) are culled.
+
+:func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
+(Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
+its longest edge in S"; the edges of S that are the longest edge of every tet containing
+them are split simultaneously (no tet holds two of them), and the closure is restored,
+until S is empty.  Ties between equally long edges are broken by the edge's vertex
+indices, so "longest" is one global order and neighbours agree.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import BuildError
+from .sampling import Normalization, _as_points
+from .tetraquad import orient_tets, tet_volumes
+
+Progress = Callable[[str, float], None]
+
+#: The 6 edges of a tetrahedron as pairs of local corner indices.
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+#: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
+#: red refinement.
+COARSE_EDGE = 0.12
+#: fTetWild's mean edge is a little below its ideal edge length and red refinement's
+#: mean edge a little below half its parent's: ask for this much more so the band's
+#: mean edge comes out near ``resolution``.
+EDGE_FACTOR = 1.15
+#: Tets of the final band per occupied h-voxel per unit of (2·band + 1), measured on
+#: spheres and the bunny; used to refuse over-budget requests before meshing.
+TETS_PER_VOXEL = 10.0
+#: Largest hole radius (× diagonal) the band closure spans by default.
+DEFAULT_CLOSE = 0.05
+#: Threads for fTetWild (0 = all cores).
+NUM_THREADS = 0
+
+_SHIFT = np.int64(32)
+_MASK = np.int64((1 << 32) - 1)
+
+
+# ---------------------------------------------------------------------------------------
+# edges
+
+
+def edge_keys(tets: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(M, 6) keys lo·2³² + hi of the tets' edges (lo < hi: vertex indices)."""
+    a = tets[:, TET_EDGES[:, 0]]
+    b = tets[:, TET_EDGES[:, 1]]
+    return (np.minimum(a, b) << _SHIFT) | np.maximum(a, b)
+
+
+def _key_ends(keys: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    return keys >> _SHIFT, keys & _MASK
+
+
+def _longest_edges(vertices: NDArray[np.float64], keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Local index (0..5) of each tet's longest edge; ties → larger key (one global order)."""
+    lo, hi = _key_ends(keys)
+    d = vertices[hi] - vertices[lo]  # always hi − lo: equal edges give equal lengths
+    length2 = np.einsum("mek,mek->me", d, d)
+    top = length2 == length2.max(axis=1, keepdims=True)
+    return np.argmax(np.where(top, keys, -1), axis=1)
+
+
+def unique_edges(tets: ArrayLike) -> NDArray[np.int64]:
+    """(E, 2) sorted vertex pairs of all distinct edges of the tets."""
+    keys = np.unique(edge_keys(np.asarray(tets, dtype=np.int64)).ravel())
+    lo, hi = _key_ends(keys)
+    return np.stack([lo, hi], axis=1)
+
+
+# ---------------------------------------------------------------------------------------
+# conformity checks (tests and asserts)
+
+
+def boundary_faces(tets: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(faces (F,3) sorted, counts (F,)) of the triangular faces of the tets: interior
+    faces of a conforming mesh are shared by exactly two tets, boundary faces by one."""
+    t = np.asarray(tets, dtype=np.int64)
+    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    return uniq, counts
+
+
+def hanging_vertices(vertices: ArrayLike, tets: ArrayLike, tolerance: float = 1e-9) -> int:
+    """Number of (vertex, boundary face) pairs where a used vertex lies inside a face that
+    only one tet has — a hanging node, which a conforming mesh never has in its interior.
+
+    Faces that are on the outer boundary of the region are excluded by requiring the
+    vertex to be surrounded (it must also be a corner of some tet on the other side)."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    faces, counts = boundary_faces(tets)
+    single = faces[counts == 1]
+    if len(single) == 0:
+        return 0
+    used = np.unique(np.asarray(tets).ravel())
+    tri = v[single]
+    centre = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
+    tree = cKDTree(v[used])
+    found = 0
+    cand = tree.query_ball_point(centre, radius * (1 + 1e-9))
+    for fi, ids in enumerate(cand):
+        if not ids:
+            continue
+        ids = used[np.asarray(ids)]
+        ids = ids[~np.isin(ids, single[fi])]
+        if len(ids) == 0:
+            continue
+        a, b, c = tri[fi]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        p = v[ids]
+        off = np.abs((p - a) @ n) / nn
+        close = off <= tolerance * max(radius[fi], 1e-300)
+        if not close.any():
+            continue
+        p = p[close]
+        # barycentric inside test in the face plane
+        e0, e1 = b - a, c - a
+        d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
+        w = p - a
+        d20, d21 = w @ e0, w @ e1
+        den = d00 * d11 - d01 * d01
+        l1 = (d11 * d20 - d01 * d21) / den
+        l2 = (d00 * d21 - d01 * d20) / den
+        inside = (l1 > -tolerance) & (l2 > -tolerance) & (l1 + l2 < 1 + tolerance)
+        found += int(inside.sum())
+    return found
+
+
+# ---------------------------------------------------------------------------------------
+# refinement
+
+
+def red_refine(
+    vertices: NDArray[np.float64], tets: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """Regular 1→8 subdivision of every tet (conforming: each edge gets one midpoint).
+
+    Four corner tets (v_i with the midpoints of its three edges) and four tets around the
+    shortest diagonal of the inner octahedron.  Returns (vertices, tets, parent)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets, dtype=np.int64)
+    m = len(t)
+    keys = edge_keys(t)
+    uniq, inv = np.unique(keys.ravel(), return_inverse=True)
+    lo, hi = _key_ends(uniq)
+    mids = 0.5 * (v[lo] + v[hi])
+    mid = (inv.reshape(m, 6) + len(v)).astype(np.int64)  # columns: 01 02 03 12 13 23
+    v2 = np.concatenate([v, mids])
+    m01, m02, m03, m12, m13, m23 = (mid[:, k] for k in range(6))
+    t0, t1, t2, t3 = (t[:, k] for k in range(4))
+    corners = [
+        np.stack([t0, m01, m02, m03], 1),
+        np.stack([m01, t1, m12, m13], 1),
+        np.stack([m02, m12, t2, m23], 1),
+        np.stack([m03, m13, m23, t3], 1),
+    ]
+    # inner octahedron: diagonals (m01,m23), (m02,m13), (m03,m12); equator cycles
+    diag_len = np.stack(
+        [
+            np.linalg.norm(v2[m01] - v2[m23], axis=1),
+            np.linalg.norm(v2[m02] - v2[m13], axis=1),
+            np.linalg.norm(v2[m03] - v2[m12], axis=1),
+        ],
+        1,
+    )
+    choice = np.argmin(diag_len, axis=1)
+    options = [
+        (m01, m23, [m02, m03, m13, m12]),
+        (m02, m13, [m01, m03, m23, m12]),
+        (m03, m12, [m01, m02, m23, m13]),
+    ]
+    inner = np.empty((4, m, 4), dtype=np.int64)
+    for c, (a, b, ring) in enumerate(options):
+        sel = choice == c
+        if not sel.any():
+            continue
+        for k in range(4):
+            inner[k, sel] = np.stack([a[sel], b[sel], ring[k][sel], ring[(k + 1) % 4][sel]], 1)
+    children = np.concatenate(corners + [inner[k] for k in range(4)])
+    parent = np.tile(np.arange(m, dtype=np.int64), 8)
+    return v2, orient_tets(v2, children), parent
+
+
+def refine_tets(
+    vertices: ArrayLike, tets: ArrayLike, marked: ArrayLike, max_passes: int = 10_000
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """Conforming longest-edge bisection of the marked tets (each is split at least once).
+
+    Old vertices keep their indices, new vertices (edge midpoints) are appended; every
+    output tet is positively oriented and the mesh stays conforming (neighbours of split
+    tets are split along the shared edges as needed).  Volumes are conserved exactly.
+
+    Returns (vertices (N', 3), tets (M', 4) int64, parent (M',) int64: the input tet each
+    output tet lies in).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets, dtype=np.int64)
+    mk = np.asarray(marked).reshape(-1)
+    if mk.dtype != bool:
+        idx = mk.astype(np.int64)
+        mk = np.zeros(len(t), dtype=bool)
+        mk[idx] = True
+    if len(mk) != len(t):
+        raise BuildError(f"marked must have one entry per tet: {len(mk)} for {len(t)} tets")
+    t = orient_tets(v, t)
+    parent = np.arange(len(t), dtype=np.int64)
+    if not mk.any():
+        return v.copy(), t, parent
+    keys = edge_keys(t)
+    longest = _longest_edges(v, keys)
+    S = np.unique(keys[np.arange(len(t)), longest][mk])
+    chunks = [v]
+    n_vertices = len(v)
+    vcat = v
+    for _ in range(max_passes):
+        if len(S) == 0:
+            break
+        rows = np.arange(len(t))
+        # closure: a tet with an edge in S has its longest edge in S
+        while True:
+            in_s = np.isin(keys, S)
+            touched = in_s.any(axis=1)
+            need = keys[rows[touched], longest[touched]]
+            new = np.setdiff1d(need, S, assume_unique=False)
+            if len(new) == 0:
+                break
+            S = np.union1d(S, new)
+        # edges of S that are not the longest edge of some tet holding them must wait
+        not_longest = in_s.copy()
+        not_longest[rows, longest] = False
+        blocked = np.unique(keys[not_longest])
+        sel = np.setdiff1d(S, blocked, assume_unique=True)
+        tet_long_key = keys[rows, longest]
+        split = touched & np.isin(tet_long_key, sel)
+        lo, hi = _key_ends(sel)
+        mids = 0.5 * (vcat[lo] + vcat[hi])
+        mid_id = np.searchsorted(sel, tet_long_key[split]) + n_vertices
+        chunks.append(mids)
+        n_vertices += len(sel)
+        vcat = np.concatenate(chunks) if len(chunks) > 1 else v
+        chunks = [vcat]
+        ts = t[split]
+        ls = longest[split]
+        a_local = TET_EDGES[ls, 0]
+        b_local = TET_EDGES[ls, 1]
+        r = np.arange(len(ts))
+        c1 = ts.copy()
+        c1[r, b_local] = mid_id  # keeps corner a, midpoint replaces b
+        c2 = ts.copy()
+        c2[r, a_local] = mid_id
+        keep = ~split
+        t = np.concatenate([t[keep], c1, c2])
+        parent = np.concatenate([parent[keep], parent[split], parent[split]])
+        keys = np.concatenate([keys[keep], edge_keys(c1), edge_keys(c2)])
+        longest = np.concatenate([longest[keep], _longest_edges(vcat, keys[len(t) - 2 * len(ts):])])
+        S = np.setdiff1d(S, sel, assume_unique=True)
+    else:
+        raise BuildError(f"tet refinement did not finish in {max_passes} passes")
+    return vcat, t, parent
+
+
+# ---------------------------------------------------------------------------------------
+# the band
+
+
+def _box_mesh(lower: NDArray[np.float64], upper: NDArray[np.float64]):
+    """The 8 corners and 12 outward triangles of an axis-aligned box."""
+    corners = np.array(
+        [[(upper if (i >> k) & 1 else lower)[k] for k in range(3)] for i in range(8)], dtype=np.float64
+    )
+    faces = np.array(
+        [
+            [0, 2, 1], [1, 2, 3],  # z = lower
+            [4, 5, 6], [5, 7, 6],  # z = upper
+            [0, 1, 4], [1, 5, 4],  # y = lower
+            [2, 6, 3], [3, 6, 7],  # y = upper
+            [0, 4, 2], [2, 4, 6],  # x = lower
+            [1, 3, 5], [3, 7, 5],  # x = upper
+        ],
+        dtype=np.int32,
+    )
+    return corners, faces
+
+
+def tetrahedralize_box(
+    lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge length."""
+    import pytetwild
+
+    corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
+    v, t = pytetwild.tetrahedralize(
+        corners,
+        faces,
+        edge_length_abs=float(edge_length),
+        optimize=True,
+        num_threads=NUM_THREADS if num_threads is None else int(num_threads),
+        quiet=True,
+    )
+    v = np.asarray(v, dtype=np.float64)
+    return v, orient_tets(v, np.asarray(t, dtype=np.int64))
+
+
+def _tet_spheres(v: NDArray[np.float64], t: NDArray[np.int64]):
+    """Centroids and the radius of the centroid-centred ball holding each tet."""
+    corners = v[t]
+    c = corners.mean(axis=1)
+    rho = np.linalg.norm(corners - c[:, None], axis=2).max(axis=1)
+    return c, rho
+
+
+def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
+    """Number of distinct cubes of edge ``size`` that hold at least one point."""
+    cells = np.floor(points / size).astype(np.int64)
+    return int(len(np.unique(cells, axis=0)))
+
+
+def estimate_band_tets(points: ArrayLike, resolution: float = 0.03, band: float = 1.5) -> int:
+    """A-priori size of :func:`band_tets`' result (before any meshing): the number of
+    occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
+    p = _as_points(points)
+    q = Normalization.from_points(p).forward(p)
+    return int(TETS_PER_VOXEL * (2.0 * band + 1.0) * occupied_voxels(q, resolution))
+
+
+class _VoxelField:
+    """Distances to the samples on a voxel grid, and the closure of the band.
+
+    d = Euclidean distance transform (scipy.ndimage) from the voxels holding samples; a
+    lower bound of the true distance at x is d(voxel of x) − 2√3·voxel.  The closure is
+    the morphological closing of the band {d < r} with a ball of radius R − r:
+    kept = complement of the (R − r)-dilation of {d ≥ R} (a second transform)."""
+
+    def __init__(self, q: NDArray[np.float64], r: float, R: float, voxel: float) -> None:
+        from scipy import ndimage
+
+        pad = R + 3 * voxel
+        self.lower = q.min(axis=0) - pad
+        self.voxel = voxel
+        dims = np.ceil((q.max(axis=0) + pad - self.lower) / voxel).astype(np.int64) + 1
+        self.dims = dims
+        occ = np.zeros(tuple(dims), dtype=bool)
+        idx = np.floor((q - self.lower) / voxel).astype(np.int64)
+        occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        d = ndimage.distance_transform_edt(~occ, sampling=voxel)
+        self.to_samples = d.astype(np.float32)
+        self.closes = R > 1.05 * r + 1e-12
+        if self.closes:
+            far = d >= R
+            del d
+            dd = ndimage.distance_transform_edt(~far, sampling=voxel)
+            self.keep = dd > (R - r)
+            del dd
+            # distance from each voxel to the kept region (for culling coarse tets)
+            self.to_keep = ndimage.distance_transform_edt(~self.keep, sampling=voxel).astype(np.float32)
+
+    def _index(self, x: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+        idx = np.floor((x - self.lower) / self.voxel).astype(np.int64)
+        inside = ((idx >= 0) & (idx < self.dims)).all(axis=1)
+        return np.clip(idx, 0, self.dims - 1), inside
+
+    def contains(self, x: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Whether x lies in the closure of the band (False off the grid)."""
+        if not self.closes:
+            return np.zeros(len(x), dtype=bool)
+        idx, inside = self._index(x)
+        return inside & self.keep[idx[:, 0], idx[:, 1], idx[:, 2]]
+
+    def sample_distance_lower_bound(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A lower bound of the distance from x to the nearest sample (clamping x onto the
+        grid box never increases its distance to points inside it)."""
+        idx, _ = self._index(x)
+        return self.to_samples[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - 2.0 * math.sqrt(3.0) * self.voxel
+
+    def closure_distance_lower_bound(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A lower bound of the distance from x to the closure region (inf without one)."""
+        if not self.closes:
+            return np.full(len(x), np.inf)
+        idx, _ = self._index(x)
+        return self.to_keep[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - 2.0 * math.sqrt(3.0) * self.voxel
+
+
+class _NearestSamples:
+    """Distance from query points to the nearest sample, cut off at a bound.
+
+    Exact k-d tree queries are slow away from a densely sampled surface (many nearly
+    equidistant candidates), so a decimated copy (one sample per voxel of edge δ/√3,
+    every sample within δ of its representative) answers first: d ∈ [d̃ − δ, d̃].  Only
+    points whose answer depends on the difference are queried exactly."""
+
+    def __init__(self, q: NDArray[np.float64], delta: float) -> None:
+        from scipy.spatial import cKDTree
+
+        self.q = q
+        self.delta = float(delta)
+        cells = np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        self.exact = cKDTree(q, balanced_tree=False, compact_nodes=False)
+        self.coarse = cKDTree(q[first], balanced_tree=False, compact_nodes=False)
+
+    def within(self, x: NDArray[np.float64], radius: NDArray[np.float64] | float) -> NDArray[np.bool_]:
+        """Whether a sample lies within ``radius`` (per point or scalar) of each point."""
+        x = np.asarray(x, dtype=np.float64)
+        rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(x),))
+        if len(x) == 0:
+            return np.zeros(0, dtype=bool)
+        bound = float(rad.max()) + self.delta
+        d_coarse, _ = self.coarse.query(x, distance_upper_bound=bound * (1 + 1e-9) + 1e-12)
+        yes = d_coarse < rad
+        maybe = ~yes & (d_coarse - self.delta < rad)
+        if maybe.any():
+            ids = np.flatnonzero(maybe)
+            d, _ = self.exact.query(x[ids], distance_upper_bound=float(rad[ids].max()) * (1 + 1e-9) + 1e-12)
+            yes[ids] = d < rad[ids]
+        return yes
+
+    def nearest(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Index of the nearest sample (for points known to be near the samples)."""
+        _, i = self.exact.query(np.asarray(x, dtype=np.float64))
+        return np.asarray(i, dtype=np.int64)
+
+
+def _budget_error(estimate: int, max_tets: int) -> BuildError:
+    if estimate >= 1_000_000:
+        est = f"{estimate / 1e6:.1f}M"
+    elif estimate >= 10_000:
+        est = f"{estimate / 1e3:.0f}k"
+    else:
+        est = str(estimate)
+    return BuildError(
+        f"the band tetrahedralization would need about {est} tets, more than the budget of {max_tets:,}; raise the resolution value or the budget"
+    )
+
+
+def band_tets(
+    points: ArrayLike,
+    normals: ArrayLike | None = None,
+    resolution: float = 0.03,
+    max_tets: int = 2_000_000,
+    band: float = 1.5,
+    progress: Progress | None = None,
+    close: float = DEFAULT_CLOSE,
+    info: dict | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Tets of a band around the samples whose interiors the surface crosses.
+
+    points (S,3): surface samples, any units; normals (S,3) optional: their unit normals
+    (used to cull closure tets that cannot hold the surface).  resolution: target edge
+    length ÷ bounding-box diagonal.  band: keep tets whose bounding ball comes within
+    band × resolution of a sample.  close: radius (÷ diagonal) of the largest hole in the
+    samples that the band must still span.  max_tets: BuildError (naming the budget and
+    the estimate) when the band would be larger — checked before meshing, and again on
+    the way.  progress(stage, fraction) is called per stage.  ``info``, if given, is
+    filled with timings and counts.
+
+    Returns (vertices (N,3) float64 in the coordinates of ``points``, tets (M,4) int64,
+    positively oriented, conforming, only vertices that tets use).
+    """
+    t_start = time.perf_counter()
+    p = _as_points(points)
+    if len(p) < 4:
+        raise BuildError(f"need at least 4 samples to build a band, got {len(p)}")
+    h = float(resolution)
+    if not (np.isfinite(h) and 0.0 < h <= 0.5):
+        raise BuildError(f"resolution must be in (0, 0.5] (edge length ÷ bounding-box diagonal), got {resolution}")
+    band = float(band)
+    if not (np.isfinite(band) and band > 0):
+        raise BuildError(f"band must be positive, got {band}")
+    max_tets = int(max_tets)
+    nrm = None
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float64)
+        if nrm.shape != p.shape or not np.isfinite(nrm).all():
+            raise BuildError(f"normals must be finite and have the shape of points {p.shape}, got {nrm.shape}")
+    report = progress or (lambda stage, fraction=0.0: None)
+    norm = Normalization.from_points(p)
+    q = norm.forward(p)
+    r = band * h
+
+    estimate = int(TETS_PER_VOXEL * (2.0 * band + 1.0) * occupied_voxels(q, h))
+    if estimate > max_tets:
+        raise _budget_error(estimate, max_tets)
+
+    # closure radius: a hole of radius a stays spanned when a² < 2Rr − r²
+    a = max(float(close), 0.0)
+    R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
+    voxel = max(h / 2.0, (R + 1.0) / 256.0)
+    report("band: distance field", 0.0)
+    field = _VoxelField(q, r, R, voxel)
+
+    # coarse enclosing box from fTetWild
+    levels = max(0, int(math.ceil(math.log2(COARSE_EDGE / h))))
+    coarse = EDGE_FACTOR * h * 2.0**levels
+    lo = q.min(axis=0) - (r + 2 * h)
+    hi = q.max(axis=0) + (r + 2 * h)
+    report("band: tetrahedralizing the box (pytetwild)", 0.1)
+    t0 = time.perf_counter()
+    v, t = tetrahedralize_box(lo, hi, coarse)
+    t_tetwild = time.perf_counter() - t0
+
+    nearest = _NearestSamples(q, 0.5 * h)
+    t_refine = time.perf_counter()
+    for level in range(levels + 1):
+        c, rho = _tet_spheres(v, t)
+        last = level == levels
+        if not last:
+            # conservative culling on the voxel distance field
+            keep = field.sample_distance_lower_bound(c) - rho < r + h
+            keep |= field.closure_distance_lower_bound(c) < rho + h
+            t = t[keep]
+            predicted = 8 * len(t) * 8 ** (levels - level - 1)
+            # the final cull keeps only the band: compare the next level's count instead
+            if 8 * len(t) > 4 * max_tets:
+                raise _budget_error(int(predicted * 0.5), max_tets)
+            v, t, _ = red_refine(v, t)
+            report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
+        else:
+            in_band = nearest.within(c, r + rho)  # the tet's bounding ball comes within r of a sample
+            keep = in_band.copy()
+            extra = ~in_band & field.contains(c)
+            if extra.any():
+                if nrm is not None:
+                    ids = np.flatnonzero(extra)
+                    corners = v[t[ids]].reshape(-1, 3)
+                    ic = nearest.nearest(corners)
+                    s = np.einsum("ij,ij->i", corners - q[ic], nrm[ic]).reshape(-1, 4)
+                    mixed = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
+                    near = np.abs(s).min(axis=1) < r
+                    extra[ids] = mixed | near
+                keep |= extra
+            t = t[keep]
+    if len(t) > max_tets:
+        raise _budget_error(len(t), max_tets)
+    if len(t) == 0:
+        raise BuildError("the band is empty: no tets near the samples")
+    used, inverse = np.unique(t, return_inverse=True)
+    v = v[used]
+    t = inverse.reshape(-1, 4).astype(np.int64)
+    report("band: done", 1.0)
+    if info is not None:
+        info.update(
+            seconds_tetwild=t_tetwild,
+            seconds_refine=time.perf_counter() - t_refine,
+            seconds=time.perf_counter() - t_start,
+            levels=levels,
+            coarse_edge=coarse,
+            estimate=estimate,
+            tets=int(len(t)),
+            vertices=int(len(v)),
+            closure_radius=R,
+        )
+    vi = norm.inverse(v)
+    return vi, orient_tets(vi, t)
+
+
+# ---------------------------------------------------------------------------------------
+# test helper
+
+
+def locate_samples(
+    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """For each point: a tet containing it (−1 if none) and its smallest barycentric
+    coordinate there (NaN if none).  Points strictly inside a tet have min λ > 0; points
+    on a tet face have min λ = 0."""
+    from .tetraquad import TetraQuad
+
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets, dtype=np.int64)
+    tq = TetraQuad(v, t, np.zeros((len(v), 4, 4)))
+    p = np.asarray(points, dtype=np.float64)
+    ids = tq.locate(p)
+    lam = np.full(len(p), np.nan)
+    ok = ids >= 0
+    if ok.any():
+        lam[ok] = tq.barycentric(p[ok], ids[ok]).min(axis=1)
+    return ids, lam
