@@ -20,9 +20,12 @@ cross:
 Tangent (double) roots.  A root where F touches zero without changing sign is **not** a
 hit, here as on the GPU (which marches sign changes).  Such a root separates no inside
 from outside; rays meet it on a set of measure zero (grazing a silhouette, or a field
-like C = z² that never goes negative).  Sign tests use "C > 0" against "C ≤ 0", so a
-value that is exactly 0 at a chord end counts with the inside, and a crossing that lies
-exactly on a shared face is found in exactly one of the two tets.
+like C = z² that never goes negative).  Numerically, a critical point of F where
+|F| ≤ ``TANGENT_TOLERANCE`` · Σ|F_k| is taken as tangent, so rounding cannot turn a
+touching root into a pair of crossings; a triple root (which does change sign) is still
+found.  Sign tests use "C > 0" against "C ≤ 0", so a value that is exactly 0 at a chord
+end counts with the inside, and a crossing that lies exactly on a shared face is found
+in exactly one of the two tets.
 
 Candidate tets per pixel come from screen-space bounding boxes of the projected
 tetrahedra, clipped against the near plane (so a camera inside the mesh works: its rays
@@ -48,6 +51,8 @@ from .tetraquad import TetraQuad
 CHUNK_PAIRS = 1 << 17
 #: Margin (pixels) added to each projected bounding box; the exact test is the clipping.
 BBOX_MARGIN = 1e-3
+#: |F(t_c)| ≤ this × Σ|F_k| at a critical point t_c of F counts as a tangent root.
+TANGENT_TOLERANCE = 64 * np.finfo(np.float64).eps
 #: The six edges of a tetrahedron, as local vertex pairs.
 TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 
@@ -108,7 +113,13 @@ def nearest_root(coefficients: ArrayLike, root_tolerance: float = 1e-12) -> NDAr
     shape = F.shape[:-1]
     F = F.reshape(-1, 4)
     crit = critical_points(F)
-    breaks = np.concatenate([np.ones((len(F), 1)), crit, np.zeros((len(F), 1))], axis=1)
+    # A critical point where F vanishes to rounding is a tangent (double) root: drop it so
+    # its two monotonic pieces merge; their ends have equal signs unless another root (or
+    # a triple root, which does change sign) lies between them.
+    tangent = np.abs(_q.eval_cubic(F[:, None, :], crit)) <= TANGENT_TOLERANCE * np.abs(F).sum(axis=1, keepdims=True)
+    c_hi = np.where(tangent[:, 0], 1.0, crit[:, 0])
+    c_lo = np.where(tangent[:, 1], c_hi, crit[:, 1])
+    breaks = np.stack([np.ones(len(F)), c_hi, c_lo, np.zeros(len(F))], axis=1)
     positive = _q.eval_cubic(F[:, None, :], breaks) > 0.0
     change = positive[:, :-1] != positive[:, 1:]
     has = change.any(axis=1)
