@@ -1,0 +1,165 @@
+"""core.extract: the zero set as a watertight, outward-oriented triangle mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tetraquads.core import quadric as q
+from tetraquads.core.errors import TetraQuadError
+from tetraquads.core.extract import extract_zero_set, reference_subdivision
+from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid, tet_volumes
+
+trimesh = pytest.importorskip("trimesh")
+
+CENTER, RADIUS = np.array([0.07, -0.04, 0.05]), 0.63
+
+
+def edge_counts(faces):
+    """How many faces use each undirected edge, and each directed edge."""
+    directed = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    _, undirected = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    _, oriented = np.unique(directed, axis=0, return_counts=True)
+    return undirected, oriented
+
+
+def check_closed_surface(v, f):
+    assert v.dtype == np.float64 and v.shape[1] == 3
+    assert f.dtype == np.int64 and f.shape[1] == 3
+    assert f.min() >= 0 and f.max() < len(v)
+    assert len(np.unique(f)) == len(v)  # no unused vertices
+    undirected, oriented = edge_counts(f)
+    assert (undirected == 2).all()  # every edge shared by exactly two faces
+    assert (oriented == 1).all()  # ... traversed once in each direction
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    return mesh
+
+
+@pytest.mark.parametrize("subdivisions", [1, 2, 3])
+def test_reference_subdivision(subdivisions):
+    n = subdivisions
+    mult, sub = reference_subdivision(n)
+    assert len(mult) == (n + 1) * (n + 2) * (n + 3) // 6
+    assert (mult.sum(axis=1) == n).all() and (mult >= 0).all()
+    assert len(np.unique(mult, axis=0)) == len(mult)
+    assert sub.shape == (n**3, 4)
+    # as points of the unit tet: positive sub-tets of equal volume filling it
+    unit = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    pts = mult / n @ unit
+    vol = tet_volumes(pts, sub)
+    np.testing.assert_allclose(vol, 1 / 6 / n**3)
+    # conforming: every interior face is shared by two sub-tets, boundary faces lie on the
+    # tet's faces, n² per face
+    faces = np.sort(sub[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    uf, counts = np.unique(faces, axis=0, return_counts=True)
+    assert set(counts.tolist()) <= {1, 2}
+    boundary = uf[counts == 1]
+    assert len(boundary) == 4 * n**2
+    on_face = (mult[boundary] == 0).all(axis=1).any(axis=1)
+    assert on_face.all()
+
+
+def test_sphere_on_a_jittered_grid():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=7, jitter=0.2, seed=3)
+    v, f = extract_zero_set(tq, subdivisions=2)
+    mesh = check_closed_surface(v, f)
+    assert mesh.euler_number == 2 and mesh.body_count == 1
+    # vertices on the sphere (root-found on the cubic, not linearly interpolated)
+    np.testing.assert_allclose(np.linalg.norm(v - CENTER, axis=1), RADIUS, atol=1e-12)
+    # inscribed polyhedron: slightly below the ball's volume
+    ball = 4 / 3 * np.pi * RADIUS**3
+    assert 0.98 * ball < mesh.volume < ball
+    # outward: every face normal points away from the centre
+    radial = mesh.triangles_center - CENTER
+    assert ((mesh.face_normals * radial).sum(axis=1) > 0).all()
+
+
+def test_finer_subdivision_converges_to_the_volume():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=4, jitter=0.15, seed=4)
+    ball = 4 / 3 * np.pi * RADIUS**3
+    errors = []
+    for n in (1, 2, 4):
+        v, f = extract_zero_set(tq, subdivisions=n)
+        errors.append(ball - check_closed_surface(v, f).volume)
+    assert errors[0] > errors[1] > errors[2] > 0
+    assert errors[2] < 0.015 * ball
+
+
+def torus_tetraquad(R=0.6, r=0.22, n=8, seed=5):
+    """Each vertex carries the sphere of radius r around its nearest point on the core
+    circle of a torus: the blended field's zero set is a torus-like tube (genus 1)."""
+    v, t = tet_grid((-1, -1, -0.5), (1, 1, 0.5), (n, n, n // 2), jitter=0.2, seed=seed)
+    radial = np.linalg.norm(v[:, :2], axis=1)
+    c = np.zeros_like(v)
+    c[:, :2] = R * v[:, :2] / np.maximum(radial, 1e-9)[:, None]
+    Q = np.stack([q.sphere(ci, r) for ci in c])
+    return TetraQuad(v, t, Q)
+
+
+def test_torus_like_field():
+    tq = torus_tetraquad()
+    v, f = extract_zero_set(tq, subdivisions=2)
+    mesh = check_closed_surface(v, f)
+    assert mesh.euler_number == 0 and mesh.body_count == 1  # one handle
+    # vertices on the zero set of the cubic field
+    np.testing.assert_allclose(tq.field(v), 0.0, atol=1e-10)
+    # oriented towards C > 0: the face normal agrees with ∇C at the face centre
+    g = tq.gradient(mesh.triangles_center)
+    cos = (mesh.face_normals * g).sum(axis=1) / np.linalg.norm(g, axis=1)
+    assert (cos > 0).mean() > 0.999 and np.median(cos) > 0.95
+    assert mesh.volume > 0
+    # roughly the torus (blending sphere centres along chords of the core circle thins the
+    # tube a little): distance to the core circle ≈ r
+    d = np.hypot(np.linalg.norm(v[:, :2], axis=1) - 0.6, v[:, 2])
+    assert np.median(np.abs(d - 0.22)) < 0.02 and np.abs(d - 0.22).max() < 0.2
+
+
+def test_vertices_are_root_found_not_interpolated(rng):
+    # a spatially varying field: linear interpolation of the end values would miss C = 0
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 4, jitter=0.2, seed=6)
+    A = rng.normal(scale=0.1, size=(len(v), 4, 4))
+    Q = q.ellipsoid((0, 0, 0), (0.7, 0.6, 0.5)) + 0.5 * (A + np.swapaxes(A, 1, 2))
+    tq = TetraQuad(v, t, Q)
+    verts, faces = extract_zero_set(tq, subdivisions=1)
+    check_closed_surface(verts, faces)
+    np.testing.assert_allclose(tq.field(verts), 0.0, atol=1e-10)
+
+
+def test_no_surface_gives_empty_arrays():
+    outside = constant_tetraquad(q.sphere((5.0, 0.0, 0.0), 0.5), n=2)  # C > 0 everywhere
+    inside = constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 10.0), n=2)  # C < 0 everywhere
+    for tq in (outside, inside):
+        v, f = extract_zero_set(tq)
+        assert v.shape == (0, 3) and f.shape == (0, 3)
+        assert v.dtype == np.float64 and f.dtype == np.int64
+
+
+def test_tet_subset():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=5, jitter=0.2, seed=7)
+    full_v, full_f = extract_zero_set(tq)
+    C = q.evaluate(tq.quadrics[0], tq.vertices)[tq.tets]
+    lo, hi = tq.vertices[tq.tets].min(axis=1), tq.vertices[tq.tets].max(axis=1)
+    near = (np.abs(np.linalg.norm(0.5 * (lo + hi) - CENTER, axis=1) - RADIUS) < np.linalg.norm(hi - lo, axis=1))
+    assert near.sum() < tq.n_tets
+    v, f = extract_zero_set(tq, tets=near)  # every crossed tet: the same closed surface
+    assert len(f) == len(full_f)
+    check_closed_surface(v, f)
+    np.testing.assert_allclose(trimesh.Trimesh(v, f).volume, trimesh.Trimesh(full_v, full_f).volume)
+    half = np.flatnonzero(near)[: near.sum() // 2]
+    v, f = extract_zero_set(tq, tets=half)  # a patch: open, but still consistently oriented
+    undirected, oriented = edge_counts(f)
+    assert (undirected == 1).any() and (oriented == 1).all()
+    assert not trimesh.Trimesh(v, f, process=False).is_watertight
+    assert extract_zero_set(tq, tets=[])[0].shape == (0, 3)
+    assert (C > 0).any() and (C < 0).any()
+
+
+def test_bad_arguments():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=2)
+    with pytest.raises(TetraQuadError, match="subdivisions must be between 1 and 16, got 0"):
+        extract_zero_set(tq, subdivisions=0)
+    with pytest.raises(TetraQuadError, match=r"tet indices out of range: valid indices are 0\.\.47"):
+        extract_zero_set(tq, tets=[0, 48])
+    with pytest.raises(TetraQuadError, match=r"tets mask must have one entry per tet \(48\)"):
+        extract_zero_set(tq, tets=np.ones(5, bool))
