@@ -519,7 +519,7 @@ def band_tets(
     field = _VoxelField(q, r, R, voxel)
 
     # coarse enclosing box from fTetWild
-    levels = max(0, int(math.ceil(math.log2(COARSE_EDGE / h))))
+    levels = max(0, int(math.floor(math.log2(COARSE_EDGE / h))))
     coarse = EDGE_FACTOR * h * 2.0**levels
     lo = q.min(axis=0) - (r + 2 * h)
     hi = q.max(axis=0) + (r + 2 * h)

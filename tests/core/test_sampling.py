@@ -1,0 +1,204 @@
+"""Surface sampling, PCA normals and the normalisation of core.sampling (no bpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from tetraquads.core import quadric as Qm
+from tetraquads.core.errors import BuildError
+from tetraquads.core.sampling import Normalization, estimate_normals, sample_surface
+
+
+def _box(extents=(1.0, 2.0, 3.0)):
+    m = trimesh.creation.box(extents=extents)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def _sphere_points(n, rng, center=(0.0, 0.0, 0.0), radii=(1.0, 1.0, 1.0)):
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    radii = np.asarray(radii, dtype=np.float64)
+    p = d * radii + np.asarray(center, dtype=np.float64)
+    # analytic outward normal of the ellipsoid Σ (x_k/r_k)² = 1 at p: ∝ (p − c)/r²
+    n_true = (p - center) / radii**2
+    return p, n_true / np.linalg.norm(n_true, axis=1, keepdims=True)
+
+
+# ---------------------------------------------------------------------------------------
+# sample_surface
+
+
+def test_samples_lie_on_the_faces_with_their_outward_normals():
+    v, f = _box((1.0, 2.0, 3.0))
+    p, n = sample_surface(v, f, 20_000, seed=3)
+    assert p.shape == n.shape == (20_000, 3)
+    half = np.array([0.5, 1.0, 1.5])
+    # every sample is on the box surface: on some face |x_k| = half_k, inside the others
+    on_face = np.isclose(np.abs(p), half, rtol=0, atol=1e-12)
+    assert on_face.any(axis=1).all()
+    assert (np.abs(p) <= half + 1e-12).all()
+    # the normal is the unit outward axis of that face
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    axis = np.argmax(on_face, axis=1)
+    expected = np.zeros_like(n)
+    expected[np.arange(len(p)), axis] = np.sign(p[np.arange(len(p)), axis])
+    np.testing.assert_allclose(n, expected, atol=1e-12)
+
+
+def test_samples_are_area_uniform():
+    v, f = _box((1.0, 2.0, 3.0))
+    p, n = sample_surface(v, f, 60_000, seed=0)
+    axis = np.argmax(np.abs(n), axis=1)
+    share = np.bincount(axis, minlength=3) / len(p)
+    # face pairs normal to x, y, z have areas 2·(2·3), 2·(1·3), 2·(1·2) out of 22
+    expected = np.array([12.0, 6.0, 4.0]) / 22.0
+    sigma = np.sqrt(expected * (1 - expected) / len(p))
+    assert (np.abs(share - expected) < 5 * sigma).all(), (share, expected)
+    # and uniform within a face: the x = +0.5 face splits evenly into its two halves
+    face = (axis == 0) & (p[:, 0] > 0)
+    upper = (p[face, 2] > 0).mean()
+    assert abs(upper - 0.5) < 5 * np.sqrt(0.25 / face.sum())
+
+
+def test_sampling_is_deterministic_per_seed():
+    v, f = _box()
+    a = sample_surface(v, f, 1000, seed=7)
+    b = sample_surface(v, f, 1000, seed=7)
+    c = sample_surface(v, f, 1000, seed=8)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert not np.allclose(a[0], c[0])
+
+
+def test_degenerate_faces_are_never_sampled():
+    v, f = _box()
+    # add a zero-area face (a repeated vertex) far away from the box
+    v2 = np.vstack([v, [[50.0, 50.0, 50.0]]])
+    f2 = np.vstack([f, [[8, 8, 0]]])
+    p, _ = sample_surface(v2, f2, 5000, seed=1)
+    assert np.abs(p).max() <= 1.5 + 1e-12
+
+
+@pytest.mark.parametrize(
+    "vertices, faces, words",
+    [
+        (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), "empty"),
+        (np.eye(3), None, "no faces"),
+        (np.eye(3), np.zeros((0, 3), dtype=np.int64), "no faces"),
+        (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "NaN"),
+        (np.array([[0, 0, 0], [1, 0, 0], [np.inf, 1, 0]]), np.array([[0, 1, 2]]), "infinite"),
+        (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], float), np.array([[0, 1, 2]]), "zero surface area"),
+        (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float), np.array([[0, 1, 2]]), "single triangle"),
+        (
+            np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float),
+            np.array([[0, 1, 2], [0, 2, 3]]),
+            "flat",
+        ),
+        (np.eye(3), np.array([[0, 1, 5]]), "out of range"),
+    ],
+)
+def test_bad_meshes_are_refused_in_one_line(vertices, faces, words):
+    with pytest.raises(BuildError) as err:
+        sample_surface(vertices, faces, 100)
+    msg = str(err.value)
+    assert words in msg and "\n" not in msg
+
+
+def test_flat_mesh_allowed_on_request():
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    p, n = sample_surface(v, [[0, 1, 2], [0, 2, 3]], 100, allow_flat=True)
+    np.testing.assert_allclose(p[:, 2], 0.0)
+    np.testing.assert_allclose(np.abs(n[:, 2]), 1.0)
+
+
+def test_bad_count_is_refused():
+    v, f = _box()
+    with pytest.raises(BuildError, match="at least 1"):
+        sample_surface(v, f, 0)
+
+
+# ---------------------------------------------------------------------------------------
+# estimate_normals
+
+
+@pytest.mark.parametrize("radii", [(1.0, 1.0, 1.0), (2.0, 0.7, 1.2)])
+def test_pca_normals_match_the_analytic_ones_and_point_outward(radii, rng):
+    p, n_true = _sphere_points(8000, rng, center=(3.0, -1.0, 0.5), radii=radii)
+    n = estimate_normals(p, k=16)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    dot = np.einsum("ij,ij->i", n, n_true)
+    assert (dot > 0).all(), f"{(dot <= 0).sum()} normals point inward"
+    assert np.mean(dot > 0.98) > 0.99, np.quantile(dot, [0.001, 0.01, 0.1])
+
+
+def test_normals_of_several_components_all_point_outward(rng):
+    a, na = _sphere_points(3000, rng, center=(0.0, 0.0, 0.0), radii=(1.0, 1.0, 1.0))
+    b, nb = _sphere_points(3000, rng, center=(5.0, 0.0, 0.0), radii=(0.5, 1.0, 1.5))
+    n = estimate_normals(np.vstack([a, b]), k=12)
+    dot = np.einsum("ij,ij->i", n, np.vstack([na, nb]))
+    assert (dot > 0).all()
+
+
+def test_normals_of_a_mesh_sample_agree_with_its_face_normals():
+    m = trimesh.creation.torus(1.0, 0.35, major_sections=64, minor_sections=32)
+    p, n_face = sample_surface(m.vertices, m.faces, 20_000, seed=2)
+    n = estimate_normals(p, k=16)
+    dot = np.einsum("ij,ij->i", n, n_face)
+    assert (dot > 0).mean() > 0.999
+    assert np.median(dot) > 0.99
+
+
+def test_estimate_normals_refuses_too_few_or_bad_points():
+    with pytest.raises(BuildError, match="at least 3"):
+        estimate_normals(np.zeros((2, 3)))
+    with pytest.raises(BuildError, match="NaN"):
+        estimate_normals(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [np.nan, 0, 0]]))
+
+
+# ---------------------------------------------------------------------------------------
+# Normalization
+
+
+@pytest.mark.parametrize("unit", [1e-4, 1.0, 1e4])
+def test_normalization_maps_to_unit_diagonal_and_back(unit, rng):
+    p = (rng.normal(size=(500, 3)) * [1.0, 2.0, 0.5] + [7.0, -3.0, 2.0]) * unit
+    norm = Normalization.from_points(p)
+    q = norm.forward(p)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    assert np.linalg.norm(hi - lo) == pytest.approx(1.0, rel=1e-12)
+    np.testing.assert_allclose(0.5 * (lo + hi), 0.0, atol=1e-12)
+    np.testing.assert_allclose(norm.inverse(q), p, rtol=1e-12, atol=1e-12 * unit)
+
+
+@pytest.mark.parametrize("unit", [1e-4, 1.0, 1e4])
+def test_inverse_quadrics_give_signed_distance_in_input_units(unit, rng):
+    center = np.array([10.0, 20.0, -5.0]) * unit
+    radius = 2.0 * unit
+    p, _ = _sphere_points(200, rng, center=center, radii=(radius,) * 3)
+    norm = Normalization.from_points(p)
+    # the exact sphere in normalised coordinates (a signed distance there) ...
+    Q_norm = Qm.sphere(norm.forward(center[None])[0], radius * norm.scale)
+    Q_in = norm.inverse_quadrics(Q_norm)
+    # ... is the same sphere in input units, with |∇C| = 1 on it
+    np.testing.assert_allclose(Q_in, Qm.sphere(center, radius), rtol=1e-9, atol=1e-9 * np.abs(Q_in).max())
+    x = center + rng.normal(size=(50, 3)) * radius
+    expected = np.linalg.norm(x - center, axis=1) - radius  # true signed distance
+    c = Qm.evaluate(Q_in, x)
+    near = np.abs(expected) < 0.05 * radius
+    assert np.allclose(c[near], expected[near], rtol=0.05, atol=1e-12 * unit)
+    # the defining identity C(p) = C'(s (p − c)) / s at arbitrary points, any quadric
+    Q_any = Qm.unpack(rng.normal(size=10))
+    np.testing.assert_allclose(
+        Qm.evaluate(norm.inverse_quadrics(Q_any), x),
+        Qm.evaluate(Q_any, norm.forward(x)) / norm.scale,
+        rtol=1e-8,
+        atol=1e-8 * np.abs(Qm.evaluate(Q_any, norm.forward(x))).max() / norm.scale,
+    )
+    np.testing.assert_allclose(norm.forward_quadrics(Q_in), Q_norm, rtol=1e-8, atol=1e-8 * np.abs(Q_norm).max())
+
+
+def test_normalization_refuses_a_single_point():
+    with pytest.raises(BuildError, match="zero size"):
+        Normalization.from_points(np.ones((5, 3)))
