@@ -205,9 +205,9 @@ def _summary(result) -> str:
     parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
     residual = getattr(result, "residual", None)
     if isinstance(residual, dict):
-        for key in ("rms", "value_rms", "mean"):
-            if key in residual:
-                parts.append(f"residual {key} {float(residual[key]):.3g}")
+        for key in ("rms_value_rel", "rms_value", "rms"):
+            if isinstance(residual.get(key), (int, float)):
+                parts.append(f"residual ({key}) {float(residual[key]):.3g}")
                 break
     elif residual is not None:
         parts.append(f"residual {float(residual):.3g}")

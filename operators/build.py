@@ -1,3 +1,546 @@
-"""(being written)"""
+"""``bpy.ops.tetraquad.build`` and ``bpy.ops.tetraquad.rebuild``: TetraQuads from a mesh
+or point-cloud object (the reconstruction of brief §5, driven from Blender).
 
-CLASSES: tuple = ()
+The input is the source object's *evaluated* mesh (modifiers applied) in object space;
+the new TetraQuad object gets the source's world matrix, so it sits where the source
+is.  A point cloud (a mesh without faces) uses its vertices and the POINT
+``FLOAT_VECTOR`` attribute ``tq_normal`` when present.  The parameters are the object's
+``tetraquad_build`` settings.
+
+In the UI the heavy stages (pytetwild holds the GIL, so a thread would freeze Blender)
+run in a child Python process (``sys.executable``, the parent's ``sys.path`` as
+``PYTHONPATH``) that loads the package's bpy-free core by path and exchanges ``.npz``
+files in a temporary folder.  A modal timer polls it and mirrors its progress into
+``WindowManager.tetraquad_progress`` / ``tetraquad_progress_text``; Esc kills it and
+leaves the scene as it was.  In background mode (``bpy.app.background``) the build runs
+synchronously in ``execute()``.  Both operators register an undo step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import bpy
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import storage
+from ..core.errors import TetraQuadError
+
+#: the package root (``__init__.py`` with no bpy import), loaded by path in the child
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+#: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
+ADDON_PACKAGE = __package__.rpartition(".")[0]
+NORMAL_ATTRIBUTE = "tq_normal"
+#: which entry of the core's residual dict is "the residual" (rms |C| ÷ diagonal first)
+RESIDUAL_KEYS = ("rms_value_rel", "rms_value", "rms")
+TIMER_SECONDS = 0.1
+
+#: the child process: load the package by path under a private name, run the core's job
+CHILD_SCRIPT = (
+    "import importlib, importlib.util, sys\n"
+    "root, name = sys.argv[1], '_tetraquads_build_job'\n"
+    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py', submodule_search_locations=[root])\n"
+    "pkg = importlib.util.module_from_spec(spec); sys.modules[name] = pkg; spec.loader.exec_module(pkg)\n"
+    "sys.exit(importlib.import_module(name + '.core.build').main(sys.argv[2:]))\n"
+)
+
+
+# ---------------------------------------------------------------------------------------
+# source geometry and parameters
+
+
+@dataclass
+class SourceGeometry:
+    """What the core needs from a source object, in its object space."""
+
+    vertices: NDArray[np.float64]
+    faces: NDArray[np.int64] | None  # None: a point cloud
+    normals: NDArray[np.float64] | None  # point clouds only (``tq_normal``)
+
+    @property
+    def is_point_cloud(self) -> bool:
+        return self.faces is None
+
+
+def source_problem(obj: bpy.types.Object | None) -> str | None:
+    """Why ``obj`` cannot be built from (None when it can); cheap, for ``poll``."""
+    if obj is None:
+        return "No active object: select a mesh or point cloud to build from"
+    if obj.type not in {"MESH", "POINTCLOUD"}:
+        return f"'{obj.name}' is a {obj.type.lower().replace('_', ' ')}, not a mesh or point cloud"
+    if storage.is_tetraquad(obj):
+        return f"'{obj.name}' is already a TetraQuad (use Rebuild)"
+    return None
+
+
+def read_source(context: bpy.types.Context, obj: bpy.types.Object) -> SourceGeometry:
+    """The evaluated geometry of ``obj`` (modifiers applied), object space."""
+    depsgraph = context.evaluated_depsgraph_get()
+    ob_eval = obj.evaluated_get(depsgraph)
+    if obj.type == "POINTCLOUD":
+        data = ob_eval.data
+        n = len(data.points)
+        if n == 0:
+            raise TetraQuadError(f"'{obj.name}' has no points")
+        co = np.empty(3 * n, dtype=np.float32)
+        data.attributes["position"].data.foreach_get("vector", co)
+        return SourceGeometry(co.reshape(n, 3).astype(np.float64), None, _point_normals(data.attributes, n))
+    mesh = ob_eval.to_mesh()
+    try:
+        n = len(mesh.vertices)
+        if n == 0:
+            raise TetraQuadError(f"'{obj.name}' has no vertices")
+        co = np.empty(3 * n, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        vertices = co.reshape(n, 3).astype(np.float64)
+        if len(mesh.polygons) == 0:
+            return SourceGeometry(vertices, None, _point_normals(mesh.attributes, n))
+        mesh.calc_loop_triangles()
+        tri = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri)
+        return SourceGeometry(vertices, tri.reshape(-1, 3).astype(np.int64), None)
+    finally:
+        ob_eval.to_mesh_clear()
+
+
+def _point_normals(attributes: Any, n: int) -> NDArray[np.float64] | None:
+    attr = attributes.get(NORMAL_ATTRIBUTE)
+    if attr is None or attr.domain != "POINT" or attr.data_type != "FLOAT_VECTOR":
+        return None
+    nrm = np.empty(3 * n, dtype=np.float32)
+    attr.data.foreach_get("vector", nrm)
+    return nrm.reshape(n, 3).astype(np.float64)
+
+
+def build_settings(obj: bpy.types.Object) -> dict[str, Any]:
+    """The object's build settings as the core's keyword arguments (method lower-case)."""
+    settings = getattr(obj, "tetraquad_build", None)
+    if settings is None:
+        return {}
+    values = settings.as_dict()
+    values["method"] = str(values.get("method", "LOCAL")).lower()
+    return values
+
+
+def build_params(settings: dict[str, Any]):
+    """``core.build.BuildParams`` from the settings (unknown keys are ignored)."""
+    from dataclasses import fields
+
+    from ..core.build import BuildParams
+
+    names = {f.name for f in fields(BuildParams)}
+    return BuildParams(**{k: v for k, v in settings.items() if k in names})
+
+
+# ---------------------------------------------------------------------------------------
+# results
+
+
+def result_metadata(result: Any, source_name: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """Metadata stored on the TetraQuad object: the core's, plus the source object, the
+    build settings, the residual (a number) and the build seconds."""
+    meta = dict(result.tetraquad.metadata or {})
+    meta[storage.SOURCE_KEY] = source_name
+    meta["build_settings"] = settings
+    details = getattr(result, "residual", None)
+    if isinstance(details, dict):
+        meta["residual_details"] = details
+    residual = _residual_value(details)
+    if residual is not None:
+        meta["residual"] = residual
+    else:
+        meta.pop("residual", None)
+    seconds = _seconds(result)
+    if seconds is not None:
+        meta["build_seconds"] = seconds
+    return meta
+
+
+def _residual_value(residual: Any) -> float | None:
+    if isinstance(residual, dict):
+        for key in RESIDUAL_KEYS:
+            if isinstance(residual.get(key), (int, float)):
+                return float(residual[key])
+        return None
+    if isinstance(residual, (int, float, np.floating)):
+        return float(residual)
+    return None
+
+
+def _seconds(result: Any) -> float | None:
+    seconds = getattr(result, "seconds", None)
+    if isinstance(seconds, (int, float)):
+        return float(seconds)
+    timings = getattr(result, "timings", None)
+    if isinstance(timings, dict) and timings:
+        return float(sum(v for v in timings.values() if isinstance(v, (int, float))))
+    return None
+
+
+def summary(tq: Any, meta: dict[str, Any]) -> str:
+    residual = meta.get("residual")
+    seconds = meta.get("build_seconds")
+    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
+    if isinstance(residual, (int, float)):
+        parts.append(f"residual {residual:.3g}")
+    if isinstance(seconds, (int, float)):
+        parts.append(f"{seconds:.1f} s")
+    return ", ".join(parts)
+
+
+def create_result_object(
+    context: bpy.types.Context, source: bpy.types.Object | None, tq: Any, meta: dict[str, Any], name: str
+) -> bpy.types.Object:
+    """New TetraQuad object next to ``source`` (its first collection, its world matrix),
+    with the source's build settings; it becomes the active, selected object."""
+    collection = source.users_collection[0] if source is not None and source.users_collection else context.scene.collection
+    obj = storage.create_tetraquad_object(collection, tq, name, matrix_world=source.matrix_world if source else None)
+    storage.set_metadata(obj, meta)
+    if source is not None and hasattr(obj, "tetraquad_build") and hasattr(source, "tetraquad_build"):
+        for key, value in source.tetraquad_build.as_dict().items():
+            setattr(obj.tetraquad_build, key, value)
+    for other in context.view_layer.objects:
+        if other.select_get():
+            other.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+    return obj
+
+
+def replace_tetraquad(obj: bpy.types.Object, tq: Any, meta: dict[str, Any]) -> None:
+    """Store ``tq`` in ``obj``'s mesh in place (object, name, matrix and settings kept)."""
+    storage.tetraquad_to_mesh(tq, mesh=obj.data)
+    storage.set_metadata(obj, meta)
+    obj.data.update()
+
+
+# ---------------------------------------------------------------------------------------
+# progress
+
+
+def set_progress(context: bpy.types.Context, fraction: float, text: str) -> None:
+    wm = context.window_manager
+    if hasattr(wm, "tetraquad_progress"):
+        wm.tetraquad_progress = float(min(max(fraction, 0.0), 1.0))
+        wm.tetraquad_progress_text = text
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None and not bpy.app.background:
+        workspace.status_text_set(f"TetraQuads: {text} ({fraction * 100:.0f} %) - Esc to cancel")
+    _redraw(context)
+
+
+def clear_progress(context: bpy.types.Context) -> None:
+    wm = context.window_manager
+    if hasattr(wm, "tetraquad_progress"):
+        wm.tetraquad_progress = -1.0
+        wm.tetraquad_progress_text = ""
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None and not bpy.app.background:
+        workspace.status_text_set(None)
+    _redraw(context)
+
+
+def _redraw(context: bpy.types.Context) -> None:
+    screen = getattr(context, "screen", None)
+    if screen is None:
+        return
+    for area in screen.areas:
+        if area.type in {"VIEW_3D", "PROPERTIES"}:
+            area.tag_redraw()
+
+
+def build_running(context: bpy.types.Context) -> bool:
+    return getattr(context.window_manager, "tetraquad_progress", -1.0) >= 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# the child process
+
+
+class BuildJob:
+    """One build in a child process: input written, process started, output read back."""
+
+    def __init__(self, geometry: SourceGeometry, settings: dict[str, Any]) -> None:
+        from ..core import build as core_build
+
+        self._core = core_build
+        self.folder = Path(tempfile.mkdtemp(prefix="build_", dir=_jobs_folder()))
+        self.input = self.folder / "input.npz"
+        self.output = self.folder / "output.npz"
+        self.log = self.folder / "progress.log"
+        self.errors = self.folder / "stderr.log"
+        core_build.write_job(self.input, geometry.vertices, geometry.faces, geometry.normals, build_params(settings))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - 1)))
+        with open(self.log, "wb") as out, open(self.errors, "wb") as err:
+            self.process = subprocess.Popen(
+                [sys.executable, "-c", CHILD_SCRIPT, str(PACKAGE_ROOT), str(self.input), str(self.output)],
+                stdout=out,
+                stderr=err,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                cwd=str(self.folder),
+            )
+
+    def progress(self) -> tuple[float, str] | None:
+        """The child's last progress line, as (fraction, stage)."""
+        try:
+            with open(self.log, "rb") as fh:
+                fh.seek(max(0, os.path.getsize(self.log) - 4096))
+                lines = fh.read().decode("utf-8", "replace").splitlines()
+        except OSError:
+            return None
+        for line in reversed(lines):
+            parsed = self._core.parse_progress_line(line)
+            if parsed is not None:
+                return parsed
+        return None
+
+    def poll(self) -> int | None:
+        return self.process.poll()
+
+    def result(self):
+        """The BuildResult of a finished child; TetraQuadError with its one-line message
+        when it failed."""
+        code = self.process.poll()
+        if code == 0 and self.output.is_file():
+            return self._core.read_job_result(self.output)
+        raise TetraQuadError(self._failure_message(code))
+
+    def _failure_message(self, code: int | None) -> str:
+        try:
+            text = self.errors.read_text("utf-8", "replace").strip().splitlines()
+        except OSError:
+            text = []
+        lines = [ln.strip() for ln in text if ln.strip() and not ln.startswith("EGL")]
+        message = lines[-1] if lines else f"the build process exited with status {code}"
+        for prefix in ("error: ", "Error: "):
+            if message.startswith(prefix):
+                message = message[len(prefix):]
+        return message
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def cleanup(self) -> None:
+        self.kill()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _jobs_folder() -> str | None:
+    """Where job folders go: the extension's user folder when installed, else the
+    system temporary folder."""
+    if ADDON_PACKAGE.startswith("bl_ext."):
+        try:
+            return bpy.utils.extension_path_user(ADDON_PACKAGE, path="jobs", create=True)
+        except (ValueError, RuntimeError, OSError):
+            return None
+    return None
+
+
+# ---------------------------------------------------------------------------------------
+# operators
+
+
+class _BuildBase:
+    """Shared synchronous / modal machinery of build and rebuild."""
+
+    _job: BuildJob | None = None
+    _timer: Any = None
+
+    # -- what differs between build and rebuild ---------------------------------------
+    def _source_and_settings(self, context):  # -> (source object, settings dict)
+        raise NotImplementedError
+
+    def _store(self, context, source, result, settings) -> str:
+        raise NotImplementedError
+
+    # -- synchronous path ---------------------------------------------------------------
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        from ..core import build as core_build
+
+        t0 = time.perf_counter()
+        try:
+            source, settings = self._source_and_settings(context)
+            geometry = read_source(context, source)
+            params = build_params(settings)
+
+            def progress(stage: str, fraction: float = 0.0) -> None:
+                set_progress(context, fraction, str(stage))
+
+            set_progress(context, 0.0, "starting")
+            if geometry.is_point_cloud:
+                result = core_build.build_from_points(geometry.vertices, geometry.normals, params, progress=progress)
+            else:
+                result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
+            if _seconds(result) is None:
+                result.seconds = time.perf_counter() - t0
+            message = self._store(context, source, result, settings)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        finally:
+            clear_progress(context)
+        self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+    # -- modal path ---------------------------------------------------------------------
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            source, settings = self._source_and_settings(context)
+            geometry = read_source(context, source)
+            self._source_name = source.name
+            self._settings = settings
+            self._job = BuildJob(geometry, settings)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        self._t0 = time.perf_counter()
+        set_progress(context, 0.0, "starting")
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(TIMER_SECONDS, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            self._finish(context)
+            self.report({"WARNING"}, "Build cancelled")
+            return {"CANCELLED"}
+        if event.type != "TIMER" or job is None:
+            return {"PASS_THROUGH"}
+        if job.poll() is None:
+            seen = job.progress()
+            if seen is not None:
+                set_progress(context, *seen)
+            return {"PASS_THROUGH"}
+        try:
+            result = job.result()
+            if _seconds(result) is None:
+                result.seconds = time.perf_counter() - self._t0
+            source = bpy.data.objects.get(self._source_name)
+            message = self._store(context, source, result, self._settings)
+        except TetraQuadError as exc:
+            self._finish(context)
+            self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        self._finish(context)
+        self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+    def cancel(self, context: bpy.types.Context) -> None:
+        self._finish(context)
+
+    def _finish(self, context: bpy.types.Context) -> None:
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if self._job is not None:
+            self._job.cleanup()
+            self._job = None
+        clear_progress(context)
+
+
+class TETRAQUAD_OT_build(_BuildBase, bpy.types.Operator):
+    """Fit TetraQuads to the active mesh or point cloud (modifiers applied); Esc cancels"""
+
+    bl_idname = "tetraquad.build"
+    bl_label = "Build TetraQuads"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        if build_running(context):
+            cls.poll_message_set("A TetraQuad build is already running")
+            return False
+        problem = source_problem(context.active_object)
+        if problem:
+            cls.poll_message_set(problem)
+            return False
+        return True
+
+    def _source_and_settings(self, context):
+        source = context.active_object
+        problem = source_problem(source)
+        if problem:
+            raise TetraQuadError(problem)
+        return source, build_settings(source)
+
+    def _store(self, context, source, result, settings) -> str:
+        name = f"{self._source_name_of(source)}_TetraQuad"
+        meta = result_metadata(result, self._source_name_of(source), settings)
+        obj = create_result_object(context, source, result.tetraquad, meta, name)
+        return f"Built '{obj.name}': {summary(result.tetraquad, meta)}"
+
+    def _source_name_of(self, source) -> str:
+        return source.name if source is not None else getattr(self, "_source_name", "TetraQuad")
+
+
+class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
+    """Rebuild the active TetraQuad from its source object with its current build settings"""
+
+    bl_idname = "tetraquad.rebuild"
+    bl_label = "Rebuild TetraQuads"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        problem = cls._problem(context)
+        if problem:
+            cls.poll_message_set(problem)
+            return False
+        return True
+
+    @staticmethod
+    def _problem(context: bpy.types.Context) -> str | None:
+        if build_running(context):
+            return "A TetraQuad build is already running"
+        obj = context.active_object
+        if obj is None or not storage.is_tetraquad(obj):
+            return "The active object is not a TetraQuad"
+        name = storage.source_object_name(obj)
+        if name is None:
+            return f"'{obj.name}' does not record the object it was built from"
+        source = bpy.data.objects.get(name)
+        if source is None:
+            return f"The source object '{name}' of '{obj.name}' no longer exists"
+        return source_problem(source)
+
+    def _source_and_settings(self, context):
+        problem = self._problem(context)
+        if problem:
+            raise TetraQuadError(problem)
+        target = context.active_object
+        self._target_name = target.name
+        return bpy.data.objects[storage.source_object_name(target)], build_settings(target)
+
+    def _store(self, context, source, result, settings) -> str:
+        target = bpy.data.objects.get(self._target_name)
+        if target is None or not storage.is_tetraquad(target):
+            raise TetraQuadError(f"the TetraQuad '{self._target_name}' was removed during the build")
+        source_name = source.name if source is not None else storage.source_object_name(target)
+        meta = result_metadata(result, source_name, settings)
+        replace_tetraquad(target, result.tetraquad, meta)
+        return f"Rebuilt '{target.name}': {summary(result.tetraquad, meta)}"
+
+
+CLASSES = (TETRAQUAD_OT_build, TETRAQUAD_OT_rebuild)
