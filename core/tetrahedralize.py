@@ -46,14 +46,10 @@ Progress = Callable[[str, float], None]
 TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
 #: red refinement.
-COARSE_EDGE = 0.12
-#: fTetWild's mean edge is a little below its ideal edge length and red refinement's
-#: mean edge a little below half its parent's: ask for this much more so the band's
-#: mean edge comes out near ``resolution``.
-EDGE_FACTOR = 1.15
+COARSE_EDGE = 0.15
 #: Tets of the final band per occupied h-voxel per unit of (2·band + 1), measured on
 #: spheres and the bunny; used to refuse over-budget requests before meshing.
-TETS_PER_VOXEL = 10.0
+TETS_PER_VOXEL = 7.5
 #: Largest hole radius (× diagonal) the band closure spans by default.
 DEFAULT_CLOSE = 0.05
 #: Threads for fTetWild (0 = all cores).
@@ -331,6 +327,36 @@ def tetrahedralize_box(
     return v, orient_tets(v, np.asarray(t, dtype=np.int64))
 
 
+def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
+    """Mean length of the distinct edges of a tet mesh."""
+    e = unique_edges(tets)
+    return float(np.linalg.norm(vertices[e[:, 1]] - vertices[e[:, 0]], axis=1).mean())
+
+
+def coarse_box_tets(
+    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """fTetWild tets covering [lower, upper] whose mean edge length is ``edge_length``.
+
+    fTetWild's mean edge strays from the requested ideal length (0.5–1.1× of it on
+    boxes), so a box ``pad`` times larger about the centre is meshed and the result
+    scaled by k = edge_length / (its mean edge); if the scaled mesh no longer covers
+    [lower, upper], the request is corrected by k and repeated."""
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    centre = 0.5 * (lower + upper)
+    half = 0.5 * (upper - lower) * pad + edge_length
+    ideal = float(edge_length)
+    for _ in range(4):
+        v, t = tetrahedralize_box(centre - half, centre + half, ideal)
+        k = edge_length / mean_edge_length(v, t)
+        vs = centre + k * (v - centre)
+        if (vs.min(axis=0) <= lower).all() and (vs.max(axis=0) >= upper).all():
+            return vs, t
+        ideal *= k
+    raise BuildError("pytetwild could not mesh the enclosing box at the requested resolution")
+
+
 def _tet_spheres(v: NDArray[np.float64], t: NDArray[np.int64]):
     """Centroids and the radius of the centroid-centred ball holding each tet."""
     corners = v[t]
@@ -518,14 +544,14 @@ def band_tets(
     report("band: distance field", 0.0)
     field = _VoxelField(q, r, R, voxel)
 
-    # coarse enclosing box from fTetWild
-    levels = max(0, int(math.floor(math.log2(COARSE_EDGE / h))))
-    coarse = EDGE_FACTOR * h * 2.0**levels
-    lo = q.min(axis=0) - (r + 2 * h)
-    hi = q.max(axis=0) + (r + 2 * h)
+    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L
+    levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
+    coarse = h * 2.0**levels
+    lo = q.min(axis=0) - (r + h)
+    hi = q.max(axis=0) + (r + h)
     report("band: tetrahedralizing the box (pytetwild)", 0.1)
     t0 = time.perf_counter()
-    v, t = tetrahedralize_box(lo, hi, coarse)
+    v, t = coarse_box_tets(lo, hi, coarse)
     t_tetwild = time.perf_counter() - t0
 
     nearest = _NearestSamples(q, 0.5 * h)
@@ -574,6 +600,7 @@ def band_tets(
             seconds=time.perf_counter() - t_start,
             levels=levels,
             coarse_edge=coarse,
+            mean_edge=mean_edge_length(v, t),
             estimate=estimate,
             tets=int(len(t)),
             vertices=int(len(v)),
