@@ -26,6 +26,7 @@ the image) and the ``view_matrix`` / ``projection_matrix`` used.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import os
 import sys
@@ -157,11 +158,29 @@ def _empty_scene():
     return bpy
 
 
+@contextlib.contextmanager
+def _quiet(fd: int):
+    """Silence a C-level stream (Blender's "Info: Saved ..." lines on stdout, the
+    harmless EGL lines Mesa prints on stderr while the GPU starts)."""
+    stream = sys.stdout if fd == 1 else sys.stderr
+    stream.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        stream.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
 def _ensure_gpu() -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     try:
-        ensure_gpu()
+        with _quiet(2):
+            ensure_gpu()
     except RuntimeError as exc:
         raise RuntimeError(f"cannot render: {exc}") from None
 
@@ -180,13 +199,9 @@ def _build_params(args: argparse.Namespace):
         "seed": args.seed,
         "max_tets": args.max_tets,
     }
-    if args.samples is not None and args.samples < 1:
-        raise BadInput(f"--samples must be positive, got {args.samples}")
-    if args.resolution is not None and not (0.0 < args.resolution < 1.0):
-        raise BadInput(f"--resolution must be in (0, 1) (edge length / bounding-box diagonal), got {args.resolution}")
-    if args.max_tets is not None and args.max_tets < 1:
-        raise BadInput(f"--max-tets must be positive, got {args.max_tets}")
-    return BuildParams(**{k: v for k, v in values.items() if v is not None})
+    params = BuildParams(**{k: v for k, v in values.items() if v is not None})
+    params.validate()  # one-line BuildError on a value out of range, before reading INPUT
+    return params
 
 
 def _run_build(vertices, faces, normals, params, label: str):
@@ -235,7 +250,8 @@ def _save_blend(path: Path, tq, name: str) -> None:
     obj = storage.create_tetraquad_object(bpy.context.scene.collection, tq, name)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+    with _quiet(1):
+        bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
 
 
 def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None):
@@ -302,7 +318,8 @@ def _blend_tetraquads(path: Path):
     if not path.is_file():
         raise BadInput(f"{path.name}: file not found")
     try:
-        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+        with _quiet(1):
+            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
     except RuntimeError as exc:
         raise BadInput(f"{path.name}: not a readable .blend file ({str(exc).strip().splitlines()[-1]})") from None
     objects = [o for o in bpy.context.scene.objects if storage.is_tetraquad(o) and o.visible_get()]

@@ -83,13 +83,11 @@ def sphere_depth(view, projection, width, height, center=CENTER, radius=RADIUS):
     return depth
 
 
-def uv_seam_box_obj(path: Path, lower, upper) -> None:
-    """A closed box as OBJ with texture coordinates: every face has its own UV corners,
-    so the faces share positions but not (position, uv) pairs, i.e. seams everywhere."""
-    box = trimesh.creation.box(bounds=np.array([lower, upper], dtype=float))
-    box = box.subdivide().subdivide()
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in box.vertices]
-    for k, face in enumerate(box.faces):
+def uv_seam_obj(path: Path, mesh: trimesh.Trimesh) -> None:
+    """``mesh`` as OBJ with texture coordinates: every face has its own UV corners, so
+    faces share positions but not (position, uv) pairs, i.e. UV seams everywhere."""
+    lines = [f"v {x:.12g} {y:.12g} {z:.12g}" for x, y, z in mesh.vertices]
+    for k, face in enumerate(mesh.faces):
         lines += [f"vt {0.1 * (k % 7):.3f} {0.1 * (k % 5):.3f}"] * 3
         a, b, c = face + 1
         t = 3 * k + 1
@@ -251,3 +249,131 @@ def test_info_prints_statistics(tmp_path):
     assert c_max < 1e-12  # the samples lie on the sphere
     assert_bad_input(run("info", tmp_path / "nope.npz"), "file not found")
     assert_bad_input(run("info", tmp_path), "info reads")
+
+
+# ---------------------------------------------------------------------------------------
+# build
+
+
+def test_build_all_outputs_in_input_coordinates(tmp_path):
+    # tiny units far from the origin, an OBJ with UV seams everywhere
+    center, radius = np.array([100.0, 50.0, -20.0]), 0.01
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    sphere.apply_translation(center)
+    obj_file = tmp_path / "ball.obj"
+    uv_seam_obj(obj_file, sphere)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = run(
+        "build", obj_file, "--tetraquad", out / "ball.npz", "--mesh", out / "ball.ply", "--blend", out / "ball.blend",
+        "--image", out / "ball.png", "--method", "local", *FAST,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["ball.blend", "ball.npz", "ball.ply", "ball.png"]
+    assert "tets" in proc.stdout and "%" in proc.stderr, "result on stdout, progress on stderr"
+    contents = load_npz(out / "ball.npz")
+    tq = contents.tetraquad
+    lo, hi = tq.bounds()
+    assert (lo <= sphere.bounds[0]).all() and (hi >= sphere.bounds[1]).all()
+    assert float(np.linalg.norm(hi - lo)) < 3 * float(np.linalg.norm(sphere.extents))
+    assert contents.samples is not None and len(contents.samples) == 3000
+    r = np.linalg.norm(contents.samples - center, axis=1)
+    assert r.max() <= radius * (1 + 1e-9) and r.min() > 0.98 * radius, "samples on the input, in its units"
+    assert tq.metadata["build_params"]["method"] == "local" and tq.metadata["build_params"]["seed"] == 1
+    inner, outer = tq.field(center + np.array([[0.92 * radius, 0, 0], [0, 1.08 * radius, 0]]))
+    assert inner < 0 < outer, "C < 0 inside, in the input's coordinates"
+    mesh = trimesh.load(out / "ball.ply", process=False)
+    d = np.abs(np.linalg.norm(np.asarray(mesh.vertices) - center, axis=1) - radius)
+    assert np.median(d) < 0.01 * radius and d.max() < 0.05 * radius
+    # the .blend reopens with the TetraQuad object, identical to the .npz
+    bpy.ops.wm.open_mainfile(filepath=str(out / "ball.blend"))
+    objects = [o for o in bpy.data.objects if storage.is_tetraquad(o)]
+    assert [o.name for o in objects] == ["ball_TetraQuad"]
+    stored = storage.object_to_tetraquad(objects[0])
+    np.testing.assert_array_equal(stored.vertices, tq.vertices)
+    np.testing.assert_array_equal(stored.tets, tq.tets)
+    np.testing.assert_array_equal(stored.quadrics, tq.quadrics)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    px = read_png(out / "ball.png")
+    assert px.shape[2] == 4 and (px[..., 3] > 0.5).mean() > 0.02 and px[0, 0, 3] == 0.0
+
+
+def test_build_point_cloud_as_blender_script(tmp_path):
+    rng = np.random.default_rng(1)
+    n = rng.normal(size=(3000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    p = 2.0 + 0.5 * n
+    xyz = tmp_path / "cloud.xyz"
+    np.savetxt(xyz, np.hstack([p, n]), fmt="%.9f")
+    proc = run_as_blender_script("build", xyz, "--tetraquad", tmp_path / "cloud.npz", "--resolution", "0.12")
+    assert proc.returncode == 0, proc.stderr
+    tq = load_npz(tmp_path / "cloud.npz").tetraquad
+    c = tq.field(np.array([[2.0, 2.0, 2.45], [2.0, 2.0, 2.55]]))  # inside / outside, in the band
+    assert c[0] < 0 < c[1]
+    on = 2.0 + 0.5 * n[:50]
+    assert np.abs(tq.field(on)).max() < 0.01
+
+
+def write_obj(path: Path, vertices, faces) -> None:
+    lines = [f"v {x} {y} {z}" for x, y, z in vertices] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_build_bad_inputs_exit_2_and_leave_nothing(tmp_path):
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    box = trimesh.creation.box()
+    write_obj(inputs / "nan.obj", np.where(np.arange(8)[:, None] == 3, np.nan, box.vertices), box.faces)
+    write_obj(inputs / "flat.obj", [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], [(0, 1, 2), (0, 2, 3)])
+    write_obj(inputs / "tri.obj", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1, 2)])
+    write_obj(inputs / "box.obj", box.vertices, box.faces)
+    (inputs / "junk.ply").write_bytes(bytes(range(256)) * 8)
+    (inputs / "empty.stl").write_bytes(b"")
+    (inputs / "notes.txt").write_text("these are not coordinates\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    outputs = ["--tetraquad", out / "r.npz", "--mesh", out / "r.ply", "--blend", out / "r.blend", "--image", out / "r.png"]
+    cases = [
+        ("missing.obj", [], "file not found"),
+        ("junk.ply", [], "junk.ply"),
+        ("empty.stl", [], "empty.stl"),
+        ("notes.txt", [], "notes.txt"),
+        ("nan.obj", [], "NaN"),
+        ("flat.obj", [], "flat"),
+        ("tri.obj", [], "single triangle"),
+        ("box.obj", ["--max-tets", "10"], "budget"),
+        ("box.obj", ["--resolution", "0.9"], "resolution"),
+        ("box.obj", ["--tetraquad", out / "r.txt"], ".npz"),
+    ]
+    for name, extra, match in cases:
+        args = ["build", inputs / name, *outputs, *FAST, *extra]
+        proc = run(*args)
+        assert_bad_input(proc, match)
+        assert list(out.iterdir()) == [], f"{name}: left {list(out.iterdir())}"
+    assert sorted(p.name for p in inputs.iterdir()) == sorted(
+        ["nan.obj", "flat.obj", "tri.obj", "box.obj", "junk.ply", "empty.stl", "notes.txt"]
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# demo
+
+
+def test_demo_writes_its_four_files(tmp_path):
+    outdir = tmp_path / "demo"
+    proc = run("demo", outdir)
+    assert proc.returncode == 0, proc.stderr
+    names = ["demo.blend", "demo.npz", "demo.png", "demo_mesh.ply"]
+    assert sorted(p.name for p in outdir.iterdir()) == names
+    for name in names:
+        assert str(outdir / name) in proc.stdout
+    tq = load_npz(outdir / "demo.npz").tetraquad
+    mesh = trimesh.load(outdir / "demo_mesh.ply", process=False)
+    assert mesh.is_watertight and abs(mesh.euler_number) == 0, "a torus: genus one"
+    px = read_png(outdir / "demo.png")
+    assert (px[..., 3] > 0.5).mean() > 0.03 and px[0, 0, 3] == 0.0
+    bpy.ops.wm.open_mainfile(filepath=str(outdir / "demo.blend"))
+    objects = [o for o in bpy.data.objects if storage.is_tetraquad(o)]
+    assert len(objects) == 1 and objects[0].data.attributes[storage.QUADRIC_ATTRIBUTE].data_type == "FLOAT4X4"
+    assert storage.object_to_tetraquad(objects[0]).n_tets == tq.n_tets
+    bpy.ops.wm.read_homefile(use_empty=True)
