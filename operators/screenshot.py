@@ -312,7 +312,11 @@ def _remove_camera(cam: bpy.types.Object) -> None:
 def _check_output_path(filepath: str) -> Path:
     if not filepath:
         raise TetraQuadError("no output file path set for the screenshot")
-    path = Path(bpy.path.abspath(filepath)).expanduser()
+    if filepath.startswith("//") and not bpy.data.filepath:
+        # '//' means "next to the .blend"; an unsaved file has none: use the temp folder
+        path = Path(tempfile.gettempdir()) / filepath[2:]
+    else:
+        path = Path(bpy.path.abspath(filepath)).expanduser()
     if path.suffix.lower() != ".png":
         path = path.with_name(path.name + ".png")
     if path.is_dir():

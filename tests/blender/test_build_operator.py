@@ -134,6 +134,18 @@ def test_read_source_point_cloud_and_mesh():
     g = build_op.read_source(bpy.context, quad)
     assert not g.is_point_cloud and g.faces.shape == (2, 3)  # the quad, triangulated
     assert set(g.faces.ravel()) == {0, 1, 2, 3}
+    # a Blender point-cloud object, with normals in the tq_normal attribute
+    bpy.ops.object.pointcloud_random_add()
+    pc = bpy.context.active_object
+    n = len(pc.data.points)
+    co = np.array([tuple(p.co) for p in pc.data.points])
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    pc.data.attributes.new(build_op.NORMAL_ATTRIBUTE, "FLOAT_VECTOR", "POINT").data.foreach_set("vector", normals.ravel())
+    assert build_op.source_problem(pc) is None
+    g = build_op.read_source(bpy.context, pc)
+    assert g.is_point_cloud and g.vertices.shape == (n, 3)
+    np.testing.assert_allclose(g.vertices, co, atol=1e-6)
+    np.testing.assert_allclose(g.normals, normals)
 
 
 def test_undo_returns_to_before_the_build():
@@ -162,7 +174,6 @@ def assert_fails(match):
     message = str(info.value).strip().splitlines()[0]
     assert len(message) < 300
     assert sorted(o.name for o in bpy.data.objects) == before and len(bpy.data.meshes) == meshes
-    assert bpy.context.window_manager.tetraquad_progress == -1.0
 
 
 def test_poll_reasons():
@@ -179,9 +190,21 @@ def test_poll_reasons():
     assert_fails("already a TetraQuad")
 
 
+def test_invoke_in_background_builds_synchronously_and_one_build_at_a_time():
+    ico_sphere("Ico")
+    wm = bpy.context.window_manager
+    wm.tetraquad_progress = 0.4  # a build is running
+    assert_fails("already running")
+    wm.tetraquad_progress = -1.0
+    assert bpy.ops.tetraquad.build("INVOKE_DEFAULT") == {"FINISHED"}
+    assert storage.is_tetraquad(bpy.data.objects["Ico_TetraQuad"])
+    assert wm.tetraquad_progress == -1.0 and wm.tetraquad_progress_text == ""
+
+
 def test_empty_mesh():
     mesh_object("Empty", [])
     assert_fails("'Empty' has no vertices")
+    assert bpy.context.window_manager.tetraquad_progress == -1.0
 
 
 def test_one_triangle():

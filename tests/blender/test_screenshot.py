@@ -125,6 +125,17 @@ def test_scene_settings_are_the_defaults(gpu_ready, tmp_path):
     assert (px[..., 3] > 0.5).any()
 
 
+def test_blend_relative_path_of_an_unsaved_file_goes_to_the_temp_folder(gpu_ready, tmp_path, monkeypatch, capfd):
+    import tempfile
+
+    sphere_object()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    assert bpy.data.filepath == ""
+    assert bpy.ops.tetraquad.render_screenshot(filepath="//rel.png", width=32, height=24) == {"FINISHED"}
+    assert (tmp_path / "rel.png").is_file()
+    assert str(tmp_path / "rel.png") in capfd.readouterr().out, "the report says where the file went"
+
+
 def test_composite_over_workbench_scene(gpu_ready, tmp_path):
     sphere_object()
     # a cube between the camera and the left part of the sphere, and one beside it
