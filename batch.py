@@ -562,8 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def script_arguments(argv: list[str]) -> list[str]:
     """The command's arguments: those after ``--`` inside Blender, else argv[1:]."""
-    if "bpy" in sys.modules and "--" in argv:
-        return argv[argv.index("--") + 1 :]
+    if "bpy" in sys.modules:  # blender [options] -P batch.py -- ARGS
+        return argv[argv.index("--") + 1 :] if "--" in argv else []
     return argv[1:]
 
 
@@ -578,6 +578,14 @@ def main(argv: list[str] | None = None) -> int:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"batch.py {args.command}: error: {message}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
+    except ModuleNotFoundError as exc:  # a dependency missing from this Python
+        print(
+            f"batch.py {args.command}: error: Python module '{exc.name}' is not installed for {sys.executable} "
+            "(install requirements.txt, or run inside a Blender that has the TetraQuads extension)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 1
 
 
 if __name__ == "__main__":

@@ -120,6 +120,8 @@ def test_help_documents_every_option():
 
 def test_usage_errors_exit_2_in_one_line(tmp_path):
     assert_bad_input(run(), "required")
+    assert_bad_input(run_as_blender_script(), "required")  # blender -b -P batch.py --
+    assert_bad_input(run_as_blender_script("info", tmp_path / "none.npz"), "file not found")
     assert_bad_input(run("build", str(tmp_path / "x.obj")), "--tetraquad")
     assert_bad_input(run("render", str(tmp_path / "x.npz"), "--image", str(tmp_path / "x.png"), "--resolution", "0", "5"), "positive")
     assert_bad_input(run("frobnicate"), "invalid choice")
