@@ -393,6 +393,8 @@ class _VoxelField:
         pad = R + 3 * voxel
         self.lower = q.min(axis=0) - pad
         self.voxel = voxel
+        #: |true distance − grid distance| ≤ slack (both ends move within their voxels)
+        self.slack = 2.0 * math.sqrt(3.0) * voxel
         dims = np.ceil((q.max(axis=0) + pad - self.lower) / voxel).astype(np.int64) + 1
         self.dims = dims
         occ = np.zeros(tuple(dims), dtype=bool)
@@ -426,14 +428,14 @@ class _VoxelField:
         """A lower bound of the distance from x to the nearest sample (clamping x onto the
         grid box never increases its distance to points inside it)."""
         idx, _ = self._index(x)
-        return self.to_samples[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - 2.0 * math.sqrt(3.0) * self.voxel
+        return self.to_samples[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - self.slack
 
     def closure_distance_lower_bound(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """A lower bound of the distance from x to the closure region (inf without one)."""
         if not self.closes:
             return np.full(len(x), np.inf)
         idx, _ = self._index(x)
-        return self.to_keep[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - 2.0 * math.sqrt(3.0) * self.voxel
+        return self.to_keep[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64) - self.slack
 
 
 class _NearestSamples:
@@ -451,6 +453,7 @@ class _NearestSamples:
         self.delta = float(delta)
         cells = np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)
         _, first = np.unique(cells, axis=0, return_index=True)
+        self.representatives = first
         self.exact = cKDTree(q, balanced_tree=False, compact_nodes=False)
         self.coarse = cKDTree(q[first], balanced_tree=False, compact_nodes=False)
 
@@ -470,10 +473,13 @@ class _NearestSamples:
             yes[ids] = d < rad[ids]
         return yes
 
-    def nearest(self, x: NDArray[np.float64]) -> NDArray[np.int64]:
-        """Index of the nearest sample (for points known to be near the samples)."""
-        _, i = self.exact.query(np.asarray(x, dtype=np.float64))
-        return np.asarray(i, dtype=np.int64)
+    def nearest(self, x: NDArray[np.float64], exact: bool = True) -> NDArray[np.int64]:
+        """Index of the nearest sample (for points known to be near the samples); with
+        ``exact=False`` a sample within δ of being the nearest (decimated tree)."""
+        x = np.asarray(x, dtype=np.float64)
+        if exact:
+            return np.asarray(self.exact.query(x)[1], dtype=np.int64)
+        return self.representatives[np.asarray(self.coarse.query(x)[1], dtype=np.int64)]
 
 
 def _budget_error(estimate: int, max_tets: int) -> BuildError:
@@ -554,15 +560,22 @@ def band_tets(
     v, t = coarse_box_tets(lo, hi, coarse)
     t_tetwild = time.perf_counter() - t0
 
-    nearest = _NearestSamples(q, 0.5 * h)
+    nearest = _NearestSamples(q, h)
     t_refine = time.perf_counter()
     for level in range(levels + 1):
         c, rho = _tet_spheres(v, t)
         last = level == levels
         if not last:
-            # conservative culling on the voxel distance field
-            keep = field.sample_distance_lower_bound(c) - rho < r + h
-            keep |= field.closure_distance_lower_bound(c) < rho + h
+            # keep tets that may hold band tets: a child's ball sticks out of the parent
+            # tet by at most its radius (≤ ρ/2 + slack); the voxel field decides where
+            # it is clear, k-d tree queries where it is not
+            reach = r + 0.6 * rho
+            lb = field.sample_distance_lower_bound(c) - rho
+            near = lb < reach
+            ub = lb + 2.0 * field.slack
+            unsure = near & (ub >= reach)
+            near[unsure] = nearest.within(c[unsure], (reach + rho)[unsure])
+            keep = near | (field.closure_distance_lower_bound(c) < rho + h)
             t = t[keep]
             predicted = 8 * len(t) * 8 ** (levels - level - 1)
             # the final cull keeps only the band: compare the next level's count instead
@@ -571,14 +584,20 @@ def band_tets(
             v, t, _ = red_refine(v, t)
             report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
         else:
-            in_band = nearest.within(c, r + rho)  # the tet's bounding ball comes within r of a sample
+            # the tet's bounding ball comes within r of a sample: decided on the voxel
+            # field where it is clear, by k-d tree queries where it is not
+            d_grid = field.sample_distance_lower_bound(c) + field.slack  # ≈ distance
+            sure_in = d_grid + field.slack - rho < r
+            maybe = ~sure_in & (d_grid - field.slack - rho < r)
+            in_band = sure_in.copy()
+            in_band[maybe] = nearest.within(c[maybe], (r + rho)[maybe])
             keep = in_band.copy()
             extra = ~in_band & field.contains(c)
             if extra.any():
                 if nrm is not None:
                     ids = np.flatnonzero(extra)
                     corners = v[t[ids]].reshape(-1, 3)
-                    ic = nearest.nearest(corners)
+                    ic = nearest.nearest(corners, exact=False)  # a sign estimate
                     s = np.einsum("ij,ij->i", corners - q[ic], nrm[ic]).reshape(-1, 4)
                     mixed = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
                     near = np.abs(s).min(axis=1) < r
