@@ -397,8 +397,13 @@ class _BuildBase:
             return {"CANCELLED"}
         finally:
             clear_progress(context)
-        self.report({"INFO"}, message)
+        self._report_result(message, result)
         return {"FINISHED"}
+
+    def _report_result(self, message: str, result: Any) -> None:
+        for warning in getattr(result, "warnings", None) or ():
+            self.report({"WARNING"}, " ".join(str(warning).split()))
+        self.report({"INFO"}, message)
 
     # -- modal path ---------------------------------------------------------------------
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
@@ -444,7 +449,7 @@ class _BuildBase:
             self.report({"ERROR"}, " ".join(str(exc).split()))
             return {"CANCELLED"}
         self._finish(context)
-        self.report({"INFO"}, message)
+        self._report_result(message, result)
         return {"FINISHED"}
 
     def cancel(self, context: bpy.types.Context) -> None:

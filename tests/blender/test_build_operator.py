@@ -126,6 +126,19 @@ def test_build_from_point_cloud_with_normals():
     assert abs(np.median(radii) - 0.8) < 0.03
 
 
+def test_point_cloud_without_normals_builds_with_a_warning(capfd):
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(3000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    mesh_object("Bare", 0.8 * p)
+    capfd.readouterr()
+    assert bpy.ops.tetraquad.build() == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert any(line.startswith("Warning:") and "normals" in line for line in out.splitlines()), out
+    radii, _tq = zero_set_radii(bpy.data.objects["Bare_TetraQuad"])
+    assert abs(np.median(radii) - 0.8) < 0.03
+
+
 def test_read_source_point_cloud_and_mesh():
     cloud = mesh_object("P", [(0, 0, 0), (1, 0, 0), (0, 1, 0)])
     g = build_op.read_source(bpy.context, cloud)
