@@ -79,17 +79,17 @@ class FitParams:
 
     method: str = "global"
     value_weight: float = 1.0
-    gradient_weight: float = 0.1
-    smoothness_weight: float = 0.01
+    gradient_weight: float = 0.02
+    smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     far_distance: float = 1.5
-    ridge: float = 1e-6
+    ridge: float = 1e-3
     distance_neighbours: int = 4
     refinement_steps: int = 0
     refine_fraction: float = 0.1
     refine_threshold: float = 0.02
-    max_iterations: int = 300
-    tolerance: float = 1e-8
+    max_iterations: int = 60
+    tolerance: float = 1e-6
     max_tets: int = 2_000_000
 
     def validate(self) -> None:
@@ -129,19 +129,79 @@ class FitResult:
 def basis(u: NDArray) -> NDArray[np.float64]:
     """ψ(u) (..., 10) with ψ·c = û unpack(c) ûᵀ."""
     x, y, z = u[..., 0], u[..., 1], u[..., 2]
-    one = np.ones_like(x)
-    return np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z, one], axis=-1)
+    out = np.empty(u.shape[:-1] + (10,))
+    out[..., 0] = x * x
+    out[..., 1] = y * y
+    out[..., 2] = z * z
+    out[..., 3] = 2 * x * y
+    out[..., 4] = 2 * x * z
+    out[..., 5] = 2 * y * z
+    out[..., 6] = 2 * x
+    out[..., 7] = 2 * y
+    out[..., 8] = 2 * z
+    out[..., 9] = 1.0
+    return out
 
 
 def basis_gradient(u: NDArray) -> NDArray[np.float64]:
     """∂ψ/∂u (..., 3, 10)."""
-    x, y, z = u[..., 0], u[..., 1], u[..., 2]
-    zero = np.zeros_like(x)
-    two = np.full_like(x, 2.0)
-    gx = [2 * x, zero, zero, 2 * y, 2 * z, zero, two, zero, zero, zero]
-    gy = [zero, 2 * y, zero, 2 * x, zero, 2 * z, zero, two, zero, zero]
-    gz = [zero, zero, 2 * z, zero, 2 * x, 2 * y, zero, zero, two, zero]
-    return np.stack([np.stack(gx, -1), np.stack(gy, -1), np.stack(gz, -1)], axis=-2)
+    x, y, z = 2 * u[..., 0], 2 * u[..., 1], 2 * u[..., 2]
+    out = np.zeros(u.shape[:-1] + (3, 10))
+    out[..., 0, 0], out[..., 0, 3], out[..., 0, 4], out[..., 0, 6] = x, y, z, 2.0
+    out[..., 1, 1], out[..., 1, 3], out[..., 1, 5], out[..., 1, 7] = y, x, z, 2.0
+    out[..., 2, 2], out[..., 2, 4], out[..., 2, 5], out[..., 2, 8] = z, x, y, 2.0
+    return out
+
+
+#: ψ_k = coefficient · u^exponent (packing order a..j).
+_PSI_EXP = np.array([[2, 0, 0], [0, 2, 0], [0, 0, 2], [1, 1, 0], [1, 0, 1], [0, 1, 1],
+                     [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]])
+_PSI_COEF = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 1.0])
+#: The 35 monomials u^α of degree ≤ 4, and the 4 of degree ≤ 1.
+_MONO4 = np.array([(a, b, c) for a in range(5) for b in range(5) for c in range(5) if a + b + c <= 4])
+_MONO1 = _MONO4[_MONO4.sum(axis=1) <= 1]
+
+
+def _moment_kernels() -> tuple[NDArray, NDArray, NDArray]:
+    """Constant tensors with ψψᵀ = Σ_α u^α K_val[α], Σ_d ∂_dψᵀ∂_dψ = Σ_α u^α K_grad[α] and
+    Σ_d ∂_dψ n_d = Σ_{β,d} u^β n_d K_rhs[β, d]: the local normal equations from moments."""
+    index = {tuple(e): i for i, e in enumerate(_MONO4)}
+    Kv = np.zeros((len(_MONO4), 10, 10))
+    Kg = np.zeros((len(_MONO4), 10, 10))
+    Kr = np.zeros((len(_MONO1), 3, 10))
+    index1 = {tuple(e): i for i, e in enumerate(_MONO1)}
+    for k in range(10):
+        for l in range(10):
+            Kv[index[tuple(_PSI_EXP[k] + _PSI_EXP[l])], k, l] += _PSI_COEF[k] * _PSI_COEF[l]
+            for d in range(3):
+                if _PSI_EXP[k, d] and _PSI_EXP[l, d]:
+                    e = _PSI_EXP[k] + _PSI_EXP[l]
+                    e = e.copy()
+                    e[d] -= 2
+                    Kg[index[tuple(e)], k, l] += (_PSI_COEF[k] * _PSI_EXP[k, d]) * (_PSI_COEF[l] * _PSI_EXP[l, d])
+        for d in range(3):
+            if _PSI_EXP[k, d]:
+                e = _PSI_EXP[k].copy()
+                e[d] -= 1
+                Kr[index1[tuple(e)], d, k] += _PSI_COEF[k] * _PSI_EXP[k, d]
+    return Kv, Kg, Kr
+
+
+_K_VAL, _K_GRAD, _K_RHS = _moment_kernels()
+
+
+def _monomials(u: NDArray, exponents: NDArray) -> NDArray[np.float64]:
+    """u^α for each exponent row α: (K,3) → (K, len(exponents))."""
+    deg = int(exponents.max()) + 1
+    pw = [[np.ones(len(u))] for _ in range(3)]
+    for axis in range(3):
+        for _ in range(1, deg):
+            pw[axis].append(pw[axis][-1] * u[:, axis])
+    out = np.empty((len(exponents), len(u)))
+    for k, (a, b, c) in enumerate(exponents):
+        np.multiply(pw[0][a], pw[1][b], out=out[k])
+        out[k] *= pw[2][c]
+    return out.T
 
 
 #: Hessian rows of ψ (6, 10): H_xx, H_yy, H_zz, √2·H_xy, √2·H_xz, √2·H_yz (Frobenius-consistent).
@@ -302,17 +362,16 @@ def _local_coefficients(
     n = len(v)
     corners = t[s.tet].ravel()  # (4P,)
     lam = s.lam.ravel()
-    pts = np.repeat(s.points, 4, axis=0)
+    u = (np.repeat(s.points, 4, axis=0) - v[corners]) / h[corners][:, None]
     nrm = np.repeat(s.normals, 4, axis=0)
-    hk = h[corners]
-    u = (pts - v[corners]) / hk[:, None]
-    psi = basis(u)
-    dpsi = basis_gradient(u)  # (4P,3,10)
-    A = params.value_weight * np.einsum("k,ki,kj->kij", lam, psi, psi)
-    A += params.gradient_weight * np.einsum("k,kdi,kdj->kij", lam, dpsi, dpsi)
-    b = params.gradient_weight * np.einsum("k,kdi,kd->ki", lam, dpsi, nrm)
-    N = _block_accumulate(corners, A, n)
-    r = _block_accumulate(corners, b, n)
+    # moments Σ λ u^α per vertex, then N_i = Σ_α m_iα (w_v K_val + w_g K_grad)[α]
+    S = sp.csr_matrix((lam, (corners, np.arange(len(corners)))), shape=(n, len(corners)))
+    m4 = np.asarray(S @ _monomials(u, _MONO4))
+    m1 = _monomials(u, _MONO1)
+    mr = np.asarray(S @ (m1[:, :, None] * nrm[:, None, :]).reshape(len(u), -1))
+    K = params.value_weight * _K_VAL + params.gradient_weight * _K_GRAD
+    N = (m4 @ K.reshape(len(_MONO4), 100)).reshape(n, 10, 10)
+    r = params.gradient_weight * (mr @ _K_RHS.reshape(-1, 10))
     ridge = max(params.ridge, 1e-14)
     N[:, np.arange(10), np.arange(10)] += ridge
     r += ridge * c0
@@ -335,88 +394,74 @@ def fit_local(
 # global fit
 
 
-def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, c0: NDArray, dist: NDArray,
+def _csr_rows(parts: list[tuple[NDArray, NDArray]], n_cols: int) -> sp.csr_matrix:
+    """Stack row groups (data (R,k), columns (R,k)), k entries per row, into one CSR matrix."""
+    data = np.concatenate([d.ravel() for d, _ in parts])
+    cols = np.concatenate([c.ravel() for _, c in parts])
+    nnz = np.concatenate([np.full(len(d), d.shape[1]) for d, _ in parts])
+    indptr = np.concatenate([[0], np.cumsum(nnz)])
+    return sp.csr_matrix((data, cols.astype(np.int32), indptr), shape=(len(nnz), n_cols))
+
+
+def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                    near: NDArray, params: FitParams):
-    """Sparse weighted rows A (R × 10N), right-hand side b, and block-Jacobi blocks (N,10,10)."""
+    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc)."""
     n = len(v)
     P = len(s.points)
     corners, value, grad = _sample_rows(v, t, h, s)
-    cols4 = (10 * corners[..., None] + np.arange(10)).reshape(P, 40)  # (P,40)
+    cols4 = (10 * corners[..., None] + np.arange(10)).reshape(P, 40)
     wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
-    data, rows, cols, rhs = [], [], [], []
-    # value rows
-    data.append((wv * value).reshape(P, 40).ravel())
-    rows.append(np.repeat(np.arange(P), 40))
-    cols.append(cols4.ravel())
-    rhs.append(np.zeros(P))
-    r0 = P
-    # gradient rows
-    data.append((wg * grad).reshape(P * 3, 40).ravel())
-    rows.append(r0 + np.repeat(np.arange(3 * P), 40))
-    cols.append(np.repeat(cols4, 3, axis=0).ravel())
-    rhs.append((wg * s.normals).ravel())
-    r0 += 3 * P
-    # blocks for the preconditioner
-    blocks = _block_accumulate(
-        corners.ravel(),
-        (params.value_weight * np.einsum("pki,pkj->pkij", value, value)
-         + params.gradient_weight * np.einsum("pdki,pdkj->pkij", grad, grad)).reshape(-1, 10, 10),
-        n,
-    )
+    parts = [((wv * value).reshape(P, 40), cols4),
+             ((wg * grad).reshape(P * 3, 40), np.repeat(cols4, 3, axis=0))]
+    rhs = [np.zeros(P), (wg * s.normals).ravel()]
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
     if params.smoothness_weight > 0:
         e = tet_edges(t)
         E = len(e)
         m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
         he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-        seg = np.empty((E, 10, 2, 10))
-        for side, sign in ((0, 1.0), (1, -1.0)):
+        ws = np.sqrt(params.smoothness_weight)
+        vg = np.empty((E, 4, 2, 10))
+        hess = np.empty((E, 6, 2))
+        for side, sign in ((0, ws), (1, -ws)):
             hi = h[e[:, side]]
             u = (m - v[e[:, side]]) / hi[:, None]
-            seg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
-            seg[:, 1:4, side] = sign * basis_gradient(u)
-            seg[:, 4:, side] = sign * (he / hi)[:, None, None] * _HESSIAN
-        ws = np.sqrt(params.smoothness_weight)
-        ecols = (10 * e[:, None, :, None] + np.arange(10)).repeat(10, axis=1)  # (E,10,2,10)
-        data.append((ws * seg).ravel())
-        rows.append(r0 + np.repeat(np.arange(10 * E), 20))
-        cols.append(ecols.ravel())
+            vg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
+            vg[:, 1:4, side] = sign * basis_gradient(u)
+            hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
+        ecols = 10 * e[:, None, :, None] + np.arange(10)  # (E,1,2,10)
+        parts.append((vg.reshape(E * 4, 20), np.broadcast_to(ecols, (E, 4, 2, 10)).reshape(E * 4, 20)))
+        hcols = 10 * e[:, None, :] + np.arange(6)[None, :, None]  # (E,6,2): coefficient a..f
+        parts.append((hess.reshape(E * 6, 2), hcols.reshape(E * 6, 2)))
         rhs.append(np.zeros(10 * E))
-        r0 += 10 * E
-        diag = params.smoothness_weight * np.einsum("erki,erkj->ekij", seg, seg)  # (E,2,10,10)
-        blocks += _block_accumulate(e.ravel(), diag.reshape(-1, 10, 10), n)
     # distance rows at vertices far from the data: C(v_i)/h_i = c_i[j] = d_i / h_i
     if params.distance_weight > 0:
         ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
         wd = np.sqrt(params.distance_weight) * ramp
-        data.append(wd)
-        rows.append(r0 + np.arange(n))
-        cols.append(10 * np.arange(n) + 9)
+        parts.append((wd[:, None], (10 * np.arange(n) + 9)[:, None]))
         rhs.append(wd * dist / h)
-        r0 += n
-        blocks[:, 9, 9] += wd**2
-    A = sp.csr_matrix(
-        (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, 10 * n)
-    )
-    A.eliminate_zeros()
-    b = np.concatenate(rhs)
-    ridge = max(params.ridge, 1e-14)
-    blocks[:, np.arange(10), np.arange(10)] += ridge
-    return A, b, blocks, ridge
+    return _csr_rows(parts, 10 * n), np.concatenate(rhs)
 
 
-def _solve_global(A, b, blocks, ridge, c0, x0, params: FitParams, progress: Progress | None = None):
-    """min |A c − b|² + ridge |c − c⁰|² by block-Jacobi preconditioned CG on the normal equations."""
-    n = len(blocks)
+def _solve_global(A, b, ridge: float, c0, x0, params: FitParams, progress: Progress | None = None):
+    """min |A c − b|² + ridge |c − c⁰|²: conjugate gradients on the normal equations
+    (AᵀA + ridge I) c = Aᵀb + ridge c⁰, assembled as 10×10-block sparse, preconditioned by
+    the inverses of its diagonal blocks."""
+    n = len(c0)
     At = A.T.tocsr()
-    inv = np.linalg.inv(blocks)
+    N = (At @ A).tobsr(blocksize=(10, 10))
+    block_row = np.repeat(np.arange(n), np.diff(N.indptr))
+    diagonal = np.flatnonzero(N.indices == block_row)
+    blocks = np.zeros((n, 10, 10))
+    blocks[block_row[diagonal]] = N.data[diagonal]
+    inv = np.linalg.inv(blocks + ridge * np.eye(10))
     rhs = At @ b + ridge * c0.ravel()
 
-    def op(x):
-        return At @ (A @ x) + ridge * x
-
     def prec(r):
-        return np.einsum("nij,nj->ni", inv, r.reshape(n, 10)).ravel()
+        return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
+
+    def op(x):
+        return N @ x + ridge * x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
@@ -452,29 +497,57 @@ def fit_global(
 
 
 def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress | None = None):
-    """One fit on a fixed mesh; returns (quadrics, info, per-tet residual)."""
+    """One fit on a fixed mesh; returns (quadrics, info incl. residual and stage seconds,
+    per-tet residual rms |C|/h + rms normal error)."""
+    clock = time.perf_counter
+    t0 = clock()
     h = vertex_scales(v, tet_edges(t), len(v))
     s = _locate(v, t, p, nrm)
     if len(s.points) == 0:
         raise BuildError("no surface sample lies inside the band of tetrahedra")
     c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours)
+    t1 = clock()
     c = _local_coefficients(v, t, h, s, c0, params)
-    info: dict[str, float] = {"outside_samples": s.outside}
+    t2 = clock()
+    info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     if method == "global":
-        A, b, blocks, ridge = _global_system(v, t, h, s, c0, dist, near, params)
-        c, it, rel = _solve_global(A, b, blocks, ridge, c0, c, params, progress)
-        info.update(iterations=it, relative_residual=rel)
+        A, b = _global_system(v, t, h, s, dist, near, params)
+        t3 = clock()
+        c, it, rel = _solve_global(A, b, max(params.ridge, 1e-14), c0, c, params, progress)
+        info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
     Q = to_quadrics(c, v, h)
-    # per-tet residual: rms of |C|/h plus rms normal error of the samples inside
+    t4 = clock()
     tq = TetraQuad(v, t, Q)
-    val = tq.field(s.points, s.tet) / h[t[s.tet]].mean(axis=1)
+    val = tq.field(s.points, s.tet)
     g = tq.gradient(s.points, s.tet)
-    nerr = np.linalg.norm(g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300) - s.normals, axis=1)
-    cnt = np.bincount(s.tet, minlength=len(t))
-    per_tet = np.sqrt(np.bincount(s.tet, val**2, minlength=len(t)) / np.maximum(cnt, 1)) + np.sqrt(
-        np.bincount(s.tet, nerr**2, minlength=len(t)) / np.maximum(cnt, 1)
+    gn = np.linalg.norm(g, axis=1)
+    nerr = np.linalg.norm(g / np.maximum(gn[:, None], 1e-300) - s.normals, axis=1)
+    cnt = np.maximum(np.bincount(s.tet, minlength=len(t)), 1)
+    hv = h[t[s.tet]].mean(axis=1)
+    per_tet = np.sqrt(np.bincount(s.tet, (val / hv) ** 2, minlength=len(t)) / cnt) + np.sqrt(
+        np.bincount(s.tet, nerr**2, minlength=len(t)) / cnt
     )
+    info.update(_residual_stats(val, nerr, gn, tq, s.outside))
+    info["seconds_residual"] = clock() - t4
     return Q, info, per_tet
+
+
+def _residual_stats(val, nerr, gn, tq: TetraQuad, outside: int) -> dict[str, float]:
+    lo, hi = tq.bounds()
+    diag = float(np.linalg.norm(hi - lo))
+    if len(val) == 0:
+        nan = float("nan")
+        return {"rms_value": nan, "max_value": nan, "rms_value_rel": nan, "rms_normal_error": nan,
+                "mean_gradient_norm": nan, "outside_samples": int(outside)}
+    rms = float(np.sqrt(np.mean(val**2)))
+    return {
+        "rms_value": rms,
+        "max_value": float(np.abs(val).max()),
+        "rms_value_rel": rms / diag,
+        "rms_normal_error": float(np.sqrt(np.mean(nerr**2))),
+        "mean_gradient_norm": float(gn.mean()),
+        "outside_samples": int(outside),
+    }
 
 
 # ---------------------------------------------------------------------------------------
@@ -489,24 +562,11 @@ def fit_residual(tq: TetraQuad, points: ArrayLike, normals: ArrayLike) -> dict[s
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     ids = tq.locate(p)
     ok = ids >= 0
-    lo, hi = tq.bounds()
-    diag = float(np.linalg.norm(hi - lo))
-    if not ok.any():
-        return {"rms_value": float("nan"), "max_value": float("nan"), "rms_value_rel": float("nan"),
-                "rms_normal_error": float("nan"), "mean_gradient_norm": float("nan"),
-                "outside_samples": int(len(p))}
     val = tq.field(p[ok], ids[ok])
     g = tq.gradient(p[ok], ids[ok])
     gn = np.linalg.norm(g, axis=1)
     nerr = np.linalg.norm(g / np.maximum(gn[:, None], 1e-300) - n[ok], axis=1)
-    return {
-        "rms_value": float(np.sqrt(np.mean(val**2))),
-        "max_value": float(np.abs(val).max()),
-        "rms_value_rel": float(np.sqrt(np.mean(val**2)) / diag),
-        "rms_normal_error": float(np.sqrt(np.mean(nerr**2))),
-        "mean_gradient_norm": float(gn.mean()),
-        "outside_samples": int((~ok).sum()),
-    }
+    return _residual_stats(val, nerr, gn, tq, int((~ok).sum()))
 
 
 def fit(
@@ -526,8 +586,7 @@ def fit(
                                      None if progress is None else
                                      (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))))
         timings["fit"] += time.perf_counter() - t0
-        res = fit_residual(TetraQuad(v, t, Q), p, nrm)
-        res.update({k: float(x) for k, x in info.items()})
+        res = {k: float(x) for k, x in info.items()}
         res.update(tets=int(len(t)), vertices=int(len(v)), step=step)
         history.append(res)
         if progress is not None:

@@ -1,0 +1,280 @@
+"""core.fit: least-squares quadrics on analytic shapes with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from tetraquads.core import fit as F
+from tetraquads.core import quadric as Qm
+from tetraquads.core.errors import BuildError
+from tetraquads.core.tetraquad import TetraQuad, tet_grid
+
+#: parameters under which an exactly representable field must be recovered exactly:
+#: data rows only (no prior pulling elsewhere), CG run to convergence
+EXACT = dict(ridge=0.0, distance_weight=0.0, smoothness_weight=0.01, max_iterations=3000, tolerance=1e-15)
+
+
+def sphere_samples(n, center=(0.0, 0.0, 0.0), radius=0.6, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.asarray(center) + radius * d, d
+
+
+def torus_samples(n, R=0.6, r=0.25, seed=0):
+    """Area-uniform samples of the torus (rejection on the tube angle) with normals."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while sum(len(o) for o in out) < n:
+        u, v, w = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 1, n)
+        keep = w < (R + r * np.cos(v)) / (R + r)
+        out.append(np.stack([u[keep], v[keep]], 1))
+    uv = np.concatenate(out)[:n]
+    u, v = uv[:, 0], uv[:, 1]
+    nrm = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], 1)
+    ring = np.stack([R * np.cos(u), R * np.sin(u), np.zeros_like(u)], 1)
+    return ring + r * nrm, nrm
+
+
+def torus_distance(p, R=0.6, r=0.25):
+    return np.hypot(np.hypot(p[:, 0], p[:, 1]) - R, p[:, 2]) - r
+
+
+def band(points, n=12, width=1.0, lower=-1.0, upper=1.0, jitter=0.15, seed=1):
+    """Stand-in band: the tets of a jittered Kuhn grid whose centroid is within ``width``
+    cells of a sample (compacted)."""
+    v, t = tet_grid([lower] * 3, [upper] * 3, n, jitter=jitter, seed=seed)
+    cell = (upper - lower) / n
+    d, _ = cKDTree(points).query(v[t].mean(axis=1))
+    t = t[d < width * cell]
+    used = np.unique(t)
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[t]
+
+
+def samples_per_vertex(v, t, points):
+    tq = TetraQuad(v, t, np.zeros((len(v), 4, 4)))
+    ids = tq.locate(points)
+    return np.bincount(t[ids[ids >= 0]].ravel(), minlength=len(v))
+
+
+# ---------------------------------------------------------------------------------------
+# the local-frame basis
+
+
+def test_basis_is_the_quadric_form_and_its_gradient(rng):
+    Q = Qm.unpack(rng.normal(size=10))
+    u = rng.normal(size=(50, 3))
+    np.testing.assert_allclose(F.basis(u) @ Qm.pack(Q), Qm.evaluate(Q, u), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(F.basis_gradient(u) @ Qm.pack(Q), Qm.gradient(Q, u), rtol=1e-12, atol=1e-12)
+
+
+def test_local_frames_round_trip_and_preserve_the_field(rng):
+    v = rng.normal(size=(20, 3))
+    h = rng.uniform(0.01, 2.0, 20)
+    c = rng.normal(size=(20, 10))
+    Q = F.to_quadrics(c, v, h)
+    np.testing.assert_allclose(F.from_quadrics(Q, v, h), c, rtol=1e-9, atol=1e-9)
+    p = rng.normal(size=(20, 3))
+    u = (p - v) / h[:, None]
+    np.testing.assert_allclose(Qm.evaluate(Q, p), h * np.einsum("nk,nk->n", F.basis(u), c), rtol=1e-9, atol=1e-9)
+
+
+def test_moment_kernels_reproduce_the_direct_normal_matrix(rng):
+    u = rng.normal(size=(30, 3))
+    nrm = rng.normal(size=(30, 3))
+    psi, dpsi = F.basis(u), F.basis_gradient(u)
+    m4 = F._monomials(u, F._MONO4)
+    direct_v = np.einsum("ki,kj->ij", psi, psi)
+    direct_g = np.einsum("kdi,kdj->ij", dpsi, dpsi)
+    direct_r = np.einsum("kdi,kd->i", dpsi, nrm)
+    np.testing.assert_allclose(np.einsum("ka,aij->ij", m4, F._K_VAL), direct_v, rtol=1e-10)
+    np.testing.assert_allclose(np.einsum("ka,aij->ij", m4, F._K_GRAD), direct_g, rtol=1e-10, atol=1e-10)
+    m1 = F._monomials(u, F._MONO1)
+    np.testing.assert_allclose(np.einsum("kb,kd,bdi->i", m1, nrm, F._K_RHS), direct_r, rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------
+# exact recovery
+
+
+@pytest.mark.parametrize("method", ["local", "global"])
+def test_sphere_is_recovered_to_machine_precision(method):
+    center, radius = (0.05, -0.1, 0.02), 0.6
+    p, n = sphere_samples(3000, center, radius)
+    v, t = band(p)
+    Qs = Qm.sphere(center, radius)
+    res = F.fit(v, t, p, n, F.FitParams(method=method, **EXACT))
+    # every vertex the samples determine carries the sphere's quadric (a local fit needs
+    # a dozen samples in the star to pin all 10 coefficients down well)
+    seen = samples_per_vertex(v, t, p) >= (12 if method == "local" else 1)
+    assert seen.mean() > 0.5
+    err = np.abs(res.quadrics[seen] - Qs).max()
+    assert err < (1e-7 if method == "local" else 1e-10), err
+    tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+    # C and ∇C at the samples are the sphere's (signed distance-like, |∇C| = 1)
+    assert np.abs(tq.field(p)).max() < 1e-10
+    np.testing.assert_allclose(tq.gradient(p), n, atol=1e-9)
+    assert res.residual["rms_value"] < 1e-11
+    assert res.residual["rms_normal_error"] < 1e-9
+
+
+def test_local_fit_uses_each_vertex_star_only():
+    """Two spheres far apart: each vertex's quadric is the sphere whose samples are in its star."""
+    p1, n1 = sphere_samples(2000, (-0.5, 0, 0), 0.3, seed=1)
+    p2, n2 = sphere_samples(2000, (0.5, 0, 0), 0.25, seed=2)
+    p, n = np.concatenate([p1, p2]), np.concatenate([n1, n2])
+    v, t = band(p, n=16)
+    Q = F.fit_local(v, t, p, n, F.FitParams(method="local", **EXACT))
+    seen = samples_per_vertex(v, t, p) >= 12
+    left = v[:, 0] < 0
+    assert np.abs(Q[seen & left] - Qm.sphere((-0.5, 0, 0), 0.3)).max() < 1e-7
+    assert np.abs(Q[seen & ~left] - Qm.sphere((0.5, 0, 0), 0.25)).max() < 1e-7
+
+
+def test_default_parameters_stay_close_on_the_sphere():
+    p, n = sphere_samples(3000)
+    v, t = band(p)
+    tq = TetraQuad(v, t, F.fit_global(v, t, p, n))
+    r = F.fit_residual(tq, p, n)
+    assert r["rms_value"] < 1e-3 * 0.6
+    assert r["rms_normal_error"] < 0.01
+    assert abs(r["mean_gradient_norm"] - 1.0) < 0.01
+
+
+def test_ellipsoid_zero_set_is_close():
+    """An ellipsoid's |∇| is not constant, so ∇C = n is only approximately met: the zero set
+    must still lie within 2e-3 (÷ its 1.6 diagonal) of the ellipsoid."""
+    from tetraquads.core.extract import extract_zero_set
+
+    radii = np.array([0.7, 0.45, 0.3])
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(6000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * radii
+    n = p / radii**2
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    v, t = band(p, n=14)
+    res = F.fit(v, t, p, n, F.FitParams(method="global"))
+    tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+    verts, faces = extract_zero_set(tq, subdivisions=2)
+    assert len(faces) > 100
+    E = Qm.ellipsoid((0, 0, 0), radii)
+    dist = np.abs(Qm.evaluate(E, verts)) / np.linalg.norm(Qm.gradient(E, verts), axis=1)
+    assert dist.max() < 2e-3 * np.linalg.norm(2 * radii)
+    assert abs(res.residual["mean_gradient_norm"] - 1.0) < 0.1
+
+
+@pytest.mark.parametrize("method,mean_tol,max_tol", [("global", 2e-3, 1e-2), ("local", 4e-3, 2e-2)])
+def test_torus_within_stated_error(method, mean_tol, max_tol):
+    """A torus (R = 0.6, r = 0.25) is not a quadric: on a 14³-cell band the zero set stays
+    within the stated distance of it (mean and max, ÷ the torus's 1.78 diagonal)."""
+    from tetraquads.core.extract import extract_zero_set
+
+    p, n = torus_samples(8000)
+    v, t = band(p, n=14)
+    res = F.fit(v, t, p, n, F.FitParams(method=method))
+    tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+    verts, faces = extract_zero_set(tq, subdivisions=2)
+    diag = np.linalg.norm([1.7, 1.7, 0.5])
+    d = np.abs(torus_distance(verts)) / diag
+    assert len(faces) > 100
+    assert d.mean() < mean_tol, d.mean()
+    assert d.max() < max_tol, d.max()
+    # and the field is signed-distance-like: negative inside the tube, positive outside
+    inside = np.array([[0.8, 0, 0], [0, -0.6, 0.2], [-0.4, 0.0, 0.0]])  # 0.05 inside
+    outside = np.array([[0.9, 0, 0], [0, 0.6, 0.3], [-0.3, 0.0, 0.0]])  # 0.05 outside
+    np.testing.assert_allclose(tq.field(inside), -0.05, atol=0.01)
+    np.testing.assert_allclose(tq.field(outside), 0.05, atol=0.01)
+
+
+def test_no_spurious_sheets_away_from_the_data():
+    """A wide band (2.5 cells) around a torus: every piece of the extracted zero set lies
+    near the torus, none in the empty parts of the band."""
+    from tetraquads.core.extract import extract_zero_set
+
+    p, n = torus_samples(6000, seed=4)
+    v, t = band(p, n=14, width=2.5)
+    res = F.fit(v, t, p, n, F.FitParams(method="global"))
+    tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+    verts, faces = extract_zero_set(tq, subdivisions=2)
+    cell = 2.0 / 14
+    d = np.abs(torus_distance(verts))
+    assert d.max() < 0.1 * cell, d.max()
+    # the field at band vertices far from the data has the sign of the true distance
+    true = torus_distance(res.vertices)
+    far = np.abs(true) > 1.5 * cell
+    assert far.sum() > 50
+    C = np.einsum("ni,nij,nj->n", Qm.homogeneous(res.vertices), res.quadrics, Qm.homogeneous(res.vertices))
+    assert (np.sign(C[far]) == np.sign(true[far])).all()
+
+
+def test_refinement_reduces_the_residual():
+    """A torus on a too-coarse band: each round of refinement lowers the residual."""
+    p, n = torus_samples(6000, seed=5)
+    v, t = band(p, n=8)
+    res = F.fit(v, t, p, n, F.FitParams(method="global", refinement_steps=2, refine_fraction=0.3, refine_threshold=0.0))
+    h = res.history
+    assert len(h) == 3
+    assert h[1]["tets"] > h[0]["tets"] and h[2]["tets"] > h[1]["tets"]
+    assert h[1]["rms_value"] < 0.9 * h[0]["rms_value"]
+    assert h[2]["rms_value"] < h[1]["rms_value"]
+    assert res.residual is h[-1]
+    # the refined mesh is a valid TetraQuad covering the same samples
+    tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+    assert res.residual["outside_samples"] == 0
+    assert np.isclose(tq.volumes().sum(), TetraQuad(v, t, np.zeros((len(v), 4, 4))).volumes().sum())
+
+
+def test_fit_residual_measures_independently():
+    p, n = sphere_samples(500)
+    v, t = band(p)
+    Q = np.broadcast_to(Qm.sphere((0, 0, 0), 0.5), (len(v), 4, 4)).copy()  # radius off by 0.1
+    r = F.fit_residual(TetraQuad(v, t, Q), p, n)
+    expected = (0.6**2 - 0.5**2) / (2 * 0.5)  # C of the r=0.5 sphere at |p| = 0.6
+    assert np.isclose(r["rms_value"], expected) and np.isclose(r["max_value"], expected)
+    assert r["rms_normal_error"] < 1e-12
+    assert np.isclose(r["mean_gradient_norm"], 0.6 / 0.5)
+    far = np.array([[5.0, 5.0, 5.0]])
+    assert F.fit_residual(TetraQuad(v, t, Q), far, far)["outside_samples"] == 1
+
+
+# ---------------------------------------------------------------------------------------
+# bad input
+
+
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        (dict(method="cubic"), "fit method must be 'local' or 'global'"),
+        (dict(gradient_weight=-1.0), "gradient_weight must be a finite number"),
+        (dict(ridge=float("nan")), "ridge must be a finite number"),
+        (dict(value_weight=0.0, gradient_weight=0.0), "cannot both be 0"),
+        (dict(refine_fraction=0.0), "refine_fraction must be in"),
+        (dict(refinement_steps=-1), "refinement_steps must be"),
+    ],
+)
+def test_bad_parameters_are_refused_in_one_line(change, message):
+    p, n = sphere_samples(200)
+    v, t = band(p)
+    with pytest.raises(BuildError, match=message) as exc:
+        F.fit(v, t, p, n, F.FitParams(**change))
+    assert "\n" not in str(exc.value)
+
+
+def test_bad_samples_are_refused():
+    p, n = sphere_samples(200)
+    v, t = band(p)
+    with pytest.raises(BuildError, match="no surface samples"):
+        F.fit(v, t, np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(BuildError, match="199 normals for 200 samples"):
+        F.fit(v, t, p, n[:-1])
+    bad = p.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(BuildError, match="NaN or infinite"):
+        F.fit(v, t, bad, n)
+    with pytest.raises(BuildError, match="no surface sample lies inside the band"):
+        F.fit(v, t, p + 10.0, n)
