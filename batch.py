@@ -2,9 +2,9 @@
 
     python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
                           [--image OUT.png] [--samples N] [--resolution F]
-                          [--method local|global] [--seed N] [--max-tets N]
+                          [--method local|global] [--seed N] [--max-tets N] [--up z|y]
     python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
-                           [--resolution W H] [--camera CAMERA.npz]
+                           [--resolution W H] [--camera CAMERA.npz] [--up z|y]
     python batch.py info FILE.npz
     python batch.py demo OUTDIR
 
@@ -254,18 +254,38 @@ def _save_blend(path: Path, tq, name: str) -> None:
         bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
 
 
-def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None):
+#: world → "Z up" rotation of a Y-up input ((x, y, z) ↦ (x, −z, y))
+Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+def auto_framing(lower, upper, aspect: float, up: str = "z"):
+    """(view, projection) framing the box [lower, upper] with ``core.camera.frame_bounds``;
+    with ``up='y'`` the box is framed as if rotated to Z up (for Y-up files such as most
+    OBJ and glTF), i.e. view = frame_bounds(R·box) · R."""
+    import numpy as np
+
+    from tetraquads.core.camera import frame_bounds
+
+    if up == "z":
+        return frame_bounds(lower, upper, aspect=aspect)
+    R = np.array(Y_UP_TO_Z_UP)
+    lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    rotated = corners @ R[:3, :3].T
+    view, projection = frame_bounds(rotated.min(axis=0), rotated.max(axis=0), aspect=aspect)
+    return view @ R, projection
+
+
+def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, up: str = "z"):
     """Render ``tq`` (auto-framed unless ``camera`` = (view, projection)) to ``path``;
     return (rgba, depth, view, projection)."""
     _blender()
     _ensure_gpu()
-    from tetraquads.core.camera import frame_bounds
     from tetraquads.operators.screenshot import write_png
     from tetraquads.shaders import draw
 
     if camera is None:
-        lo, hi = tq.bounds()
-        view, projection = frame_bounds(lo, hi, aspect=width / height)
+        view, projection = auto_framing(*tq.bounds(), width / height, up)
     else:
         view, projection = camera
     rgba, depth = draw.render_tetraquad(tq, view, projection, width, height)
@@ -293,7 +313,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         if blend_path is not None:
             _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
         if image_path is not None:
-            _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION)
+            _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
         written = outputs.commit()
     except BaseException:
         outputs.discard()
@@ -350,14 +370,14 @@ def cmd_render(args: argparse.Namespace) -> int:
 
             tq = load_npz(source).tetraquad
             _say(f"rendering {tq.n_tets} tets at {width}x{height}")
-            _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera)
+            _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
         else:
             objects = _blend_tetraquads(source)
             _ensure_gpu()
             from tetraquads.operators import screenshot
 
             if camera is None:
-                view, projection = screenshot.frame_objects(objects, width / height)
+                view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, args.up)
             else:
                 view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
@@ -531,6 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--resolution", type=float, metavar="F", help="tetrahedron edge length relative to the bounding-box diagonal (default: the core's)")
     b.add_argument("--method", choices=("local", "global"), help="least-squares fit: fast per-vertex 'local' or sparse 'global' (default: the core's)")
     b.add_argument("--seed", type=int, metavar="N", help="random seed of the sampling (default 0)")
+    b.add_argument("--up", choices=("z", "y"), default="z", help="up axis of INPUT for the --image framing (default z, Blender's; most OBJ/glTF files are y)")
     b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help="tetrahedron budget; the build fails rather than exceed it (default: the core's)")
     b.set_defaults(func=cmd_build)
 
@@ -544,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--depth", metavar="OUT.npz", help="also write depth (HxW float32 window depth, 1.0 = no surface, row 0 = top) with view_matrix and projection_matrix")
     r.add_argument("--resolution", type=_positive_int, nargs=2, metavar=("W", "H"), default=list(DEFAULT_RESOLUTION), help=f"image size in pixels (default {DEFAULT_RESOLUTION[0]} {DEFAULT_RESOLUTION[1]})")
     r.add_argument("--camera", metavar="CAMERA.npz", help="view_matrix and projection_matrix (4x4, column vectors, OpenGL clip space); default: frame the object automatically")
+    r.add_argument("--up", choices=("z", "y"), default="z", help="up axis for the automatic framing (default z, Blender's; y for Y-up data such as most OBJ/glTF)")
     r.set_defaults(func=cmd_render)
 
     i = sub.add_parser("info", help="print statistics of a TetraQuad .npz", description="Print vertices, tets, bounds, volume, field range, samples and metadata of FILE.")

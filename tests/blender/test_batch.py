@@ -180,6 +180,21 @@ def test_render_frames_automatically_without_camera(tmp_path):
     assert abs(rows.mean() - H / 2) < 3 and abs(cols.mean() - W / 2) < 3, "framed in the middle"
 
 
+def test_render_up_y_frames_y_up_data_upright(tmp_path):
+    npz = tmp_path / "s.npz"
+    sphere_npz(npz)
+    proc = run("render", npz, "--image", tmp_path / "y.png", "--depth", tmp_path / "y.npz", "--resolution", 40, 30, "--up", "y")
+    assert proc.returncode == 0, proc.stderr
+    with np.load(tmp_path / "y.npz") as z:
+        V, P, depth = z["view_matrix"], z["projection_matrix"], z["depth"]
+    clip = (P @ V @ np.array([[0, 0, 0, 1.0], [0, 0.5, 0, 1.0], [0, 0, 0.5, 1.0]]).T).T
+    ndc = clip[:, :2] / clip[:, 3:]
+    assert ndc[1, 1] - ndc[0, 1] > 0.1, "world +Y points up in the image"
+    assert abs(ndc[2, 0] - ndc[0, 0]) > abs(ndc[2, 1] - ndc[0, 1]), "world +Z is (mostly) horizontal"
+    assert np.allclose(ndc[0], 0.0, atol=1e-9), "the sphere's centre is framed in the middle"
+    assert (depth < 1.0).sum() > 50
+
+
 def test_render_blend_input_and_blender_script_form(tmp_path):
     # a .blend with a moved TetraQuad object, rendered through the -P form
     bpy.ops.wm.read_homefile(use_empty=True)
