@@ -395,6 +395,12 @@ class _BuildBase:
         except TetraQuadError as exc:
             self.report({"ERROR"}, " ".join(str(exc).split()))
             return {"CANCELLED"}
+        except Exception as exc:  # a bug or a library failure: one line here, details on the console
+            import traceback
+
+            traceback.print_exc()
+            self.report({"ERROR"}, f"Build failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
+            return {"CANCELLED"}
         finally:
             clear_progress(context)
         self._report_result(message, result)
