@@ -50,6 +50,8 @@ COARSE_EDGE = 0.15
 #: Tets of the final band per occupied h-voxel per unit of (2·band + 1), measured on
 #: spheres and the bunny; used to refuse over-budget requests before meshing.
 TETS_PER_VOXEL = 7.5
+#: Share of the last subdivision's children that the final cull keeps (measured ~0.5).
+SURVIVING_CHILDREN = 0.5
 #: Largest hole radius (× diagonal) the band closure spans by default.
 DEFAULT_CLOSE = 0.05
 #: Threads for fTetWild (0 = all cores).
@@ -349,7 +351,10 @@ def coarse_box_tets(
     ideal = float(edge_length)
     for _ in range(4):
         v, t = tetrahedralize_box(centre - half, centre + half, ideal)
-        k = edge_length / mean_edge_length(v, t)
+        # the mean edge where the band will be (fTetWild grades towards the box faces)
+        c = v[t].mean(axis=1)
+        inner = ((c >= lower) & (c <= upper)).all(axis=1)
+        k = edge_length / mean_edge_length(v, t[inner] if inner.sum() >= 8 else t)
         vs = centre + k * (v - centre)
         if (vs.min(axis=0) <= lower).all() and (vs.max(axis=0) >= upper).all():
             return vs, t
@@ -577,10 +582,11 @@ def band_tets(
             near[unsure] = nearest.within(c[unsure], (reach + rho)[unsure])
             keep = near | (field.closure_distance_lower_bound(c) < rho + h)
             t = t[keep]
-            predicted = 8 * len(t) * 8 ** (levels - level - 1)
-            # the final cull keeps only the band: compare the next level's count instead
-            if 8 * len(t) > 4 * max_tets:
-                raise _budget_error(int(predicted * 0.5), max_tets)
+            if level == levels - 1:
+                # about half of the last subdivision's children survive the final cull
+                predicted = int(SURVIVING_CHILDREN * 8 * len(t))
+                if predicted > max_tets:
+                    raise _budget_error(predicted, max_tets)
             v, t, _ = red_refine(v, t)
             report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
         else:
