@@ -89,6 +89,16 @@ def _pack_params(
     return out
 
 
+def crosses_near_plane(bounds: tuple[NDArray, NDArray], mvp: NDArray) -> bool:
+    """True when some point of the box (object space) lies in front of the near plane
+    (clip z < −w) or behind the eye: then some tetrahedron may need the near pass.
+    z + w is affine in the position, so the box corners decide."""
+    lo, hi = bounds
+    corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
+    clip = corners @ mvp.T
+    return bool(((clip[:, 2] + clip[:, 3] < 0) | (clip[:, 3] <= 0)).any())
+
+
 def _is_perspective(projection: NDArray) -> bool:
     return abs(projection[3, 3]) < 0.5
 
@@ -114,8 +124,7 @@ def draw(
     items = [it for it in items if it[0] is not None and it[0].n_drawn > 0]
     if not items:
         return
-    shader = program.tetra_shader()
-    batch = program.corner_batch(shader)
+    batch = program.corner_batch()
     vp = gpu.state.viewport_get()
     viewport = (float(vp[0]), float(vp[1]), float(vp[2] or viewport_size[0]), float(vp[3] or viewport_size[1]))
     depth_test = gpu.state.depth_test_get()
@@ -136,13 +145,18 @@ def draw(
                                  _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
             )
             data._ubo = ubo  # keep alive until the draw is flushed
-            shader.bind()
-            shader.uniform_float("mvp", _mathutils(MVP))
-            shader.uniform_block("params", ubo)
-            shader.uniform_sampler("positions", data.positions)
-            shader.uniform_sampler("quadrics", data.quadrics)
-            shader.uniform_sampler("tets", data.tets)
-            batch.draw_instanced(shader, instance_start=0, instance_count=data.n_drawn)
+            passes = (False, True) if crosses_near_plane(data.bounds, MVP) else (False,)
+            shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
+            exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
+            for near_pass in passes:
+                shader = program.tetra_shader(near_pass, shading, exact)
+                shader.bind()
+                shader.uniform_float("mvp", _mathutils(MVP))
+                shader.uniform_block("params", ubo)
+                shader.uniform_sampler("positions", data.positions)
+                shader.uniform_sampler("quadrics", data.quadrics)
+                shader.uniform_sampler("tets", data.tets)
+                batch.draw_instanced(shader, instance_start=0, instance_count=data.n_drawn)
             if settings.show_wireframe and not _debug:
                 wire.append((data, MV, settings))
         if wire:

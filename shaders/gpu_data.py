@@ -22,17 +22,18 @@ from numpy.typing import NDArray
 from ..core.errors import TetraQuadError
 from ..core.projection import may_contain_surface
 
-#: Width of the data textures (llvmpipe's maximum is 16384).
-TEXTURE_WIDTH = 4096
+#: Width of the data textures: a power of two (the shaders use shifts and masks;
+#: llvmpipe's maximum size is 16384).
+TEXTURE_WIDTH_LOG2 = 10
+TEXTURE_WIDTH = 1 << TEXTURE_WIDTH_LOG2
 #: Largest vertex count whose indices survive the float storage exactly.
 MAX_VERTICES = 1 << 24
 
 
 def texture_layout(n: int, width: int = TEXTURE_WIDTH) -> tuple[int, int]:
-    """(width, height) of a 2D texture holding n texels."""
+    """(width, height) of a 2D texture holding n texels, width fixed (a power of two)."""
     n = max(int(n), 1)
-    w = min(n, width)
-    return w, -(-n // w)
+    return width, -(-n // width)
 
 
 def _texture(texels: NDArray[np.float32]):
@@ -66,6 +67,8 @@ class GPUTetraQuad:
         self.n_drawn = int(len(tets))
         self.n_vertices = int(len(used))
         self._edges_src = (tq.vertices[used], local)
+        #: object-space bounding box of the uploaded vertices
+        self.bounds = (tq.vertices[used].min(axis=0), tq.vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
         self._edges = None
         self.nbytes = 0
         self.positions = self.quadrics = self.tets = None

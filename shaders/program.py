@@ -10,7 +10,11 @@ portable to Blender's Vulkan and Metal back ends:
 - vertex attribute ``corner_slot`` (0..11, the corner of the tetrahedron's triangles);
 - varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
   the exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl),
-  tetrahedron id and case flat (2 ints): 29 of llvmpipe's 128.
+  R_x, R_y, R_z of the exact gradient flat (30 floats), tetrahedron id and case flat
+  (2 ints): 61 of llvmpipe's 128.
+
+Two variants: the default draws the projected tetrahedra; ``NEAR_PASS`` draws those
+crossing the near plane (fragment-side ray/tet clipping, data fetched from textures).
 
 The shader is built on first use and cached (never at import or register time).
 """
@@ -48,19 +52,27 @@ def glsl_source(name: str) -> str:
     return (_HERE / name).read_text(encoding="utf-8")
 
 
-def tetra_shader():
-    """The cached GPUShader of the TetraQuad ray caster (built on first call)."""
-    shader = _cache.get("tetra")
+def tetra_shader(near_pass: bool = False, shading: str = "PHONG", exact_normal: bool = True):
+    """The cached GPUShader variant of the TetraQuad ray caster (built on first call).
+
+    ``near_pass`` selects the variant for tetrahedra crossing the near plane (ray/tet
+    clipping in the fragment stage); ``shading`` one of :data:`SHADING_IDS`;
+    ``exact_normal`` the exact gradient of C rather than the blended-quadric normal.
+    Variants are compile-time (llvmpipe pays for every instruction of a shader, taken
+    branch or not)."""
+    key = ("tetra", bool(near_pass), shading, bool(exact_normal))
+    shader = _cache.get(key)
     if shader is None:
-        shader = _build()
-        _cache["tetra"] = shader
+        shader = _build(bool(near_pass), SHADING_IDS[shading], bool(exact_normal))
+        _cache[key] = shader
     return shader
 
 
-def _build():
+def _build(near_pass: bool, shading: int, exact_normal: bool):
     import gpu
 
     from ..core.projection import AREA_EPSILON
+    from .gpu_data import TEXTURE_WIDTH_LOG2
 
     iface = gpu.types.GPUStageInterfaceInfo("tetraquad_interface")
     iface.smooth("VEC3", "v_p_in")
@@ -72,6 +84,11 @@ def _build():
     iface.smooth("VEC4", "v_q_out_1")
     iface.smooth("VEC2", "v_q_out_2")
     iface.smooth("FLOAT", "v_k_out")
+    if exact_normal and not near_pass:
+        for d in "xyz":
+            iface.flat("VEC4", f"v_r{d}_0")
+            iface.flat("VEC4", f"v_r{d}_1")
+            iface.flat("VEC2", f"v_r{d}_2")
     iface.flat("INT", "v_tet")
     iface.flat("INT", "v_case")
 
@@ -84,6 +101,11 @@ def _build():
     info.sampler(1, "FLOAT_2D", "quadrics")
     info.sampler(2, "FLOAT_2D", "tets")
     info.define("AREA_EPSILON", repr(float(AREA_EPSILON)))
+    info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
+    info.define("SHADING", str(shading))
+    info.define("EXACT_NORMAL", "1" if exact_normal else "0")
+    if near_pass:
+        info.define("NEAR_PASS")
     info.vertex_in(0, "FLOAT", "corner_slot")
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "frag_color")
@@ -94,7 +116,7 @@ def _build():
     return gpu.shader.create_from_info(info)
 
 
-def corner_batch(shader):
+def corner_batch():
     """The 12-vertex batch (attribute corner_slot = 0..11) drawn once per tetrahedron."""
     batch = _cache.get("corners")
     if batch is None:

@@ -19,28 +19,29 @@
 #define SHADING_FIELD 2
 #define SHADING_DEBUG 3
 
-ivec2 texel_of(int i, int width)
+/* Element i of a data texture: texel (i mod W, i div W), W = 2^TEXTURE_WIDTH_LOG2 (a
+ * power of two: no integer division, which is slow on llvmpipe). */
+ivec2 texel_of(int i)
 {
-  return ivec2(i % width, i / width);
+  return ivec2(i & ((1 << TEXTURE_WIDTH_LOG2) - 1), i >> TEXTURE_WIDTH_LOG2);
 }
 
 vec3 fetch_position(int v)
 {
-  return texelFetch(positions, texel_of(v, textureSize(positions, 0).x), 0).xyz;
+  return texelFetch(positions, texel_of(v), 0).xyz;
 }
 
 ivec4 fetch_tet(int m)
 {
-  return ivec4(texelFetch(tets, texel_of(m, textureSize(tets, 0).x), 0) + 0.5);
+  return ivec4(texelFetch(tets, texel_of(m), 0) + 0.5);
 }
 
 /* The 10 packed coefficients of vertex v's quadric as (a b c d), (e f g h), (i j). */
 void fetch_quadric(int v, out vec4 k0, out vec4 k1, out vec2 k2)
 {
-  int w = textureSize(quadrics, 0).x;
-  k0 = texelFetch(quadrics, texel_of(3 * v, w), 0);
-  k1 = texelFetch(quadrics, texel_of(3 * v + 1, w), 0);
-  k2 = texelFetch(quadrics, texel_of(3 * v + 2, w), 0).xy;
+  k0 = texelFetch(quadrics, texel_of(3 * v), 0);
+  k1 = texelFetch(quadrics, texel_of(3 * v + 1), 0);
+  k2 = texelFetch(quadrics, texel_of(3 * v + 2), 0).xy;
 }
 
 /* Q = [[a,d,e,g],[d,b,f,h],[e,f,c,i],[g,h,i,j]] (symmetric, so rows = columns). */

@@ -19,8 +19,10 @@
  * perspective-correct attributes only.  That form survives the rasteriser's clipping
  * at the screen edges, where llvmpipe's clipper interpolated the no_perspective form
  * wrongly (measured: a missed strip of roots along the image border).
- * Tetrahedra crossing the near plane (CASE_NEAR) emit instead a screen rectangle
- * bounding their part beyond the near plane, ray cast with ray/tet clipping.
+ * Also emits the flat R_x, R_y, R_z = Σ_i (∂λ_i/∂x_d) Q_i (constant per tet) of the
+ * exact gradient.  Tetrahedra crossing the near plane (CASE_NEAR) are skipped here and
+ * drawn by the NEAR_PASS variant, which emits a screen rectangle bounding their part
+ * beyond the near plane, ray cast with ray/tet clipping in the fragment stage.
  */
 
 vec4 unit_weight(int i)
@@ -45,6 +47,11 @@ void emit_nothing()
   v_q_out_1 = vec4(0.0);
   v_q_out_2 = vec2(0.0);
   v_k_out = 1.0;
+#if EXACT_NORMAL && !defined(NEAR_PASS)
+  v_rx_0 = v_ry_0 = v_rz_0 = vec4(0.0);
+  v_rx_1 = v_ry_1 = v_rz_1 = vec4(0.0);
+  v_rx_2 = v_ry_2 = v_rz_2 = vec2(0.0);
+#endif
 }
 
 void main()
@@ -65,7 +72,13 @@ void main()
   }
   v_tet = m;
 
-  if (near) {
+#ifdef NEAR_PASS
+  if (!near) {
+    emit_nothing();
+    v_case = CASE_DEGENERATE;
+    return;
+  }
+  {
     /* Screen rectangle of the tetrahedron clipped to the far side of the near plane:
      * its vertices beyond the plane plus the edges' crossings (z + w = 0). */
     vec2 lo = vec2(1e30), hi = vec2(-1e30);
@@ -98,6 +111,12 @@ void main()
       vec2 s = vec2((q == 1 || q == 2) ? hi.x : lo.x, (q >= 2) ? hi.y : lo.y);
       gl_Position = vec4(s, -1.0 + 1e-6, 1.0);
     }
+    return;
+  }
+#else
+  if (near) {
+    emit_nothing();
+    v_case = CASE_NEAR;
     return;
   }
 
@@ -214,6 +233,14 @@ void main()
 
   mat4 C = mat4(c[0], c[1], c[2], c[3]);
   mat4x3 P = mat4x3(V[0], V[1], V[2], V[3]);
+#if EXACT_NORMAL
+  /* ∇λ_i: rows of the inverse edge matrix (∇λ_0 = -Σ), for R_d = Σ_i (∂λ_i/∂x_d) Q_i */
+  mat3 G = transpose(inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0])));
+  mat4x3 grad_l = mat4x3(-(G[0] + G[1] + G[2]), G[0], G[1], G[2]);
+  vec4 rx0 = vec4(0.0), rx1 = vec4(0.0), ry0 = vec4(0.0), ry1 = vec4(0.0), rz0 = vec4(0.0),
+       rz1 = vec4(0.0);
+  vec2 rx2 = vec2(0.0), ry2 = vec2(0.0), rz2 = vec2(0.0);
+#endif
   vec4 qi0 = vec4(0.0), qi1 = vec4(0.0), qo0 = vec4(0.0), qo1 = vec4(0.0);
   vec2 qi2 = vec2(0.0), qo2 = vec2(0.0);
   for (int i = 0; i < 4; i++) {
@@ -226,7 +253,30 @@ void main()
     qo0 += w_out[i] * k0;
     qo1 += w_out[i] * k1;
     qo2 += w_out[i] * k2;
+#if EXACT_NORMAL
+    vec3 g = grad_l[i];
+    rx0 += g.x * k0;
+    rx1 += g.x * k1;
+    rx2 += g.x * k2;
+    ry0 += g.y * k0;
+    ry1 += g.y * k1;
+    ry2 += g.y * k2;
+    rz0 += g.z * k0;
+    rz1 += g.z * k1;
+    rz2 += g.z * k2;
+#endif
   }
+#if EXACT_NORMAL
+  v_rx_0 = rx0;
+  v_rx_1 = rx1;
+  v_rx_2 = rx2;
+  v_ry_0 = ry0;
+  v_ry_1 = ry1;
+  v_ry_2 = ry2;
+  v_rz_0 = rz0;
+  v_rz_1 = rz1;
+  v_rz_2 = rz2;
+#endif
   gl_Position = C * w_in;
   float w_o = dot(vec4(c[0].w, c[1].w, c[2].w, c[3].w), w_out);
   float iw = gl_Position.w / w_o; /* k = w_in / w_out */
@@ -240,4 +290,5 @@ void main()
   v_q_out_1 = qo1 * iw;
   v_q_out_2 = qo2 * iw;
   v_k_out = iw;
+#endif
 }

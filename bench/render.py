@@ -1,0 +1,176 @@
+"""Benchmark of the GPU ray caster (not a test): milliseconds per frame.
+
+    .venv/bin/python bench/render.py [--big] [--frames 7] [--sizes 512 1024]
+
+For TetraQuads of about 10k, 100k (and with --big 1M) tets (a sphere quadric on a
+jittered Kuhn grid) and a bunny-like surface (plane quadrics fitted to the Stanford
+bunny's nearest surface points on a tet grid; skipped when ../shared/data is absent),
+times the shared draw function offscreen at each size against drawing a triangle mesh of
+the same surface (its extracted zero set, core.extract) with Blender's builtin
+SMOOTH_COLOR shader, in the same process.  Each figure is the median of several frames;
+a frame is clear + draw + a one-pixel read back (which waits for the GPU).  Prints a table
+with the ratio and the GPU bytes per tetrahedron (over all tets; only tets that may hold
+the surface are uploaded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+
+
+def load_package():
+    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    return batch.load_package()
+
+
+def sphere_case(n: int):
+    from tetraquads.core import quadric as q
+    from tetraquads.core.tetraquad import constant_tetraquad
+
+    return constant_tetraquad(q.sphere((0.03, -0.02, 0.01), 0.7), n=n, jitter=0.2)
+
+
+def bunny_case(n: int):
+    """Plane quadrics through the nearest scan point (with its normal) at every vertex
+    of a tet grid around the bunny: a piecewise-blended signed-distance TetraQuad."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from tetraquads.core import quadric as q
+    from tetraquads.core.io import load_geometry
+    from tetraquads.core.tetraquad import TetraQuad, tet_grid
+
+    g = load_geometry(DATA / "stanford-bunny.obj")
+    mesh = trimesh.Trimesh(g.vertices, g.faces, process=False)
+    pts, face = trimesh.sample.sample_surface(mesh, 200_000, seed=1)
+    nrm = mesh.face_normals[face]
+    lo, hi = mesh.bounds
+    pad = 0.06 * (hi - lo).max()
+    v, t = tet_grid(lo - pad, hi + pad, n, jitter=0.15)
+    _, k = cKDTree(pts).query(v)
+    Q = np.zeros((len(v), 4, 4))
+    Q[:, :3, 3] = Q[:, 3, :3] = 0.5 * nrm[k]
+    Q[:, 3, 3] = -(nrm[k] * pts[k]).sum(1)
+    return TetraQuad.from_arrays(v, t, Q)
+
+
+def triangle_batch(tq, keep):
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+
+    from tetraquads.core.extract import extract_zero_set
+
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=keep)
+    shader = gpu.shader.from_builtin("SMOOTH_COLOR")
+    vn = np.zeros_like(verts)
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    for c in range(3):
+        np.add.at(vn, faces[:, c], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    col = np.concatenate([0.5 + 0.5 * vn, np.ones((len(vn), 1))], axis=1).astype(np.float32)
+    batch = batch_for_shader(shader, "TRIS", {"pos": verts.astype(np.float32), "color": col}, indices=faces.astype(np.int32))
+    return shader, batch, len(faces)
+
+
+def time_frames(fb, size, frames, draw_once):
+    times = []
+    for i in range(frames + 2):
+        t0 = time.perf_counter()
+        with fb.bind():
+            import gpu
+
+            gpu.state.viewport_set(0, 0, size, size)
+            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            draw_once()
+            fb.read_color(0, 0, 1, 1, 4, 0, "FLOAT")
+        if i >= 2:  # warm-up frames dropped
+            times.append(time.perf_counter() - t0)
+    return 1000.0 * statistics.median(times)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--big", action="store_true", help="include the ~1M-tet case (slow on llvmpipe)")
+    ap.add_argument("--frames", type=int, default=7)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
+    ap.add_argument("--no-cull", action="store_true", help="also time uploading every tet (no surface culling)")
+    args = ap.parse_args(argv)
+
+    import bpy  # noqa: F401
+
+    load_package()
+    import gpu
+
+    from tetraquads.core import camera
+    from tetraquads.core.projection import may_contain_surface
+    from tetraquads.shaders import draw as D
+    from tetraquads.shaders.gpu_data import upload
+    from tetraquads.shaders.gpu_init import ensure_gpu
+
+    ensure_gpu()
+    print(f"# {gpu.platform.backend_type_get()} {gpu.platform.renderer_get()} {gpu.platform.version_get()}")
+    cases = [("sphere 10k", lambda: sphere_case(12)), ("sphere 100k", lambda: sphere_case(26))]
+    if args.big:
+        cases.append(("sphere 1M", lambda: sphere_case(55)))
+    if (DATA / "stanford-bunny.obj").exists():
+        cases.append(("bunny-like", lambda: bunny_case(40)))
+    else:
+        print(f"# bunny skipped: {DATA / 'stanford-bunny.obj'} not found")
+
+    header = f"{'case':<14}{'tets':>9}{'drawn':>8}{'tris':>8}{'B/tet':>7}{'upload ms':>10}"
+    for s in args.sizes:
+        header += f"{f'TQ {s}² ms':>13}{f'mesh {s}² ms':>14}{'ratio':>7}"
+    print(header)
+    for label, make in cases:
+        tq = make()
+        variants = [(label, True)] + ([(label + " nocull", False)] if args.no_cull else [])
+        for name, cull in variants:
+            t0 = time.perf_counter()
+            data = upload(tq, cull=cull)
+            up_ms = 1000 * (time.perf_counter() - t0)
+            keep = may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
+            shader, tri_batch, n_tris = triangle_batch(tq, keep)
+            V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.75)
+            settings = D.DisplaySettings()
+            row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{data.bytes_per_tet:>7.1f}{up_ms:>10.0f}"
+            for size in args.sizes:
+                target = D.OffscreenTarget(size, size)
+
+                def draw_tq():
+                    D.draw([(data, np.eye(4), settings)], V, P, (size, size), to_framebuffer_space=False)
+
+                def draw_mesh():
+                    from mathutils import Matrix
+
+                    gpu.state.depth_test_set("LESS_EQUAL")
+                    gpu.state.depth_mask_set(True)
+                    with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
+                        gpu.matrix.load_matrix(Matrix(V.tolist()))
+                        gpu.matrix.load_projection_matrix(Matrix(P.tolist()))
+                        tri_batch.draw(shader)
+                    gpu.state.depth_test_set("NONE")
+                    gpu.state.depth_mask_set(False)
+
+                ms_tq = time_frames(target.framebuffer, size, args.frames, draw_tq)
+                ms_mesh = time_frames(target.framebuffer, size, args.frames, draw_mesh)
+                row += f"{ms_tq:>13.1f}{ms_mesh:>14.1f}{ms_tq / ms_mesh:>7.2f}"
+            print(row, flush=True)
+            data.free()
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    main(sys.argv[1:])
