@@ -528,7 +528,18 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _build_defaults() -> dict:
+    """Default build parameters of the core (for --help)."""
+    from dataclasses import fields
+
+    load_package()
+    from tetraquads.core.build import BuildParams
+
+    return {f.name: f.default for f in fields(BuildParams)}
+
+
 def build_parser() -> argparse.ArgumentParser:
+    defaults = _build_defaults()
     parser = _Parser(
         prog="batch.py",
         description="TetraQuads from the command line (python batch.py ... or blender -b -P batch.py -- ...).",
@@ -547,12 +558,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
-    b.add_argument("--samples", type=_positive_int, metavar="N", help="number of surface samples (default: the core's, 100000)")
-    b.add_argument("--resolution", type=float, metavar="F", help="tetrahedron edge length relative to the bounding-box diagonal (default: the core's)")
-    b.add_argument("--method", choices=("local", "global"), help="least-squares fit: fast per-vertex 'local' or sparse 'global' (default: the core's)")
-    b.add_argument("--seed", type=int, metavar="N", help="random seed of the sampling (default 0)")
+    b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")
+    b.add_argument("--resolution", type=float, metavar="F", help=f"tetrahedron edge length relative to the bounding-box diagonal, in (0, 0.5] (default {defaults['resolution']})")
+    b.add_argument("--method", choices=("local", "global"), help=f"least-squares fit: fast per-vertex 'local' or sparse 'global' (default {defaults['method']})")
+    b.add_argument("--seed", type=int, metavar="N", help=f"random seed of the sampling (default {defaults['seed']})")
     b.add_argument("--up", choices=("z", "y"), default="z", help="up axis of INPUT for the --image framing (default z, Blender's; most OBJ/glTF files are y)")
-    b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help="tetrahedron budget; the build fails rather than exceed it (default: the core's)")
+    b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help=f"tetrahedron budget; the build fails rather than exceed it (default {defaults['max_tets']})")
     b.set_defaults(func=cmd_build)
 
     r = sub.add_parser(
