@@ -149,7 +149,7 @@ def draw(
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
             for near_pass in passes:
-                shader = program.tetra_shader(near_pass, shading, exact)
+                shader = program.tetra_shader(near_pass, shading, exact, to_framebuffer_space)
                 shader.bind()
                 shader.uniform_float("mvp", _mathutils(MVP))
                 shader.uniform_block("params", ubo)

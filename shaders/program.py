@@ -52,23 +52,24 @@ def glsl_source(name: str) -> str:
     return (_HERE / name).read_text(encoding="utf-8")
 
 
-def tetra_shader(near_pass: bool = False, shading: str = "PHONG", exact_normal: bool = True):
+def tetra_shader(near_pass: bool = False, shading: str = "PHONG", exact_normal: bool = True, to_framebuffer: bool = False):
     """The cached GPUShader variant of the TetraQuad ray caster (built on first call).
 
     ``near_pass`` selects the variant for tetrahedra crossing the near plane (ray/tet
     clipping in the fragment stage); ``shading`` one of :data:`SHADING_IDS`;
-    ``exact_normal`` the exact gradient of C rather than the blended-quadric normal.
+    ``exact_normal`` the exact gradient of C rather than the blended-quadric normal;
+    ``to_framebuffer`` converts the colour with Blender's sRGB → framebuffer rule.
     Variants are compile-time (llvmpipe pays for every instruction of a shader, taken
     branch or not)."""
-    key = ("tetra", bool(near_pass), shading, bool(exact_normal))
+    key = ("tetra", bool(near_pass), shading, bool(exact_normal), bool(to_framebuffer))
     shader = _cache.get(key)
     if shader is None:
-        shader = _build(bool(near_pass), SHADING_IDS[shading], bool(exact_normal))
+        shader = _build(bool(near_pass), SHADING_IDS[shading], bool(exact_normal), bool(to_framebuffer))
         _cache[key] = shader
     return shader
 
 
-def _build(near_pass: bool, shading: int, exact_normal: bool):
+def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bool):
     import gpu
 
     from ..core.projection import AREA_EPSILON
@@ -104,6 +105,7 @@ def _build(near_pass: bool, shading: int, exact_normal: bool):
     info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
     info.define("SHADING", str(shading))
     info.define("EXACT_NORMAL", "1" if exact_normal else "0")
+    info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
     if near_pass:
         info.define("NEAR_PASS")
     info.vertex_in(0, "FLOAT", "corner_slot")

@@ -15,7 +15,7 @@
  * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD / DEBUG),
  * EXACT_NORMAL (exact ∇C or the blended-quadric normal), NEAR_PASS.
  * Emits: frag_color (Phong with a headlight / normal / field heat map; through
- * srgb_to_framebuffer_space when params.flags.x), gl_FragDepth of the hit
+ * srgb_to_framebuffer_space when compiled with TO_FRAMEBUFFER), gl_FragDepth of the hit
  * point; discards where F has no root.
  */
 
@@ -30,9 +30,7 @@ float cubic_slope(vec4 F, float t)
 }
 
 /* The root of F nearest the viewer: the largest t in [0, 1] where F changes sign ("> 0"
- * against "<= 0", as the CPU reference).  Returns false when there is none.  llvmpipe
- * runs every instruction for every pixel of a SIMD block unless the whole block has
- * been discarded, so main() discards as soon as possible (Bernstein test, bracket). */
+ * against "<= 0", as the CPU reference).  Returns false when there is none. */
 bool bracket_first_root(vec4 F, out float lo, out float hi, out bool s_hi)
 {
   /* critical points r_lo <= r_hi of F'(t) = F1 + 2 F2 t + 3 F3 t^2, clamped to [0, 1]:
@@ -64,28 +62,23 @@ bool bracket_first_root(vec4 F, out float lo, out float hi, out bool s_hi)
   return (s1 != sb) || (sb != sc) || (sc != s0);
 }
 
-/* Bisection of the bracket, then Newton from its secant point, kept in the bracket.
- * One loop whose trip count is 0 for dead pixels: llvmpipe leaves a loop as soon as no
- * pixel of the block is still in it, but runs both sides of every if. */
+/* Bisection of the bracket, then Newton from its secant point, kept in the bracket
+ * (trip counts 0 for dead pixels, so GPUs with real branching skip the loops). */
 float refine_root(vec4 F, float lo, float hi, bool s_hi, int bisections, int newtons, bool live)
 {
-  int steps = live ? bisections + newtons : 0;
-  float t = 0.5 * (lo + hi);
-  for (int i = 0; i < steps; i++) {
-    if (i < bisections) {
-      float mid = 0.5 * (lo + hi);
-      bool upper = (cubic(F, mid) > 0.0) == s_hi;
-      hi = upper ? mid : hi;
-      lo = upper ? lo : mid;
-      if (i + 1 == bisections) {
-        float f_lo = cubic(F, lo), f_hi = cubic(F, hi);
-        t = (f_lo != f_hi) ? clamp(lo + (hi - lo) * f_lo / (f_lo - f_hi), lo, hi) : 0.5 * (lo + hi);
-      }
-    }
-    else {
-      float slope = cubic_slope(F, t);
-      t = (slope != 0.0) ? clamp(t - cubic(F, t) / slope, lo, hi) : t;
-    }
+  int n_bisect = live ? bisections : 0;
+  for (int i = 0; i < n_bisect; i++) {
+    float mid = 0.5 * (lo + hi);
+    bool upper = (cubic(F, mid) > 0.0) == s_hi;
+    hi = upper ? mid : hi;
+    lo = upper ? lo : mid;
+  }
+  float f_lo = cubic(F, lo), f_hi = cubic(F, hi);
+  float t = (f_lo != f_hi) ? clamp(lo + (hi - lo) * f_lo / (f_lo - f_hi), lo, hi) : 0.5 * (lo + hi);
+  int n_newton = live ? newtons : 0;
+  for (int i = 0; i < n_newton; i++) {
+    float slope = cubic_slope(F, t);
+    t = (slope != 0.0) ? clamp(t - cubic(F, t) / slope, lo, hi) : t;
   }
   return t;
 }
@@ -146,11 +139,15 @@ vec4 shade(vec3 p, float t, mat4 Q_in, mat4 Q_out, mat4 Rx, mat4 Ry, mat4 Rz)
 #  endif
   /* Phong with a headlight: the light sits at the eye */
   float diffuse = max(dot(n, to_eye), 0.0);
-  float specular = pow(diffuse, 48.0);
+  float d3 = diffuse * diffuse * diffuse, d6 = d3 * d3, d12 = d6 * d6, d24 = d12 * d12;
+  float specular = d24 * d24; /* diffuse^48 */
   vec3 rgb = base * (0.18 + 0.82 * diffuse) + vec3(0.25 * specular);
 #endif
   vec4 color = vec4(clamp(rgb, 0.0, 1.0), params.color.a);
-  return (params.flags.x != 0) ? srgb_to_framebuffer_space(color) : color;
+#if TO_FRAMEBUFFER
+  color = srgb_to_framebuffer_space(color);
+#endif
+  return color;
 }
 
 void main()
@@ -229,8 +226,9 @@ void main()
                 dot(d, Q_out * d) + 2.0 * dot(d, Db),
                 dot(d, D * d));
   /* Bernstein coefficients of F on [0, 1]: all of one sign -> no root (most fragments).
-   * The rest runs inside `if (live)`: llvmpipe skips a branch only when every pixel
-   * of its SIMD block has left it, and a discard alone does not stop a block. */
+   * GPUs skip the rest for such pixels.  llvmpipe (Mesa 22.3, measured) runs every
+   * instruction for every fragment, discards, ifs and loops included, so on it the
+   * cost is the shader's length times the fragments: keep the shader short. */
   vec4 Bz = vec4(F.x, F.x + F.y / 3.0, F.x + (2.0 * F.y + F.z) / 3.0, F.x + F.y + F.z + F.w);
   bool live = !(all(greaterThan(Bz, vec4(0.0))) || all(lessThan(Bz, vec4(0.0))));
   float lo = 0.0, hi = 1.0;

@@ -91,6 +91,8 @@ CAMERAS = {
     # cross the near plane
     "inside_box": lambda: (camera.look_at((0.0, -0.75, 0.1), (0.3, 0.2, 0.1)), camera.perspective(np.radians(70), 1.0, 0.05, 5.0)),
     "inside_box_corner": lambda: (camera.look_at((0.92, -0.9, 0.55), (0, 0, 0)), camera.perspective(np.radians(70), 1.0, 0.05, 5.0)),
+    # orthographic, the near plane cutting through the surface
+    "ortho_cut": lambda: (camera.look_at((0.2, -3.0, 0.3), (0, 0, 0)), camera.orthographic(1.1, 1.0, 2.9, 6.0)),
     # inside the surface itself: the rays leave it
     "inside_surface": lambda: (camera.look_at((0.0, 0.0, 0.0), (1.0, 0.3, 0.2)), camera.perspective(np.radians(60), 1.0, 0.02, 5.0)),
 }
