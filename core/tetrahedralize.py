@@ -5,19 +5,29 @@ The TetraQuad surface must cross tetrahedron *interiors*, so the input surface i
 given to the mesher.  :func:`band_tets` instead
 
 1. normalises the samples to a box of unit diagonal (:class:`core.sampling.Normalization`);
-2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* ideal edge
-   length H₀ = h·2^L (h = ``resolution``) — fTetWild's time grows quickly with the number
-   of tets it makes, so it only ever sees 12 triangles and makes a few thousand tets;
+2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* edge length
+   H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
+   quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
+   a few thousand tets (~1 s).  Its mean edge strays from the requested length, so the
+   mesh of a slightly larger box is scaled to a mean edge of exactly H₀;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
-   by construction — culling, before each subdivision, the tets that cannot hold band
-   tets (lower bound of the distance to the samples, |c_T − p| − ρ_T, too large);
-4. keeps the *band*: tets whose bounding sphere comes within ``band`` × h of a sample,
-   plus the *closure* of the band — the morphological closing of {d < r} with a ball,
-   computed on a voxel grid with Euclidean distance transforms — so holes in the input
-   (the bunny's base) stay spanned by tets and the fit can close them.  With normals,
-   closure tets that cannot hold the surface (every corner on the same side of the
-   nearest sample's tangent plane, farther than r from it: concave crevices) are culled.
+   by construction and halves the mean edge — culling, before each subdivision, the
+   tets that cannot hold band tets (distance from the centroid c_T to the samples minus
+   the radius ρ_T of the tet's centroid ball too large);
+4. keeps the *band*: tets whose centroid ball comes within r = ``band`` × h of a sample
+   (so a tet holding a sample is always kept), plus the *closure* of the band — the
+   morphological closing of {d < r} with a ball of radius R − r, computed on a voxel grid
+   with Euclidean distance transforms (scipy.ndimage) — so holes in the input (the
+   bunny's base) stay spanned by tets and the fit can close them.  A hole of radius a
+   is spanned when a² < 2Rr − r²; R follows from ``close``, the largest hole radius
+   (÷ diagonal) to span.  The closing also fills narrow crevices and thin interiors;
+   those tets carry no samples.
+
+Measured on the bunny, 100k samples, this machine (2 shared cores): resolution 0.03 →
+40k tets / 8.6k vertices in ~1.7 s (fTetWild ~1 s); 0.02 → 90k / 19k in ~2.8 s;
+0.015 → 165k / 35k in ~4 s.  Asking fTetWild for the fine mesh directly takes 6 s at
+0.03 for the whole box before any culling.
 
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
@@ -512,7 +522,7 @@ def band_tets(
     """Tets of a band around the samples whose interiors the surface crosses.
 
     points (S,3): surface samples, any units; normals (S,3) optional: their unit normals
-    (used to cull closure tets that cannot hold the surface).  resolution: target edge
+    (checked; the band itself is defined by distances only).  resolution: target edge
     length ÷ bounding-box diagonal.  band: keep tets whose bounding ball comes within
     band × resolution of a sample.  close: radius (÷ diagonal) of the largest hole in the
     samples that the band must still span.  max_tets: BuildError (naming the budget and
@@ -598,17 +608,7 @@ def band_tets(
             in_band = sure_in.copy()
             in_band[maybe] = nearest.within(c[maybe], (r + rho)[maybe])
             keep = in_band.copy()
-            extra = ~in_band & field.contains(c)
-            if extra.any():
-                if nrm is not None:
-                    ids = np.flatnonzero(extra)
-                    corners = v[t[ids]].reshape(-1, 3)
-                    ic = nearest.nearest(corners, exact=False)  # a sign estimate
-                    s = np.einsum("ij,ij->i", corners - q[ic], nrm[ic]).reshape(-1, 4)
-                    mixed = (s.min(axis=1) < 0) & (s.max(axis=1) > 0)
-                    near = np.abs(s).min(axis=1) < r
-                    extra[ids] = mixed | near
-                keep |= extra
+            keep |= field.contains(c)
             t = t[keep]
     if len(t) > max_tets:
         raise _budget_error(len(t), max_tets)
