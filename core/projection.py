@@ -225,22 +225,15 @@ def corner_attributes(tq, projection: Projection, tet_ids: ArrayLike | None = No
 def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> NDArray[np.float64]:
     """(M, 4, 4, 4) symmetric tensors S with C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k on each tet.
 
-    C = Σ_i λ_i p̂ Q_i p̂ᵀ with p̂ = Σ_j λ_j v̂_j, so C = Σ_ijk λ_i λ_j λ_k (v̂_j Q_i v̂_k);
-    symmetrising that tensor gives the cubic's Bernstein–Bézier coefficients
-    (b_α = S_ijk for the multi-index α of (i, j, k)).
+    C = Σ_i λ_i p̂ Q_i p̂ᵀ with p̂ = Σ_j λ_j v̂_j, so C = Σ_ijk λ_i λ_j λ_k T_ijk with
+    T_ijk = v̂_j Q_i v̂_k; symmetrising T (already symmetric in j, k) gives the cubic's
+    Bernstein–Bézier coefficients, S_ijk = (T_ijk + T_jik + T_kij) / 3, i.e. b_α = S_ijk
+    for the multi-index α of (i, j, k).
     """
-    vh = _q.homogeneous(np.asarray(vertices, dtype=np.float64)[np.asarray(tets)])  # (M,4,4)
-    Q = np.asarray(quadrics, dtype=np.float64)[np.asarray(tets)]  # (M,4,4,4)
-    QV = np.einsum("miab,mkb->mika", Q, vh)  # Q_i v̂_k
-    T = np.einsum("mja,mika->mijk", vh, QV)
-    return (
-        T
-        + T.transpose(0, 1, 3, 2)
-        + T.transpose(0, 2, 1, 3)
-        + T.transpose(0, 2, 3, 1)
-        + T.transpose(0, 3, 1, 2)
-        + T.transpose(0, 3, 2, 1)
-    ) / 6.0
+    vh = _q.homogeneous(np.asarray(vertices, dtype=np.float64))[np.asarray(tets)]  # (M,4,4) [j, a]
+    Q = np.asarray(quadrics, dtype=np.float64)[np.asarray(tets)]  # (M,4,4,4) [i, a, b]
+    T = vh[:, None] @ (Q @ np.swapaxes(vh, 1, 2)[:, None])  # (M,4,4,4) [i, j, k]
+    return (T + T.transpose(0, 2, 1, 3) + T.transpose(0, 3, 2, 1)) / 3.0
 
 
 def may_contain_surface(
