@@ -57,9 +57,12 @@ TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.
 #: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
 #: red refinement.
 COARSE_EDGE = 0.15
-#: Tets of the final band per occupied h-voxel per unit of (2·band + 1), measured on
-#: spheres and the bunny; used to refuse over-budget requests before meshing.
-TETS_PER_VOXEL = 7.5
+#: Tets of the final band per occupied h-voxel per unit of band thickness in h, measured
+#: on spheres and the bunny (±30 %); used to refuse over-budget requests before meshing.
+TETS_PER_VOXEL = 7.0
+#: The band's thickness is about 2·(band + ½·BALL_THICKNESS)·h: tets count when their
+#: centroid ball (radius ≈ 0.6–0.8 h) reaches within band·h of a sample.
+BALL_THICKNESS = 1.5
 #: Share of the last subdivision's children that the final cull keeps (measured ~0.5).
 SURVIVING_CHILDREN = 0.5
 #: Largest hole radius (× diagonal) the band closure spans by default.
@@ -391,7 +394,7 @@ def estimate_band_tets(points: ArrayLike, resolution: float = 0.03, band: float 
     occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
     p = _as_points(points)
     q = Normalization.from_points(p).forward(p)
-    return int(TETS_PER_VOXEL * (2.0 * band + 1.0) * occupied_voxels(q, resolution))
+    return int(TETS_PER_VOXEL * (2.0 * band + BALL_THICKNESS) * occupied_voxels(q, resolution))
 
 
 class _VoxelField:
@@ -554,7 +557,7 @@ def band_tets(
     q = norm.forward(p)
     r = band * h
 
-    estimate = int(TETS_PER_VOXEL * (2.0 * band + 1.0) * occupied_voxels(q, h))
+    estimate = estimate_band_tets(q, h, band)
     if estimate > max_tets:
         raise _budget_error(estimate, max_tets)
 
