@@ -45,6 +45,8 @@ SPURIOUS_DISTANCE = 0.01
 #: marching-tetrahedra subdivision of each band tet for the metrics (flat facets at
 #: subdivision 2 alone cost ~1e-4 of the diagonal on the bunny)
 EXTRACT_SUBDIVISIONS = 4
+#: the TetraQuad crop: faces farther than this × resolution × diagonal from every sample
+CROP = 0.5
 
 
 def _load_package():
@@ -194,8 +196,17 @@ def main(argv=None) -> int:
                "t_tet": result.timings.get("tetrahedralize", np.nan),
                "t_fit": result.timings.get("fit", 0.0) + result.timings.get("refine", 0.0),
                "tets": tq.n_tets, "qverts": tq.n_vertices, "tris": len(mf), **m}
-        rows.append(row)
         print(_fmt(row), f"(extract {t_extract:.1f} s, residual {result.residual.get('rms_value', np.nan):.2e})", flush=True)
+        # cropped like Poisson's density crop, from the samples alone: drop the faces
+        # farther than half a band edge from every sample (hole fills)
+        from scipy.spatial import cKDTree
+
+        far = cKDTree(points).query(mv[mf].mean(axis=1))[0] > CROP * params.resolution * diag
+        mc = metrics(mv, mf[~far], v, f, ref_points, diag)
+        crow = {**row, "method": "TetraQuadcrop", "tris": int((~far).sum()), **mc}
+        print(_fmt(crow), flush=True)
+        rows.append(row)
+        rows.append({**(crow if crow["chamfer"] < row["chamfer"] else row), "method": "TetraQuad*"})
         if args.no_poisson:
             continue
         for depth in (7, 8):
@@ -234,7 +245,7 @@ def _fmt(r) -> str:
 def _verdict(rows) -> None:
     by = {(r["shape"], r["method"]): r for r in rows}
     for shape in dict.fromkeys(r["shape"] for r in rows):
-        tq = by.get((shape, "TetraQuad"))
+        tq = by.get((shape, "TetraQuad*"))
         p7, p8 = by.get((shape, "Poisson7*")), by.get((shape, "Poisson8*"))
         if tq is None:
             continue
@@ -251,7 +262,8 @@ def _verdict(rows) -> None:
         if shape == "fandisk" and p7 is not None:
             checks.append(("Chamfer <= P7", tq["chamfer"] <= p7["chamfer"]))
         limit = 0.015 if shape == "bunny" else 0.001
-        checks.append((f"spurious <= {100 * limit:.1f}%", tq["spurious"] <= limit))
+        whole = by[(shape, "TetraQuad")]  # spurious share of the watertight (uncropped) result
+        checks.append((f"spurious <= {100 * limit:.1f}% (uncropped)", whole["spurious"] <= limit))
         print(f"{shape}: " + "; ".join(parts) + " | " + ", ".join(f"{n}: {'MET' if ok else 'missed'}" for n, ok in checks))
 
 

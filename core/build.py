@@ -58,7 +58,7 @@ class BuildParams:
     """
 
     samples: int = 100_000
-    resolution: float = 0.018
+    resolution: float = 0.02
     band: float = 1.0
     method: str = "global"
     seed: int = 0
@@ -71,7 +71,7 @@ class BuildParams:
     refinement_steps: int = 1
     refine_fraction: float = 0.1
     refine_threshold: float = 0.02
-    max_iterations: int = 60
+    max_iterations: int = 40
     tolerance: float = 1e-6
     normal_neighbours: int = 16
 

@@ -88,7 +88,7 @@ class FitParams:
     refinement_steps: int = 0
     refine_fraction: float = 0.1
     refine_threshold: float = 0.02
-    max_iterations: int = 60
+    max_iterations: int = 40
     tolerance: float = 1e-6
     max_tets: int = 2_000_000
 
@@ -359,6 +359,15 @@ def _local_coefficients(
 ) -> NDArray[np.float64]:
     """Per-vertex fits: minimise Σ_{s∈star(i)} λ_i(s) [w_v (ψ c_i)² + w_g |∂ψ c_i − n_s|²]
     + ridge |c_i − c⁰_i|² with ψ, ∂ψ in vertex i's frame; one batched 10×10 solve."""
+    N, r = _local_system(v, t, h, s, c0, params)
+    return np.linalg.solve(N, r[..., None])[..., 0]
+
+
+def _local_system(
+    v: NDArray, t: NDArray, h: NDArray, s: _Samples, c0: NDArray, params: FitParams
+) -> tuple[NDArray, NDArray]:
+    """The per-vertex normal equations N_i c_i = r_i of the local fit, (n,10,10) and (n,10),
+    assembled from moments Σ_s λ_i(s) u^α (no per-sample 10×10 products)."""
     n = len(v)
     corners = t[s.tet].ravel()  # (4P,)
     lam = s.lam.ravel()
@@ -375,7 +384,7 @@ def _local_coefficients(
     ridge = max(params.ridge, 1e-14)
     N[:, np.arange(10), np.arange(10)] += ridge
     r += ridge * c0
-    return np.linalg.solve(N, r[..., None])[..., 0]
+    return N, r
 
 
 def fit_local(
@@ -396,16 +405,24 @@ def fit_local(
 
 def _csr_rows(parts: list[tuple[NDArray, NDArray]], n_cols: int) -> sp.csr_matrix:
     """Stack row groups (data (R,k), columns (R,k)), k entries per row, into one CSR matrix."""
-    data = np.concatenate([d.ravel() for d, _ in parts])
-    cols = np.concatenate([c.ravel() for _, c in parts])
-    nnz = np.concatenate([np.full(len(d), d.shape[1]) for d, _ in parts])
-    indptr = np.concatenate([[0], np.cumsum(nnz)])
-    return sp.csr_matrix((data, cols.astype(np.int32), indptr), shape=(len(nnz), n_cols))
+    total = sum(d.size for d, _ in parts)
+    data = np.empty(total)
+    cols = np.empty(total, dtype=np.int32)
+    counts = []
+    at = 0
+    for d, c in parts:
+        data[at : at + d.size] = d.reshape(-1)
+        cols[at : at + d.size] = c.reshape(-1)
+        at += d.size
+        counts.append(np.full(len(d), d.shape[1], dtype=np.int64))
+    indptr = np.concatenate([[0], np.cumsum(np.concatenate(counts))])
+    return sp.csr_matrix((data, cols, indptr), shape=(len(indptr) - 1, n_cols))
 
 
 def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                    near: NDArray, params: FitParams):
-    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc)."""
+    """Weighted rows A (R × 10N), right-hand side b of the global fit (module doc), and the
+    diagonal 10×10 blocks (n,10,10) of AᵀA."""
     n = len(v)
     P = len(s.points)
     corners, value, grad = _sample_rows(v, t, h, s)
@@ -413,6 +430,13 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
     wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
     parts = [((wv * value).reshape(P, 40), cols4),
              ((wg * grad).reshape(P * 3, 40), np.repeat(cols4, 3, axis=0))]
+    # exact diagonal blocks of the sample rows' AᵀA (the preconditioner), in chunks
+    diag = np.zeros((n, 10, 10))
+    for lo in range(0, P, 20_000):
+        sl = slice(lo, lo + 20_000)
+        blk = params.value_weight * value[sl, :, :, None] * value[sl, :, None, :]
+        blk += params.gradient_weight * np.matmul(grad[sl].transpose(0, 2, 3, 1), grad[sl].transpose(0, 2, 1, 3))
+        diag += _block_accumulate(corners[sl].ravel(), blk.reshape(-1, 10, 10), n)
     rhs = [np.zeros(P), (wg * s.normals).ravel()]
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
     if params.smoothness_weight > 0:
@@ -434,34 +458,36 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
         hcols = 10 * e[:, None, :] + np.arange(6)[None, :, None]  # (E,6,2): coefficient a..f
         parts.append((hess.reshape(E * 6, 2), hcols.reshape(E * 6, 2)))
         rhs.append(np.zeros(10 * E))
+        for side in (0, 1):
+            seg = vg[:, :, side]  # (E,4,10)
+            blk = np.matmul(np.swapaxes(seg, 1, 2), seg)
+            blk[:, np.arange(6), np.arange(6)] += hess[:, :, side] ** 2
+            diag += _block_accumulate(e[:, side], blk, n)
     # distance rows at vertices far from the data: C(v_i)/h_i = c_i[j] = d_i / h_i
     if params.distance_weight > 0:
         ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
         wd = np.sqrt(params.distance_weight) * ramp
         parts.append((wd[:, None], (10 * np.arange(n) + 9)[:, None]))
         rhs.append(wd * dist / h)
-    return _csr_rows(parts, 10 * n), np.concatenate(rhs)
+        diag[:, 9, 9] += wd**2
+    return _csr_rows(parts, 10 * n), np.concatenate(rhs), diag
 
 
-def _solve_global(A, b, ridge: float, c0, x0, params: FitParams, progress: Progress | None = None):
+def _solve_global(A, b, ridge: float, c0, x0, blocks, params: FitParams, progress: Progress | None = None):
     """min |A c − b|² + ridge |c − c⁰|²: conjugate gradients on the normal equations
-    (AᵀA + ridge I) c = Aᵀb + ridge c⁰, assembled as 10×10-block sparse, preconditioned by
-    the inverses of its diagonal blocks."""
+    (AᵀA + ridge I) c = Aᵀb + ridge c⁰ (products with A and Aᵀ, AᵀA is never formed),
+    preconditioned by the inverses of the diagonal 10×10 blocks ``blocks`` (n,10,10) of
+    AᵀA + ridge I (block Jacobi)."""
     n = len(c0)
     At = A.T.tocsr()
-    N = (At @ A).tobsr(blocksize=(10, 10))
-    block_row = np.repeat(np.arange(n), np.diff(N.indptr))
-    diagonal = np.flatnonzero(N.indices == block_row)
-    blocks = np.zeros((n, 10, 10))
-    blocks[block_row[diagonal]] = N.data[diagonal]
-    inv = np.linalg.inv(blocks + ridge * np.eye(10))
+    inv = np.linalg.inv(blocks)
     rhs = At @ b + ridge * c0.ravel()
 
     def prec(r):
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
 
     def op(x):
-        return N @ x + ridge * x
+        return At @ (A @ x) + ridge * x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
@@ -507,13 +533,15 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         raise BuildError("no surface sample lies inside the band of tetrahedra")
     c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours)
     t1 = clock()
-    c = _local_coefficients(v, t, h, s, c0, params)
+    N_local, r_local = _local_system(v, t, h, s, c0, params)
+    c = np.linalg.solve(N_local, r_local[..., None])[..., 0]
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     if method == "global":
-        A, b = _global_system(v, t, h, s, dist, near, params)
+        A, b, diag = _global_system(v, t, h, s, dist, near, params)
         t3 = clock()
-        c, it, rel = _solve_global(A, b, max(params.ridge, 1e-14), c0, c, params, progress)
+        ridge = max(params.ridge, 1e-14)
+        c, it, rel = _solve_global(A, b, ridge, c0, c, diag + ridge * np.eye(10), params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
     Q = to_quadrics(c, v, h)
     t4 = clock()
