@@ -5,6 +5,15 @@ model matrix, its display settings) into the currently bound framebuffer, depth-
 (LESS_EQUAL) and writing depth, so TetraQuads and ordinary geometry occlude each other.
 ``render_offscreen`` wraps it in a float colour + DEPTH_COMPONENT32F framebuffer and reads
 back straight-alpha RGBA and window depth (row 0 = top, like core.camera's images).
+
+Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs every
+instruction of the fragment shader for every rasterised fragment — discards, ifs and
+loops do not skip work — and it tests depth after a shader that writes gl_FragDepth, so
+drawing order does not matter there.  The time is the fragment count (every band
+tetrahedron's projection: ~18 layers per covered pixel on a Kuhn grid) times the
+shader's length, plus the vertex stage (12 invocations per drawn tet).  Hence the
+compile-time shader variants, the exact Bernstein culling of tets that cannot hold the
+surface, and the near-plane pass only when the object's box crosses the near plane.
 """
 
 from __future__ import annotations

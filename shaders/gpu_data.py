@@ -70,6 +70,7 @@ class GPUTetraQuad:
         #: object-space bounding box of the uploaded vertices
         self.bounds = (tq.vertices[used].min(axis=0), tq.vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
         self._edges = None
+        self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
         self.positions = self.quadrics = self.tets = None
         if self.n_drawn == 0:
@@ -90,7 +91,6 @@ class GPUTetraQuad:
     def edge_batch(self, shader):
         """LINES batch of the unique edges of the drawn tetrahedra (built once)."""
         if self._edges is None and self.n_drawn:
-            import gpu
             from gpu_extras.batch import batch_for_shader
 
             verts, local = self._edges_src
@@ -101,13 +101,12 @@ class GPUTetraQuad:
             )
             self._edges_bytes = int(verts.size * 4 + pairs.size * 4)
             self.nbytes += self._edges_bytes
-            del gpu
         return self._edges
 
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
         self.positions = self.quadrics = self.tets = None
-        self._edges = None
+        self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0
 
