@@ -23,7 +23,7 @@ def _face_areas(v, faces):
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
-def _assert_conforming(v, t, boundary_area=None):
+def _assert_conforming(v, t, boundary_area=None, rel=1e-9):
     """Every face is shared by at most two tets, and (when the region is known) the faces
     used once add up to the region's surface — a hanging node or a crack would add
     interior faces used once."""
@@ -31,7 +31,7 @@ def _assert_conforming(v, t, boundary_area=None):
     assert counts.max() <= 2, "a face is shared by more than two tets"
     if boundary_area is not None:
         area = _face_areas(v, faces[counts == 1]).sum()
-        assert area == pytest.approx(boundary_area, rel=1e-9)
+        assert area == pytest.approx(boundary_area, rel=rel)
 
 
 def _inside_band(v, t, x, k=16):
@@ -236,11 +236,35 @@ def test_budget_is_checked_before_meshing_with_a_clear_message():
     p, n = _sphere_samples(5000, seed=6)
     estimate = T.estimate_band_tets(p, resolution=0.01)
     assert estimate > 100_000
+    stages: list[str] = []
     with pytest.raises(BuildError) as err:
-        T.band_tets(p, n, resolution=0.01, max_tets=100_000)
+        T.band_tets(p, n, resolution=0.01, max_tets=100_000, progress=lambda s, f=0.0: stages.append(s))
+    assert not any("pytetwild" in s for s in stages), stages  # refused before meshing
     msg = str(err.value)
     assert "budget of 100,000" in msg and "tets" in msg and "\n" not in msg
     assert "resolution" in msg
+
+
+def test_progress_reports_stages_in_order():
+    p, n = _sphere_samples(4000, seed=7)
+    calls: list[tuple[str, float]] = []
+    T.band_tets(p, n, resolution=0.1, progress=lambda s, f=0.0: calls.append((s, f)))
+    fractions = [f for _, f in calls]
+    assert all(0.0 <= f <= 1.0 for f in fractions)
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    assert any("pytetwild" in s for s, _ in calls)
+
+
+def test_coarse_box_mesh_has_the_requested_mean_edge_and_covers_the_box():
+    lo, hi = np.array([-0.3, -0.2, -0.25]), np.array([0.35, 0.2, 0.25])
+    v, t = T.coarse_box_tets(lo, hi, 0.15)
+    c = v[t].mean(axis=1)
+    inner = ((c >= lo) & (c <= hi)).all(axis=1)
+    assert T.mean_edge_length(v, t[inner]) == pytest.approx(0.15, rel=0.03)
+    assert (v.min(axis=0) <= lo).all() and (v.max(axis=0) >= hi).all()
+    assert (tet_volumes(v, t) > 0).all()
+    box_area = 2 * sum(np.prod(np.delete(np.ptp(v, axis=0), k)) for k in range(3))
+    _assert_conforming(v, t, boundary_area=box_area, rel=1e-3)
 
 
 def test_estimate_is_the_right_order_of_magnitude(sphere_band):
