@@ -89,6 +89,15 @@ def _key_ends(keys: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.in
     return keys >> _SHIFT, keys & _MASK
 
 
+def _member(values: NDArray[np.int64], sorted_set: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """values ∈ sorted_set, by binary search (no sort of ``values``)."""
+    if len(sorted_set) == 0:
+        return np.zeros(values.shape, dtype=bool)
+    idx = np.searchsorted(sorted_set, values)
+    np.minimum(idx, len(sorted_set) - 1, out=idx)
+    return sorted_set[idx] == values
+
+
 def _longest_edges(vertices: NDArray[np.float64], keys: NDArray[np.int64]) -> NDArray[np.int64]:
     """Local index (0..5) of each tet's longest edge; ties → larger key (one global order)."""
     lo, hi = _key_ends(keys)
@@ -259,7 +268,7 @@ def refine_tets(
         rows = np.arange(len(t))
         # closure: a tet with an edge in S has its longest edge in S
         while True:
-            in_s = np.isin(keys, S)
+            in_s = _member(keys, S)
             touched = in_s.any(axis=1)
             need = keys[rows[touched], longest[touched]]
             new = np.setdiff1d(need, S, assume_unique=False)
@@ -272,7 +281,7 @@ def refine_tets(
         blocked = np.unique(keys[not_longest])
         sel = np.setdiff1d(S, blocked, assume_unique=True)
         tet_long_key = keys[rows, longest]
-        split = touched & np.isin(tet_long_key, sel)
+        split = touched & _member(tet_long_key, sel)
         lo, hi = _key_ends(sel)
         mids = 0.5 * (vcat[lo] + vcat[hi])
         mid_id = np.searchsorted(sel, tet_long_key[split]) + n_vertices
