@@ -28,6 +28,9 @@ from . import program
 from .gpu_data import GPUTetraQuad, upload
 
 SHADINGS = ("PHONG", "NORMAL", "FIELD")
+#: Draw tetrahedra roughly front to back (helps GPUs' early depth rejection; llvmpipe
+#: tests depth after shaders that write gl_FragDepth, so there it changes nothing).
+FRONT_TO_BACK = True
 NORMAL_MODES = ("GRADIENT", "BLENDED")
 
 
@@ -154,6 +157,8 @@ def draw(
                                  _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
             )
             data._ubo = ubo  # keep alive until the draw is flushed
+            if FRONT_TO_BACK:
+                data.sort_for_view(np.linalg.inv(MV[:3, :3]) @ np.array([0.0, 0.0, -1.0]))
             passes = (False, True) if crosses_near_plane(data.bounds, MVP) else (False,)
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"

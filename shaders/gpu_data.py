@@ -51,7 +51,12 @@ class GPUTetraQuad:
     """GPU textures of one TetraQuad.
 
     Attributes: ``n_tets`` (all), ``n_drawn`` (uploaded), ``n_vertices`` (uploaded),
-    ``nbytes`` (bytes of GPU memory held), ``bytes_per_tet`` (over all tets).
+    ``nbytes`` (bytes of GPU memory held), ``bytes_per_tet`` (over all tets),
+    ``tet_ids`` (original index of each uploaded tet, in the current draw order).
+
+    The ``tets`` texture is kept sorted roughly front to back for the latest view
+    direction (:meth:`sort_for_view`, re-sorted when the direction leaves its bucket):
+    with ``depth_write('GREATER')`` a GPU can reject hidden fragments before shading.
     """
 
     def __init__(self, tq, cull: bool = True) -> None:
@@ -67,6 +72,11 @@ class GPUTetraQuad:
         self.n_drawn = int(len(tets))
         self.n_vertices = int(len(used))
         self._edges_src = (tq.vertices[used], local)
+        self._local = local
+        self._centroids = tq.vertices[tets].mean(axis=1) if len(tets) else np.zeros((0, 3))
+        self._keep_ids = np.flatnonzero(keep)
+        self.tet_ids = self._keep_ids
+        self._bucket = None
         #: object-space bounding box of the uploaded vertices
         self.bounds = (tq.vertices[used].min(axis=0), tq.vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
         self._edges = None
@@ -83,6 +93,23 @@ class GPUTetraQuad:
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
         self.nbytes = b0 + b1 + b2
+
+    def sort_for_view(self, forward: NDArray[np.float64]) -> None:
+        """Order the drawn tets front to back along ``forward`` (object-space viewing
+        direction), re-uploading the tet texture only when the direction moves to
+        another of the 26 buckets (rounded unit vector)."""
+        if self.n_drawn == 0:
+            return
+        f = np.asarray(forward, dtype=np.float64)
+        f = f / max(float(np.linalg.norm(f)), 1e-300)
+        bucket = tuple(int(x) for x in np.rint(f * 1.5))
+        if bucket == self._bucket:
+            return
+        self._bucket = bucket
+        order = np.argsort(self._centroids @ np.asarray(bucket, dtype=np.float64), kind="stable")
+        texture, _ = _texture(self._local[order].astype(np.float32))
+        self.tets = texture
+        self.tet_ids = self._keep_ids[order]
 
     @property
     def bytes_per_tet(self) -> float:
@@ -109,6 +136,7 @@ class GPUTetraQuad:
         self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0
+        self._bucket = None
 
 
 def upload(tq, cull: bool = True) -> GPUTetraQuad:

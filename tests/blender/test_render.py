@@ -185,7 +185,7 @@ def test_gpu_classification_matches_cpu(draw_module, rng):
     rgba, _ = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
     covered = rgba[..., 3] > 0
     case_gpu = np.rint(rgba[..., 0]).astype(int)[covered]
-    tet_gpu = np.rint(rgba[..., 1]).astype(int)[covered]
+    tet_gpu = data.tet_ids[np.rint(rgba[..., 1]).astype(int)[covered]]  # draw order → tet index
     ok = stable[tet_gpu]
     assert ok.mean() > 0.9
     np.testing.assert_array_equal(case_gpu[ok], cpu[tet_gpu[ok]])
@@ -267,6 +267,18 @@ def test_wireframe_overlay_draws_edges(draw_module):
     wired, _ = draw_module.render_tetraquad(tq, V, P, 64, 64, settings=s)
     green = (wired[..., 1] > 0.9) & (wired[..., 0] < 0.2)
     assert green.sum() > 30 and not ((plain[..., 1] > 0.9) & (plain[..., 0] < 0.2)).any()
+
+
+def test_front_to_back_order(gpu_ready):
+    from tetraquads.shaders.gpu_data import upload
+
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=5)
+    data = upload(tq)
+    data.sort_for_view(np.array([0.1, 1.0, -0.05]))
+    assert sorted(data.tet_ids.tolist()) == sorted(np.flatnonzero(
+        pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)).tolist())
+    y = tq.vertices[tq.tets[data.tet_ids]].mean(axis=1)[:, 1]
+    assert np.all(np.diff(y) >= -1e-12)  # ascending along the bucket direction (0, 1, 0)
 
 
 def test_upload_bytes_per_tet(gpu_ready):
