@@ -185,16 +185,21 @@ def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
     graph = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
     graph = graph.maximum(graph.T)
     mst = minimum_spanning_tree(graph)
-    mst = mst + mst.T
     ncomp, labels = connected_components(mst, directed=False)
-
-    parent = np.arange(n)
-    for c in range(ncomp):
-        members = np.flatnonzero(labels == c)
-        root = int(members[0])
-        _, pred = breadth_first_order(mst, root, directed=False, return_predecessors=True)
-        sel = pred[members] >= 0
-        parent[members[sel]] = pred[members[sel]]
+    # one breadth-first pass over the forest: a virtual root joined to the first point
+    # of every component
+    _, first = np.unique(labels, return_index=True)
+    mst = mst.tocoo()
+    forest = coo_matrix(
+        (
+            np.concatenate([mst.data, np.ones(ncomp)]),
+            (np.concatenate([mst.row, np.full(ncomp, n)]), np.concatenate([mst.col, first])),
+        ),
+        shape=(n + 1, n + 1),
+    ).tocsr()
+    _, pred = breadth_first_order(forest, n, directed=False, return_predecessors=True)
+    parent = pred[:n].astype(np.int64)
+    parent[first] = first
     # relative sign of each node to its tree parent, then products to the root
     sign = np.where(np.einsum("ij,ij->i", normals, normals[parent]) < 0, -1.0, 1.0)
     ptr = parent.copy()
@@ -204,20 +209,19 @@ def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
             break
         sign = sign * np.where(moving, sign[ptr], 1.0)
         ptr = np.where(moving, ptr[ptr], ptr)
-    # sign now holds the product along the path to the root except the root's own (1)
+    # sign now holds the product along the path to the root (the root's own is 1)
     normals *= sign[:, None]
 
-    # outward per component
-    for c in range(ncomp):
-        members = np.flatnonzero(labels == c)
-        q = p[members]
-        vote = 0.0
-        for axis in range(3):
-            hi = members[int(np.argmax(q[:, axis]))]
-            lo = members[int(np.argmin(q[:, axis]))]
-            vote += normals[hi, axis] - normals[lo, axis]
-        if vote < 0:
-            normals[members] *= -1.0
+    # outward per component: at its extreme points along ±x, ±y, ±z the outward normal
+    # points along +x, −x, ...; the weighted vote decides the flip
+    vote = np.zeros(ncomp)
+    for axis in range(3):
+        order = np.lexsort((p[:, axis], labels))
+        lab = labels[order]
+        last = np.flatnonzero(np.r_[lab[1:] != lab[:-1], True])
+        firsts = np.r_[0, last[:-1] + 1]
+        vote += normals[order[last], axis] - normals[order[firsts], axis]
+    normals[vote[labels] < 0] *= -1.0
     return normals
 
 

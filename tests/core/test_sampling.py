@@ -141,6 +141,18 @@ def test_normals_of_several_components_all_point_outward(rng):
     assert (dot > 0).all()
 
 
+def test_normals_of_many_small_components(rng):
+    parts, truth = [], []
+    for i in range(40):
+        centre = (3.0 * (i % 8), 3.0 * (i // 8), 0.0)
+        a, na = _sphere_points(150, rng, center=centre, radii=(0.5, 0.7, 0.6))
+        parts.append(a)
+        truth.append(na)
+    n = estimate_normals(np.vstack(parts), k=10)
+    dot = np.einsum("ij,ij->i", n, np.vstack(truth))
+    assert (dot > 0).mean() > 0.995
+
+
 def test_normals_of_a_mesh_sample_agree_with_its_face_normals():
     m = trimesh.creation.torus(1.0, 0.35, major_sections=64, minor_sections=32)
     p, n_face = sample_surface(m.vertices, m.faces, 20_000, seed=2)
