@@ -41,6 +41,9 @@ def _texture(texels: NDArray[np.float32]):
 
     n = len(texels)
     w, h = texture_layout(n)
+    limit = gpu.capabilities.max_texture_size_get()
+    if h > limit:
+        raise TetraQuadError(f"TetraQuad too large for the GPU ray caster: {n} texels need {h} texture rows (at most {limit})")
     data = np.zeros((h * w, 4), dtype=np.float32)
     data[:n] = texels
     buf = gpu.types.Buffer("FLOAT", data.size, data.ravel())

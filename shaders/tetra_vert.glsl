@@ -1,7 +1,7 @@
 /* Vertex stage = the seed's geometry stage (brief §2.2; CPU twin: core/projection.py).
  *
  * Receives: one instance per tetrahedron (gl_InstanceID = position in the `tets`
- * texture) and the vertex attribute `corner` (0..11 = triangle * 3 + corner of the
+ * texture) and the vertex attribute `corner_slot` (0..11 = triangle * 3 + corner of the
  * tetrahedron's four screen triangles); the textures and `mvp` of tetra_common.glsl.
  * Every invocation projects its tetrahedron's four vertices, sorts them (lowest first,
  * then counter-clockwise from [1, 0]), picks the four-triangle case (v1v3 crosses v2v4)
