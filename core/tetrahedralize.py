@@ -24,6 +24,9 @@ given to the mesher.  :func:`band_tets` instead
    (÷ diagonal) to span.  The closing also fills narrow crevices and thin interiors;
    those tets carry no samples.
 
+fTetWild is not deterministic (not even with one thread), so two calls on the same
+samples give different (equally good) bands; everything after it is deterministic.
+
 Measured on the bunny, 100k samples, this machine (2 shared cores): resolution 0.03 →
 40k tets / 8.6k vertices in ~1.7 s (fTetWild ~1 s); 0.02 → 90k / 19k in ~2.8 s;
 0.015 → 165k / 35k in ~4 s.  Asking fTetWild for the fine mesh directly takes 6 s at
