@@ -43,6 +43,8 @@ indices, so "longest" is one global order and neighbours agree.
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 import time
 from typing import Callable
 
@@ -342,14 +344,22 @@ def tetrahedralize_box(
     import pytetwild
 
     corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-    v, t = pytetwild.tetrahedralize(
-        corners,
-        faces,
-        edge_length_abs=float(edge_length),
-        optimize=True,
-        num_threads=NUM_THREADS if num_threads is None else int(num_threads),
-        quiet=True,
-    )
+    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
+    # run it from a temporary one so the user's folder (or Blender's) stays clean.
+    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch:
+        previous = os.getcwd()
+        os.chdir(scratch)
+        try:
+            v, t = pytetwild.tetrahedralize(
+                corners,
+                faces,
+                edge_length_abs=float(edge_length),
+                optimize=True,
+                num_threads=NUM_THREADS if num_threads is None else int(num_threads),
+                quiet=True,
+            )
+        finally:
+            os.chdir(previous)
     v = np.asarray(v, dtype=np.float64)
     return v, orient_tets(v, np.asarray(t, dtype=np.int64))
 
