@@ -166,6 +166,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=100_000)
     ap.add_argument("--resolution", type=float, default=None)
     ap.add_argument("--method", default=None)
+    ap.add_argument("--band", type=float, default=None)
     ap.add_argument("--refinement-steps", type=int, default=None, dest="refinement_steps")
     ap.add_argument("--no-poisson", action="store_true")
     args = ap.parse_args(argv)
@@ -187,7 +188,7 @@ def main(argv=None) -> int:
         diag = float(np.linalg.norm(v.max(0) - v.min(0)))
         points, normals = sample_surface(v, f, args.samples, seed=0)
         ref_points, _ = sample_surface(v, f, METRIC_POINTS, seed=7)
-        kw = {k: getattr(args, k) for k in ("resolution", "method", "refinement_steps") if getattr(args, k) is not None}
+        kw = {k: getattr(args, k) for k in ("resolution", "method", "refinement_steps", "band") if getattr(args, k) is not None}
         params = BuildParams(samples=args.samples, **kw)
         result, seconds, (mv, mf), t_extract = run_tetraquad(v, f, points, normals, params)
         tq = result.tetraquad

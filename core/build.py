@@ -65,6 +65,7 @@ class BuildParams:
     max_tets: int = 2_000_000
     value_weight: float = 1.0
     gradient_weight: float = 0.02
+    gradient_fraction: float = 0.5
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     ridge: float = 1e-3

@@ -59,6 +59,8 @@ class FitParams:
     method:             'local' (per-vertex fits) or 'global' (sparse fit of the blended field).
     value_weight:       weight of the rows C(p_s)/h = 0.
     gradient_weight:    weight of the rows ∇C(p_s) = n_s.
+    gradient_fraction:  share of the samples that get gradient rows in the global fit (every
+                        k-th sample, weighted up by k; fewer rows, faster products).
     smoothness_weight:  weight of the per-edge rows making neighbouring quadrics agree
                         (value, gradient, Hessian at the edge midpoint); global fit only.
     distance_weight:    weight of the rows C(v_i) = signed distance to the nearest tangent
@@ -80,6 +82,7 @@ class FitParams:
     method: str = "global"
     value_weight: float = 1.0
     gradient_weight: float = 0.02
+    gradient_fraction: float = 0.5
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     far_distance: float = 1.5
@@ -101,6 +104,8 @@ class FitParams:
                 raise BuildError(f"{name} must be a finite number ≥ 0, got {v!r}")
         if self.value_weight + self.gradient_weight <= 0:
             raise BuildError("value_weight and gradient_weight cannot both be 0")
+        if not 0 < self.gradient_fraction <= 1:
+            raise BuildError(f"gradient_fraction must be in (0, 1], got {self.gradient_fraction!r}")
         if not 0 < self.refine_fraction <= 1:
             raise BuildError(f"refine_fraction must be in (0, 1], got {self.refine_fraction!r}")
         if self.refinement_steps < 0:
@@ -239,9 +244,10 @@ def from_quadrics(Q: NDArray, vertices: NDArray, h: NDArray) -> NDArray[np.float
 
 def tet_edges(tets: NDArray) -> NDArray[np.int64]:
     """Unique undirected edges (E,2) of a tet mesh, i < j."""
-    e = tets[:, TET_EDGES].reshape(-1, 2)
-    e = np.sort(e, axis=1)
-    return np.unique(e, axis=0)
+    e = np.sort(tets[:, TET_EDGES].reshape(-1, 2), axis=1)
+    n = np.int64(tets.max()) + 1 if len(tets) else np.int64(1)
+    keys = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([keys // n, keys % n], axis=1)
 
 
 def vertex_scales(vertices: NDArray, edges: NDArray, n: int) -> NDArray[np.float64]:
@@ -428,16 +434,27 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
     corners, value, grad = _sample_rows(v, t, h, s)
     cols4 = (10 * corners[..., None] + np.arange(10)).reshape(P, 40)
     wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
+    # gradient rows for every k-th sample only (``gradient_fraction``), weighted up by √k
+    k = max(1, int(round(1.0 / params.gradient_fraction)))
+    if k > 1:
+        grad, gnormals, gcols, gcorners = grad[::k], s.normals[::k], cols4[::k], corners[::k]
+        wg = wg * np.sqrt(k)
+    else:
+        gnormals, gcols, gcorners = s.normals, cols4, corners
+    Pg = len(grad)
     parts = [((wv * value).reshape(P, 40), cols4),
-             ((wg * grad).reshape(P * 3, 40), np.repeat(cols4, 3, axis=0))]
+             ((wg * grad).reshape(Pg * 3, 40), np.repeat(gcols, 3, axis=0))]
+    rhs = [np.zeros(P), (wg * gnormals).ravel()]
     # exact diagonal blocks of the sample rows' AᵀA (the preconditioner), in chunks
     diag = np.zeros((n, 10, 10))
     for lo in range(0, P, 20_000):
         sl = slice(lo, lo + 20_000)
         blk = params.value_weight * value[sl, :, :, None] * value[sl, :, None, :]
-        blk += params.gradient_weight * np.matmul(grad[sl].transpose(0, 2, 3, 1), grad[sl].transpose(0, 2, 1, 3))
         diag += _block_accumulate(corners[sl].ravel(), blk.reshape(-1, 10, 10), n)
-    rhs = [np.zeros(P), (wg * s.normals).ravel()]
+    for lo in range(0, Pg, 20_000):
+        sl = slice(lo, lo + 20_000)
+        blk = (wg * wg) * np.matmul(grad[sl].transpose(0, 2, 3, 1), grad[sl].transpose(0, 2, 1, 3))
+        diag += _block_accumulate(gcorners[sl].ravel(), blk.reshape(-1, 10, 10), n)
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
     if params.smoothness_weight > 0:
         e = tet_edges(t)
