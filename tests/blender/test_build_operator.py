@@ -84,7 +84,9 @@ def test_build_creates_object_next_to_source_with_stats(capfd):
     # object space: the zero set is the unit sphere the icosphere approximates
     radii, tq = zero_set_radii(obj)
     assert abs(np.median(radii) - 1.0) < 0.02 and radii.min() > 0.9 and radii.max() < 1.08
-    assert tq.field(np.zeros((1, 3)))[0] < 0 < tq.field(np.array([[1.4, 0.0, 0.0]]))[0]
+    # inside / outside, near the surface where the band of tetrahedra is
+    inside, outside = tq.field(np.array([[0.95, 0.0, 0.0], [1.05, 0.0, 0.0]]))
+    assert inside < 0 < outside
     meta = storage.get_metadata(obj)
     assert meta["source_object"] == "Ico"
     assert isinstance(meta["residual"], float) and meta["residual"] >= 0
