@@ -6,7 +6,10 @@ For each shape (bunny, spot, fandisk from ``../shared/data`` — skipped with a 
 absent — and two procedural shapes): draw the samples once, then
 
 * TetraQuad: core.build (band tetrahedralization and fit timed separately), the zero set
-  from core.extract;
+  from core.extract (``EXTRACT_SUBDIVISIONS``), as is (watertight) and cropped like
+  Poisson's density crop, from the samples alone: faces farther than half a band edge
+  from every sample (the hole fills of open scans) removed — the better of the two is
+  compared, as for Poisson; the spurious-sheet target is checked on the uncropped mesh;
 * Screened Poisson (open3d ``create_from_point_cloud_poisson``) at depths 7 and 8, each as
   is and with the vertices below the 2 % density quantile cropped; the better of the two
   (by Chamfer) is that depth's baseline.

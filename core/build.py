@@ -49,8 +49,8 @@ class BuildParams:
     method:            'global' (sparse fit of the blended field) or 'local' (per vertex).
     seed:              sampling seed.
     max_tets:          tetrahedron budget; the build fails with a message rather than exceed it.
-    value_weight, gradient_weight, smoothness_weight, distance_weight, ridge: see
-                       :class:`core.fit.FitParams`.
+    value_weight, gradient_weight, gradient_fraction, smoothness_weight, distance_weight,
+    ridge, max_iterations, tolerance: the fit's, see :class:`core.fit.FitParams`.
     refinement_steps:  rounds of adaptive refinement where the residual stays high.
     refine_fraction:   at most this share of the tets is split per round.
     refine_threshold:  per-tet residual below which a tet is never split.
@@ -58,20 +58,20 @@ class BuildParams:
     """
 
     samples: int = 100_000
-    resolution: float = 0.02
-    band: float = 1.0
+    resolution: float = 0.018
+    band: float = 0.7
     method: str = "global"
     seed: int = 0
     max_tets: int = 2_000_000
     value_weight: float = 1.0
-    gradient_weight: float = 0.02
+    gradient_weight: float = 0.003
     gradient_fraction: float = 0.5
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     ridge: float = 1e-3
     refinement_steps: int = 1
-    refine_fraction: float = 0.1
-    refine_threshold: float = 0.02
+    refine_fraction: float = 0.02
+    refine_threshold: float = 0.3
     max_iterations: int = 40
     tolerance: float = 1e-6
     normal_neighbours: int = 16

@@ -81,7 +81,7 @@ class FitParams:
 
     method: str = "global"
     value_weight: float = 1.0
-    gradient_weight: float = 0.02
+    gradient_weight: float = 0.003
     gradient_fraction: float = 0.5
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1

@@ -13,7 +13,8 @@ from tetraquads.core.tetraquad import TetraQuad, tet_grid
 
 #: parameters under which an exactly representable field must be recovered exactly:
 #: data rows only (no prior pulling elsewhere), CG run to convergence
-EXACT = dict(ridge=0.0, distance_weight=0.0, smoothness_weight=0.01, max_iterations=3000, tolerance=1e-15)
+EXACT = dict(ridge=0.0, distance_weight=0.0, smoothness_weight=0.01, gradient_weight=0.1, gradient_fraction=1.0,
+             max_iterations=3000, tolerance=1e-15)
 
 
 def sphere_samples(n, center=(0.0, 0.0, 0.0), radius=0.6, seed=0):
@@ -141,8 +142,8 @@ def test_default_parameters_stay_close_on_the_sphere():
     tq = TetraQuad(v, t, F.fit_global(v, t, p, n))
     r = F.fit_residual(tq, p, n)
     assert r["rms_value"] < 1e-3 * 0.6
-    assert r["rms_normal_error"] < 0.01
-    assert abs(r["mean_gradient_norm"] - 1.0) < 0.01
+    assert r["rms_normal_error"] < 0.02
+    assert abs(r["mean_gradient_norm"] - 1.0) < 0.02
 
 
 def test_ellipsoid_zero_set_is_close():
