@@ -4,22 +4,31 @@
 Each tetrahedron is projected to the screen and split into the triangles of its
 projection (Shirley–Tuchman):
 
-1. Sort the four projected vertices: the lowest one first (smallest y, then smallest x),
-   then the other three counter-clockwise around it, by their angle from [1, 0].
-   Call them v1 v2 v3 v4.
-2. If the screen segments v1v3 and v2v4 cross (parameters t, s ∈ (0, 1)) the
-   projection is a quadrilateral: **four triangles** (c, v1, v2), (c, v2, v3), (c, v3, v4),
-   (c, v4, v1) around the crossing point c.  c lifts onto both 3D edges; the nearer lift
-   is c_in, the farther c_out, and Q_in / Q_out interpolate the edge-end quadrics there.
-3. Otherwise v3 projects inside the triangle v1 v2 v4: **three triangles** (v3, v1, v2),
-   (v3, v2, v4), (v3, v4, v1) (the fourth of the 12 corners is a degenerate triangle).
-   v3's partner is the point of face v1 v2 v4 behind (or in front of) it, with the
-   barycentric coordinates of v3 in the projected triangle; the nearer of the two is
-   c_in.  The case is THREE_FRONT when v3 is the nearer one, THREE_BACK otherwise.
-4. Projections of (almost) zero area are DEGENERATE and dropped.  Tetrahedra with a
-   vertex in front of the near plane (or behind the eye) cannot be projected: they are
-   NEAR and are ray cast with fragment-side ray/tet clipping instead (the pixel's ray
-   from the near to the far plane clipped by the tet's barycentric coordinates).
+1. The affine dependence λ of the four projected points ŝ_i = (x, y, 1) (Σ λ_i ŝ_i = 0,
+   λ_i = ± the doubled area of the other three, :func:`affine_dependence`) decides the
+   combinatorics; the seed's angular sort and strict crossing tests dropped projections
+   with a vertex on an edge of (or onto another vertex of) the others' triangle — tets
+   with an edge or face parallel to the view ray — although they cover a non-zero area.
+   The vertices are then listed as v1 v2 v3 v4 (``order``; rings start at the lowest
+   vertex, counter-clockwise).
+2. Two λ positive and two negative: the projection is a quadrilateral whose diagonals
+   v1v3 and v2v4 (equal signs) cross at c, at parameters t = λ3 / (λ1 + λ3) and
+   u = λ4 / (λ2 + λ4), both in (0, 1): **four triangles** (c, v1, v2), (c, v2, v3),
+   (c, v3, v4), (c, v4, v1).  c lifts onto both 3D edges; the nearer lift is c_in, the
+   farther c_out, and Q_in / Q_out interpolate the edge-end quadrics there.
+3. Otherwise the vertex of largest |λ|, v3, projects into (or onto the boundary of) the
+   triangle v1 v2 v4, with barycentric coordinates −λ_i / λ3 ≥ 0: **three triangles**
+   (v3, v1, v2), (v3, v2, v4), (v3, v4, v1) (the fourth of the 12 corners is a
+   degenerate triangle; on the boundary one of the three has zero area).
+   v3's partner is the point of face v1 v2 v4 behind (or in front of) it, with those
+   barycentric coordinates; the nearer of the two is c_in.  The case is THREE_FRONT when
+   v3 is the nearer one, THREE_BACK otherwise.
+4. Projections of zero hull area (Σ|λ| / 4 ≤ :data:`AREA_EPSILON`: all four vertices on
+   one line, e.g. four vertices coplanar with the eye) are DEGENERATE and dropped.
+   Tetrahedra with a vertex in front of the near plane (or behind the eye) cannot be
+   projected: they are NEAR and are ray cast with fragment-side ray/tet clipping instead
+   (the pixel's ray from the near to the far plane clipped by the tet's barycentric
+   coordinates).
 5. At the silhouette corners p_in = p_out = the vertex, Q_in = Q_out = its quadric.
 
 Correction to the seed: screen-space parameters are not 3D parameters under
@@ -98,17 +107,34 @@ def _cross2(a: NDArray, b: NDArray) -> NDArray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def sort_projected(ndc_xy: NDArray[np.float64]) -> NDArray[np.int64]:
-    """(M, 4, 2) projected vertices → (M, 4) order: lowest first (min y, then min x),
-    then counter-clockwise around it by angle from [1, 0]."""
-    y, x = ndc_xy[..., 1], ndc_xy[..., 0]
-    lowest = np.lexsort((x, y), axis=-1)[:, 0] if ndc_xy.ndim == 3 else None
-    M = len(ndc_xy)
-    rows = np.arange(M)
-    d = ndc_xy - ndc_xy[rows, lowest][:, None, :]
-    angle = np.arctan2(d[..., 1], d[..., 0])
-    angle[rows, lowest] = -np.inf
-    return np.argsort(angle, axis=1, kind="stable")
+def affine_dependence(s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(M, 4) λ with Σ_i λ_i ŝ_i = 0 for four screen points s (M, 4, 2), ŝ = (x, y, 1).
+
+    λ_i = (−1)^i det[ŝ_j ŝ_k ŝ_l] ({j, k, l} the other three, ascending), so Σ λ_i = 0
+    and |λ_i| / 2 is the area of the triangle of the other three.  The signs give the
+    projection's combinatorics (the Radon partition of the four points): two positive
+    and two negative → the segments joining equal signs cross (a quadrilateral hull);
+    otherwise the vertex of largest |λ| lies in the triangle of the others (inside or on
+    its boundary), with barycentric coordinates −λ_i / λ_k.  Zeros (a vertex on an edge
+    of the others' triangle, coincident projections) need no special case."""
+
+    def orient(a: int, b: int, c: int) -> NDArray:
+        return _cross2(s[:, b] - s[:, a], s[:, c] - s[:, a])
+
+    return np.stack([orient(1, 2, 3), -orient(0, 2, 3), orient(0, 1, 3), -orient(0, 1, 2)], axis=1)
+
+
+def _canonical_ring(ring: NDArray[np.int64], s: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Rotate each ring (M, n) of vertex ids to start at its lowest vertex (min y, then
+    min x) and run counter-clockwise (reversed when its first three turn clockwise)."""
+    M, n = ring.shape
+    rows = np.arange(M)[:, None]
+    p = s[rows, ring]  # (M, n, 2)
+    first = np.lexsort((p[..., 0], p[..., 1]), axis=-1)[:, 0]
+    ring = ring[rows, (first[:, None] + np.arange(n)) % n]
+    p = s[rows, ring]
+    cw = _cross2(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]) < 0
+    return np.where(cw[:, None], ring[:, (0, *range(n - 1, 0, -1))], ring)
 
 
 def _unit(i: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -124,42 +150,46 @@ def classify(clip: ArrayLike) -> Projection:
     near = ((c[..., 2] < -w) | (w <= 0)).any(axis=1)
     w_safe = np.where(np.abs(w) > 1e-300, w, 1.0)
     ndc = c[..., :3] / w_safe[..., None]
-    order = sort_projected(ndc[..., :2])
-    s = ndc[rows[:, None], order, :2]  # (M,4,2) v1..v4 on screen
+    xy = ndc[..., :2]
+
+    # --- combinatorics from the affine dependence λ of the four screen points
+    lam = affine_dependence(xy)
+    pos, neg = lam > 0, lam < 0
+    four = (pos.sum(axis=1) == 2) & (neg.sum(axis=1) == 2)
+    area = 0.25 * np.abs(lam).sum(axis=1)  # hull area (quadrilateral or triangle)
+    # four: ring (a, c, b, d) with diagonals a b (λ > 0) and c d (λ < 0)
+    p_ids = np.argsort(~pos, axis=1, kind="stable")[:, :2]
+    n_ids = np.argsort(~neg, axis=1, kind="stable")[:, :2]
+    ring4 = np.stack([p_ids[:, 0], n_ids[:, 0], p_ids[:, 1], n_ids[:, 1]], axis=1)
+    # three: inner vertex k = argmax |λ|, the ring of the other three
+    k = np.argmax(np.abs(lam), axis=1)
+    ring3 = np.argsort(np.arange(4)[None] == k[:, None], axis=1, kind="stable")[:, :3]
+    order = np.empty((M, 4), dtype=np.int64)
+    order[four] = _canonical_ring(ring4[four], xy[four]) if four.any() else ring4[four]
+    three = ~four
+    if three.any():
+        r3 = _canonical_ring(ring3[three], xy[three])
+        order[three] = np.stack([r3[:, 0], r3[:, 1], k[three], r3[:, 2]], axis=1)
     o = order
-
-    # --- four-triangle test: v1 + t (v3 − v1) = v2 + u (v4 − v2)
-    d13 = s[:, 2] - s[:, 0]
-    d24 = s[:, 3] - s[:, 1]
-    r = s[:, 1] - s[:, 0]
-    denom = _cross2(d13, d24)
-    ok_d = np.abs(denom) > 1e-300
-    den = np.where(ok_d, denom, 1.0)
-    t = _cross2(r, d24) / den
-    u = _cross2(r, d13) / den
-    four = ok_d & (t > 0) & (t < 1) & (u > 0) & (u < 1)
-
-    # hull area (for degeneracy): quadrilateral area if four, else triangle v1 v2 v4
-    area_quad = 0.5 * np.abs(denom)
-    area_tri = 0.5 * np.abs(_cross2(s[:, 1] - s[:, 0], s[:, 3] - s[:, 0]))
-    area = np.where(four, area_quad, area_tri)
-
+    lo = lam[rows[:, None], o]  # λ of v1..v4
     wo = w_safe[rows[:, None], o]  # clip w of v1..v4
     E = _unit(o.reshape(-1)).reshape(M, 4, 4)  # E[:, k] = unit weights of v_{k+1}
 
-    # four: perspective-correct lifts onto edges v1v3 and v2v4
+    # four: the diagonals v1v3 and v2v4 cross at screen parameters t = λ3 / (λ1 + λ3),
+    # u = λ4 / (λ2 + λ4), both in (0, 1); perspective-correct lifts onto the two edges
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(four, lo[:, 2] / (lo[:, 0] + lo[:, 2]), 0.5)
+        u = np.where(four, lo[:, 3] / (lo[:, 1] + lo[:, 3]), 0.5)
     a13 = (t / wo[:, 2]) / ((1 - t) / wo[:, 0] + t / wo[:, 2])
     a24 = (u / wo[:, 3]) / ((1 - u) / wo[:, 1] + u / wo[:, 3])
     w13 = (1 - a13)[:, None] * E[:, 0] + a13[:, None] * E[:, 2]
     w24 = (1 - a24)[:, None] * E[:, 1] + a24[:, None] * E[:, 3]
 
-    # three: barycentrics of v3 in screen triangle v1 v2 v4, lifted onto the face
-    tri_den = _cross2(s[:, 1] - s[:, 0], s[:, 3] - s[:, 0])
-    tden = np.where(np.abs(tri_den) > 1e-300, tri_den, 1.0)
-    b2 = _cross2(s[:, 2] - s[:, 0], s[:, 3] - s[:, 0]) / tden
-    b4 = _cross2(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0]) / tden
-    b1 = 1.0 - b2 - b4
-    pb = np.stack([b1 / wo[:, 0], b2 / wo[:, 1], b4 / wo[:, 3]], axis=1)
+    # three: barycentrics of v3 in the screen triangle v1 v2 v4 (−λ_i / λ3, clamped to
+    # ≥ 0 against rounding), lifted perspective-correctly onto the face
+    l3 = np.where(lo[:, 2] != 0, lo[:, 2], 1.0)
+    b = np.maximum(-lo[:, [0, 1, 3]] / l3[:, None], 0.0)
+    pb = b / wo[:, [0, 1, 3]]
     with np.errstate(divide="ignore", invalid="ignore"):
         pb = pb / pb.sum(axis=1, keepdims=True)
     w_face = pb[:, :1] * E[:, 0] + pb[:, 1:2] * E[:, 1] + pb[:, 2:3] * E[:, 3]
@@ -177,8 +207,7 @@ def classify(clip: ArrayLike) -> Projection:
     c_out = np.where(four[:, None], np.where(front13[:, None], w24, w13), np.where(v3_front[:, None], w_face, w_v3))
 
     case = np.where(four, FOUR, np.where(v3_front, THREE_FRONT, THREE_BACK))
-    degenerate = (area <= AREA_EPSILON) | (~four & ((b1 < 0) | (b2 < 0) | (b4 < 0)))
-    case = np.where(degenerate, DEGENERATE, case)
+    case = np.where(area <= AREA_EPSILON, DEGENERATE, case)
     case = np.where(near, NEAR, case)
 
     # ring of silhouette vertices (sorted positions): four → v1 v2 v3 v4; three → v1 v2 v4
@@ -188,12 +217,12 @@ def classify(clip: ArrayLike) -> Projection:
     w_out = np.zeros((M, CORNERS, 4))
     corner_ok = np.zeros((M, CORNERS), dtype=bool)
     for tri in range(4):
-        for k, nxt in ((1, 0), (2, 1)):
+        for kk, nxt in ((1, 0), (2, 1)):
             idx4 = ring4[(tri + nxt) % 4]
             idx3 = ring3[(tri + nxt) % 3]
             ring_w = np.where(four[:, None], E[:, idx4], E[:, idx3])
-            w_in[:, 3 * tri + k] = ring_w
-            w_out[:, 3 * tri + k] = ring_w
+            w_in[:, 3 * tri + kk] = ring_w
+            w_out[:, 3 * tri + kk] = ring_w
         w_in[:, 3 * tri] = c_in
         w_out[:, 3 * tri] = c_out
         live = (case == FOUR) | ((case == THREE_FRONT) | (case == THREE_BACK)) & (tri < 3)

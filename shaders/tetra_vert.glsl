@@ -3,9 +3,10 @@
  * Receives: one instance per tetrahedron (gl_InstanceID = position in the `tets`
  * texture) and the vertex attribute `corner_slot` (0..11 = triangle * 3 + corner of the
  * tetrahedron's four screen triangles); the textures and `mvp` of tetra_common.glsl.
- * Every invocation projects its tetrahedron's four vertices, sorts them (lowest first,
- * then counter-clockwise from [1, 0]), picks the four-triangle case (v1v3 crosses v2v4)
- * or the three-triangle case, and emits its own corner.
+ * Every invocation projects its tetrahedron's four vertices, classifies the projection
+ * by the signs of the points' affine dependence λ (four triangles when the diagonals
+ * v1v3 and v2v4 cross, else three around the inner vertex v3; only a zero hull area is
+ * dropped) and emits its own corner.
  * Emits: gl_Position = clip position of p_in; p_in, Q_in (perspective-correct: linear
  * over the front triangle); k p_out, k Q_out and k with k = w_in / w_out (p_out, Q_out
  * are linear over the back triangle, whose corners have other clip w: the fragment
@@ -120,57 +121,63 @@ void main()
     return;
   }
 
-  /* --- sort: lowest first (min y, then min x), then counter-clockwise from [1, 0] */
+  /* --- combinatorics from the affine dependence λ of the four screen points
+   * (core/projection.affine_dependence): Σ λ_i ŝ_i = 0, |λ_i| / 2 = area of the other
+   * three.  Two positive and two negative: the diagonals (equal signs) cross, four
+   * triangles; otherwise the vertex of largest |λ| lies in (or on) the triangle of the
+   * others, three triangles.  Boundary cases (a vertex on an edge, coincident
+   * projections) need no special case; only a zero hull area is dropped. */
   vec2 s[4];
   for (int i = 0; i < 4; i++) {
     s[i] = c[i].xy / c[i].w;
   }
-  int low = 0;
-  for (int i = 1; i < 4; i++) {
-    if (s[i].y < s[low].y || (s[i].y == s[low].y && s[i].x < s[low].x)) {
-      low = i;
-    }
-  }
+  vec4 lam = vec4(cross2(s[2] - s[1], s[3] - s[1]),
+                  -cross2(s[2] - s[0], s[3] - s[0]),
+                  cross2(s[1] - s[0], s[3] - s[0]),
+                  -cross2(s[1] - s[0], s[2] - s[0]));
+  float area = 0.25 * dot(abs(lam), vec4(1.0));
+  int n_pos = 0, n_neg = 0, kmax = 0;
   int o[4];
-  o[0] = low;
-  int n = 1;
+  int ip = 0, in_ = 2; /* four: positives at o[0], o[2]; negatives at o[1], o[3] */
   for (int i = 0; i < 4; i++) {
-    if (i != low) {
-      o[n++] = i;
+    if (lam[i] > 0.0) {
+      n_pos++;
+      o[ip] = i;
+      ip = 2;
+    }
+    if (lam[i] < 0.0) {
+      n_neg++;
+      o[in_ == 2 ? 1 : 3] = i;
+      in_ = 3;
+    }
+    if (abs(lam[i]) > abs(lam[kmax])) {
+      kmax = i;
     }
   }
-  float ang[4];
-  for (int i = 0; i < 4; i++) {
-    vec2 d = s[i] - s[low];
-    ang[i] = atan(d.y, d.x);
-  }
-  /* stable 3-element bubble sort of o[1..3] by angle */
-  for (int pass = 0; pass < 2; pass++) {
-    for (int i = 1; i < 3 - pass; i++) {
-      if (ang[o[i + 1]] < ang[o[i]]) {
-        int tmp = o[i];
-        o[i] = o[i + 1];
-        o[i + 1] = tmp;
+  bool four = n_pos == 2 && n_neg == 2;
+  if (!four) {
+    /* the ring of the other three at o[0], o[1], o[3]; the inner vertex at o[2] */
+    int n = 0;
+    for (int i = 0; i < 4; i++) {
+      if (i != kmax) {
+        o[n == 2 ? 3 : n] = i;
+        n++;
       }
     }
+    o[2] = kmax;
   }
-  vec2 s1 = s[o[0]], s2 = s[o[1]], s3 = s[o[2]], s4 = s[o[3]];
+  float l1 = lam[o[0]], l2 = lam[o[1]], l3 = lam[o[2]], l4 = lam[o[3]];
   float w1 = c[o[0]].w, w2 = c[o[1]].w, w3 = c[o[2]].w, w4 = c[o[3]].w;
   vec4 E1 = unit_weight(o[0]), E2 = unit_weight(o[1]), E3 = unit_weight(o[2]),
        E4 = unit_weight(o[3]);
 
-  /* --- four triangles when v1v3 and v2v4 cross: v1 + t (v3 - v1) = v2 + u (v4 - v2) */
-  vec2 d13 = s3 - s1, d24 = s4 - s2, r = s2 - s1;
-  float denom = cross2(d13, d24);
-  float t = cross2(r, d24) / denom;
-  float u = cross2(r, d13) / denom;
-  bool four = denom != 0.0 && t > 0.0 && t < 1.0 && u > 0.0 && u < 1.0;
-
   vec4 c_in, c_out; /* weights over the tet's vertices of the centre corner */
   int tcase;
-  float area;
   if (four) {
-    /* perspective-correct lifts of the crossing onto edges v1v3 and v2v4 */
+    /* the diagonals v1v3, v2v4 cross at screen parameters t, u in (0, 1); perspective-
+     * correct lifts of the crossing onto the two edges */
+    float t = l3 / (l1 + l3);
+    float u = l4 / (l2 + l4);
     float a13 = (t / w3) / ((1.0 - t) / w1 + t / w3);
     float a24 = (u / w4) / ((1.0 - u) / w2 + u / w4);
     vec4 W13 = (1.0 - a13) * E1 + a13 * E3;
@@ -181,15 +188,12 @@ void main()
     c_in = front13 ? W13 : W24;
     c_out = front13 ? W24 : W13;
     tcase = CASE_FOUR;
-    area = 0.5 * abs(denom);
   }
   else {
-    /* v3 inside triangle v1 v2 v4: its partner on face v1 v2 v4 */
-    float tden = cross2(s2 - s1, s4 - s1);
-    float b2 = cross2(s3 - s1, s4 - s1) / tden;
-    float b4 = cross2(s2 - s1, s3 - s1) / tden;
-    float b1 = 1.0 - b2 - b4;
-    vec3 pb = vec3(b1 / w1, b2 / w2, b4 / w4);
+    /* v3 in triangle v1 v2 v4 (barycentrics -λ_i / λ3, clamped against rounding): its
+     * partner on face v1 v2 v4 */
+    vec3 b = max(-vec3(l1, l2, l4) / ((l3 != 0.0) ? l3 : 1.0), vec3(0.0));
+    vec3 pb = b / vec3(w1, w2, w4);
     pb /= (pb.x + pb.y + pb.z);
     vec4 Wf = pb.x * E1 + pb.y * E2 + pb.z * E4;
     vec4 xf = mat4(c[0], c[1], c[2], c[3]) * Wf;
@@ -198,10 +202,6 @@ void main()
     c_in = v3_front ? E3 : Wf;
     c_out = v3_front ? Wf : E3;
     tcase = v3_front ? CASE_THREE_FRONT : CASE_THREE_BACK;
-    area = 0.5 * abs(tden);
-    if (b1 < 0.0 || b2 < 0.0 || b4 < 0.0) {
-      area = 0.0;
-    }
   }
   v_case = tcase;
   if (!(area > AREA_EPSILON) || (!four && tri == 3)) {

@@ -293,3 +293,61 @@ def test_upload_bytes_per_tet(gpu_ready):
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
     culled.free()
     assert culled.nbytes == 0
+
+
+# ---------------------------------------------------------------------------------------
+# tetrahedra seen edge-on: an axis-aligned Kuhn grid (no jitter) viewed exactly along an
+# axis or a face diagonal has many tets with an edge or a face parallel to the rays
+
+
+def _persp():
+    return camera.perspective(np.radians(40), 1.0, 1.0, 20.0)
+
+
+EDGE_ON_CAMERAS = {
+    "persp_y": lambda: (camera.look_at((0.0, -6.0, 3.0), (0, 0, 3.0)), _persp()),
+    "persp_x": lambda: (camera.look_at((6.0, 0.0, 3.0), (0, 0, 3.0)), _persp()),
+    "persp_z": lambda: (camera.look_at((0.0, 0.0, 9.0), (0, 0, 3.0), up=(0, 1, 0)), _persp()),
+    "persp_diag": lambda: (camera.look_at((4.0, -4.0, 3.0), (0, 0, 3.0)), _persp()),
+    "ortho_y": lambda: (camera.look_at((0.0, -6.0, 3.0), (0, 0, 3.0)), camera.orthographic(1.2, 1.0, 1.0, 20.0)),
+    "ortho_x": lambda: (camera.look_at((6.0, 0.0, 3.0), (0, 0, 3.0)), camera.orthographic(1.2, 1.0, 1.0, 20.0)),
+    "ortho_z": lambda: (camera.look_at((0.0, 0.0, 9.0), (0, 0, 3.0), up=(0, 1, 0)), camera.orthographic(1.2, 1.0, 1.0, 20.0)),
+    "ortho_diag": lambda: (camera.look_at((4.0, -4.0, 3.0), (0, 0, 3.0)), camera.orthographic(1.2, 1.0, 1.0, 20.0)),
+}
+
+
+def interior(hit):
+    """Pixels whose 3×3 neighbourhood is all hit (away from the silhouette)."""
+    p = np.pad(hit, 1)
+    out = np.ones_like(hit)
+    for dy in range(3):
+        for dx in range(3):
+            out &= p[dy : dy + hit.shape[0], dx : dx + hit.shape[1]]
+    return out
+
+
+@pytest.fixture(scope="module")
+def edge_on_tqs():
+    rng = np.random.default_rng(11)
+    sphere_tq = constant_tetraquad(q.sphere((0, 0, 3), 0.7), (-1, -1, 2), (1, 1, 4), 4, 0.0)
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 5, jitter=0.0)
+    shift = np.eye(4)
+    shift[2, 3] = 3.0  # moved to the sphere's box, quadrics with it
+    general = TetraQuad(v + [0, 0, 3], t, q.transform(varying_quadrics(rng, v), shift))
+    return {"sphere": sphere_tq, "general": general}
+
+
+@pytest.mark.parametrize("shape", ["sphere", "general"])
+@pytest.mark.parametrize("name", list(EDGE_ON_CAMERAS))
+def test_edge_on_tets_leave_no_holes(draw_module, edge_on_tqs, name, shape):
+    tq = edge_on_tqs[shape]
+    V, P = EDGE_ON_CAMERAS[name]()
+    _, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    ref = raycast(tq, V, P, SIZE, SIZE)
+    hit_gpu = depth < 1.0
+    inside = interior(ref.hit)
+    assert inside.sum() > 0.05 * ref.hit.size
+    missing = int((inside & ~hit_gpu).sum())
+    extra = int((interior(~ref.hit) & hit_gpu).sum())
+    assert missing == 0 and extra == 0, f"{name}/{shape}: {missing} holes, {extra} stray pixels inside"
+    assert_matches(depth, ref.hit, ref.depth, f"{name}/{shape}")

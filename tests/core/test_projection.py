@@ -204,3 +204,136 @@ def test_culling_keeps_every_tet_with_a_sign_change(rng):
     centre_dist = np.abs(np.linalg.norm(tq.vertices[tq.tets].mean(axis=1) - [0.05, 0, 0], axis=1) - 0.6)
     assert not keep[centre_dist > 0.6].any()
     assert 0.05 < keep.mean() < 0.6
+
+
+# ---------------------------------------------------------------------------------------
+# boundary cases: a vertex on an edge of (or onto another vertex of) the others'
+# triangle covers a non-zero area and must not be dropped
+
+
+BOUNDARY_CASES = {
+    # v3 exactly on the hull edge between two others (a face seen edge-on)
+    "vertex_on_far_edge": [(-0.5, -0.5, 0.0), (0.5, -0.5, 0.0), (0, 0.5, 0.0), (0.25, 0.0, 0.5)],
+    # on the hull edge through the lowest vertex, first and last in angle
+    "vertex_on_first_ray": [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0.5, 0, 0.5)],
+    "vertex_on_last_ray": [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0.5, -0.5)],
+    # the nearer collinear vertex listed first
+    "vertex_on_first_ray_near_first": [(0, 0, 0), (0.5, 0, 0.5), (1, 0, 0), (0, 1, 0)],
+    # an edge parallel to the view ray: two projections coincide
+    "coincident_with_lowest": [(0, 0, 0), (0, 0, 0.7), (1, 0.2, 0), (0.3, 1, 0)],
+    "coincident_pair": [(-0.5, -0.5, 0.0), (0.5, -0.5, 0.0), (0, 0.5, 0.0), (0, 0.5, 0.7)],
+    # three vertices collinear on screen with the middle one the fourth's partner
+    "face_edge_on": [(0, 0, 0), (1, 0, 0.3), (0.5, 0, 0.8), (0.3, 0.6, 0.2)],
+    # the crossing of v1v3 and v2v4 at an end point (t = 1): v3 on segment v2v4
+    "crossing_at_end": [(0, -1, 0), (1, 0, 0.4), (0, 0.5, 0.2), (-1, 0, -0.3)],
+}
+
+
+@pytest.mark.parametrize("name", list(BOUNDARY_CASES))
+@pytest.mark.parametrize("flip", [False, True])
+def test_boundary_projections_tile_their_hull(name, flip):
+    pts = np.asarray(BOUNDARY_CASES[name], dtype=float)
+    if flip:  # the mirror image and another vertex order
+        pts = pts[::-1] * [-1, 1, 1]
+    clip = clip_of(pts)
+    proj = pr.classify(clip)
+    assert proj.case[0] in (pr.FOUR, pr.THREE_FRONT, pr.THREE_BACK), pr.CASE_NAMES[proj.case[0]]
+    check_corners(clip, proj)
+
+
+def test_affine_dependence_signs():
+    s = np.array([[(0, 0), (1, 0), (0, 1), (0.25, 0.25)]], dtype=float)
+    lam = pr.affine_dependence(s)
+    np.testing.assert_allclose(lam.sum(), 0, atol=1e-15)
+    np.testing.assert_allclose(lam[0] @ s[0], 0, atol=1e-15)
+    # the inner vertex has the sign of its own; |λ_i| / 2 = area of the other three
+    assert np.sign(lam[0]).tolist() in ([1, 1, 1, -1], [-1, -1, -1, 1])
+    assert abs(lam[0, 3]) / 2 == pytest.approx(0.5)
+
+
+def test_only_zero_area_is_degenerate():
+    cases = [
+        [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 0, 3)],  # all on the view ray
+        [(0, 0, 0), (0, 0, 1), (1, 1, 0), (1, 1, 1)],  # two coincident pairs
+        [(0, 0, 0), (1, 1, 0.2), (2, 2, 0.1), (0.5, 0.5, 0.9)],  # one screen line
+    ]
+    for pts in cases:
+        proj = pr.classify(clip_of(pts))
+        assert proj.case[0] == pr.DEGENERATE and proj.triangles(0) == []
+
+
+def _cross2(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _box_chord(p0, d, lo, hi):
+    """Length of the segment p0 + s d, s ∈ [0, 1], inside the box [lo, hi] (slab test)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (np.asarray(lo) - p0) / d
+        b = (np.asarray(hi) - p0) / d
+    s0 = np.clip(np.nanmax(np.minimum(a, b), axis=-1), 0, 1)
+    s1 = np.clip(np.nanmin(np.maximum(a, b), axis=-1), 0, 1)
+    return np.maximum(s1 - s0, 0) * np.linalg.norm(d, axis=-1)
+
+
+AXIS_CAMERAS = {
+    "persp_y": (lambda: camera.look_at((0.0, -6.0, 3.0), (0, 0, 3.0)), lambda: camera.perspective(np.radians(40), 1.0, 1.0, 20.0)),
+    "persp_x": (lambda: camera.look_at((6.0, 0.0, 3.0), (0, 0, 3.0)), lambda: camera.perspective(np.radians(40), 1.0, 1.0, 20.0)),
+    "persp_z": (lambda: camera.look_at((0.0, 0.0, 9.0), (0, 0, 3.0), up=(0, 1, 0)), lambda: camera.perspective(np.radians(40), 1.0, 1.0, 20.0)),
+    "persp_diag": (lambda: camera.look_at((4.0, -4.0, 3.0), (0, 0, 3.0)), lambda: camera.perspective(np.radians(40), 1.0, 1.0, 20.0)),
+    "ortho_y": (lambda: camera.look_at((0.0, -6.0, 3.0), (0, 0, 3.0)), lambda: camera.orthographic(1.3, 1.0, 1.0, 20.0)),
+    "ortho_z": (lambda: camera.look_at((0.0, 0.0, 9.0), (0, 0, 3.0), up=(0, 1, 0)), lambda: camera.orthographic(1.3, 1.0, 1.0, 20.0)),
+    "ortho_diag": (lambda: camera.look_at((4.0, -4.0, 3.0), (0, 0, 3.0)), lambda: camera.orthographic(1.6, 1.0, 1.0, 20.0)),
+}
+
+
+@pytest.mark.parametrize("name", list(AXIS_CAMERAS))
+def test_axis_aligned_grid_projections_tile_every_ray(name, rng):
+    """Kuhn grid (no jitter) seen along an axis or a face diagonal: many tets have edges
+    or faces parallel to the rays.  For pixel rays through the grid, the chords of all
+    projected triangles covering the pixel add up to the ray's length inside the box —
+    no gaps (dropped tets) and no overlaps."""
+    lo, hi = (-1, -1, 2), (1, 1, 4)
+    v, t = tet_grid(lo, hi, 4, jitter=0.0)
+    view, projm = AXIS_CAMERAS[name][0](), AXIS_CAMERAS[name][1]()
+    mvp = projm @ view
+    clip = q.homogeneous(v) @ mvp.T
+    proj = pr.classify(clip[t])
+    # pixels: random screen points, plus ones on the projected grid lines
+    pix = rng.uniform(-0.6, 0.6, (600, 2))
+    inv = np.linalg.inv(mvp)
+    near = np.c_[pix, -np.ones(len(pix)), np.ones(len(pix))] @ inv.T
+    far = np.c_[pix, np.ones(len(pix)), np.ones(len(pix))] @ inv.T
+    r0, r1 = near[:, :3] / near[:, 3:], far[:, :3] / far[:, 3:]
+    expected = _box_chord(r0, r1 - r0, lo, hi)
+    assert (expected > 0).mean() > 0.5
+    total = np.zeros(len(pix))
+    c = clip[t]
+    for tri in range(4):
+        k = slice(3 * tri, 3 * tri + 3)
+        ok = proj.corner_ok[:, 3 * tri]
+        w_in, w_out = proj.w_in[ok, k], proj.w_out[ok, k]  # (m, 3, 4)
+        cm, vm = c[ok], v[t[ok]]
+        cl_in = np.einsum("mck,mkj->mcj", w_in, cm)
+        s = cl_in[..., :2] / cl_in[..., 3:]
+        # screen barycentrics of every pixel in every triangle (m, P, 3)
+        d = _cross2(s[:, 1] - s[:, 0], s[:, 2] - s[:, 0])
+        live = np.abs(d) > 1e-14
+        dd = np.where(live, d, 1.0)[:, None]
+        e1 = s[:, None, 1] - pix[None]
+        e2 = s[:, None, 2] - pix[None]
+        e0 = s[:, None, 0] - pix[None]
+        b0 = _cross2(e1, e2) / dd
+        b1 = _cross2(e2, e0) / dd
+        b2 = 1 - b0 - b1
+        b = np.stack([b0, b1, b2], -1)
+        inside = live[:, None] & (b > 0).all(-1)
+        kk = b / cl_in[:, None, :, 3]
+        kk /= kk.sum(-1, keepdims=True)
+        p_in = np.einsum("mpc,mck,mkd->mpd", kk, w_in, vm)
+        w_o = np.einsum("mck,mk->mc", w_out, cm[..., 3])
+        # p_out / w_out and 1 / w_out are screen-affine
+        p_out = np.einsum("mpc,mcd->mpd", b, np.einsum("mck,mkd->mcd", w_out, vm) / w_o[..., None])
+        p_out /= np.einsum("mpc,mc->mp", b, 1.0 / w_o)[..., None]
+        total += np.where(inside, np.linalg.norm(p_out - p_in, axis=-1), 0.0).sum(axis=0)
+    np.testing.assert_allclose(total, expected, atol=1e-9)
