@@ -172,6 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--band", type=float, default=None)
     ap.add_argument("--refinement-steps", type=int, default=None, dest="refinement_steps")
     ap.add_argument("--no-poisson", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="any other BuildParams field, e.g. --set gradient_fraction=1")
     args = ap.parse_args(argv)
     _load_package()
     from tetraquads.core.build import BuildParams
@@ -192,6 +194,9 @@ def main(argv=None) -> int:
         points, normals = sample_surface(v, f, args.samples, seed=0)
         ref_points, _ = sample_surface(v, f, METRIC_POINTS, seed=7)
         kw = {k: getattr(args, k) for k in ("resolution", "method", "refinement_steps", "band") if getattr(args, k) is not None}
+        for item in args.set:
+            key, _, value = item.partition("=")
+            kw[key] = type(getattr(BuildParams, key))(value)
         params = BuildParams(samples=args.samples, **kw)
         result, seconds, (mv, mf), t_extract = run_tetraquad(v, f, points, normals, params)
         tq = result.tetraquad

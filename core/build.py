@@ -65,14 +65,14 @@ class BuildParams:
     max_tets: int = 2_000_000
     value_weight: float = 1.0
     gradient_weight: float = 0.003
-    gradient_fraction: float = 0.5
+    gradient_fraction: float = 1.0
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     ridge: float = 1e-3
-    refinement_steps: int = 1
+    refinement_steps: int = 0
     refine_fraction: float = 0.02
     refine_threshold: float = 0.3
-    max_iterations: int = 40
+    max_iterations: int = 60
     tolerance: float = 1e-6
     normal_neighbours: int = 16
 

@@ -82,7 +82,7 @@ class FitParams:
     method: str = "global"
     value_weight: float = 1.0
     gradient_weight: float = 0.003
-    gradient_fraction: float = 0.5
+    gradient_fraction: float = 1.0
     smoothness_weight: float = 0.0
     distance_weight: float = 0.1
     far_distance: float = 1.5
@@ -91,7 +91,7 @@ class FitParams:
     refinement_steps: int = 0
     refine_fraction: float = 0.1
     refine_threshold: float = 0.02
-    max_iterations: int = 40
+    max_iterations: int = 60
     tolerance: float = 1e-6
     max_tets: int = 2_000_000
 

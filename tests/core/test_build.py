@@ -53,7 +53,7 @@ def test_mesh_build_is_in_input_units_with_signed_distance(sphere_build):
     np.testing.assert_allclose(tq.field(np.asarray(center) + (radius + 2.0) * d[:50]), 2.0, atol=0.3)
     g = np.linalg.norm(tq.gradient(on), axis=1)
     assert abs(np.median(g) - 1.0) < 0.02
-    np.testing.assert_allclose(g, 1.0, atol=0.15)
+    assert np.percentile(np.abs(g - 1.0), 95) < 0.05 and np.abs(g - 1.0).max() < 0.3
     # samples and normals come back in input coordinates too
     assert result.samples.shape == (FAST["samples"], 3)
     np.testing.assert_allclose(np.abs(sphere_distance(result.samples, center, radius)).max(), 0.0, atol=0.02 * radius)

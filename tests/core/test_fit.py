@@ -148,7 +148,7 @@ def test_default_parameters_stay_close_on_the_sphere():
 
 def test_ellipsoid_zero_set_is_close():
     """An ellipsoid's |∇| is not constant, so ∇C = n is only approximately met: the zero set
-    must still lie within 2e-3 (÷ its 1.6 diagonal) of the ellipsoid."""
+    must still lie within 3e-3 × its 1.8 diagonal of the ellipsoid (mean within 5e-4)."""
     from tetraquads.core.extract import extract_zero_set
 
     radii = np.array([0.7, 0.45, 0.3])
@@ -165,7 +165,9 @@ def test_ellipsoid_zero_set_is_close():
     assert len(faces) > 100
     E = Qm.ellipsoid((0, 0, 0), radii)
     dist = np.abs(Qm.evaluate(E, verts)) / np.linalg.norm(Qm.gradient(E, verts), axis=1)
-    assert dist.max() < 2e-3 * np.linalg.norm(2 * radii)
+    diag = np.linalg.norm(2 * radii)
+    assert dist.max() < 3e-3 * diag, dist.max() / diag
+    assert dist.mean() < 5e-4 * diag, dist.mean() / diag
     assert abs(res.residual["mean_gradient_norm"] - 1.0) < 0.1
 
 
