@@ -31,6 +31,9 @@ SHADINGS = ("PHONG", "NORMAL", "FIELD")
 #: Draw tetrahedra roughly front to back (helps GPUs' early depth rejection; llvmpipe
 #: tests depth after shaders that write gl_FragDepth, so there it changes nothing).
 FRONT_TO_BACK = True
+#: Root-test pass with early depth, full solve only for the nearest tet with a root
+#: (:func:`_draw_early_depth`); False: one pass writing gl_FragDepth.
+EARLY_DEPTH = True
 NORMAL_MODES = ("GRADIENT", "BLENDED")
 
 
@@ -136,7 +139,7 @@ def draw(
     items = [it for it in items if it[0] is not None and it[0].n_drawn > 0]
     if not items:
         return
-    batch = program.corner_batch()
+    batch = program.corner_batch(max(it[0].n_drawn for it in items))
     vp = gpu.state.viewport_get()
     viewport = (float(vp[0]), float(vp[1]), float(vp[2] or viewport_size[0]), float(vp[3] or viewport_size[1]))
     depth_test = gpu.state.depth_test_get()
@@ -159,18 +162,15 @@ def draw(
             data._ubo = ubo  # keep alive until the draw is flushed
             if FRONT_TO_BACK:
                 data.sort_for_view(np.linalg.inv(MV[:3, :3]) @ np.array([0.0, 0.0, -1.0]))
-            passes = (False, True) if crosses_near_plane(data.bounds, MVP) else (False,)
+            near = crosses_near_plane(data.bounds, MVP)
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
-            for near_pass in passes:
-                shader = program.tetra_shader(near_pass, shading, exact, to_framebuffer_space)
-                shader.bind()
-                shader.uniform_float("mvp", _mathutils(MVP))
-                shader.uniform_block("params", ubo)
-                shader.uniform_sampler("positions", data.positions)
-                shader.uniform_sampler("quadrics", data.quadrics)
-                shader.uniform_sampler("tets", data.tets)
-                batch.draw_instanced(shader, instance_start=0, instance_count=data.n_drawn)
+            if _debug or not EARLY_DEPTH:
+                passes = [(False, "DIRECT")] + ([(True, "DIRECT")] if near else [])
+                for near_pass, stage in passes:
+                    _draw_tets(data, MVP, ubo, program.tetra_shader(near_pass, shading, exact, to_framebuffer_space, stage), batch)
+            else:
+                _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_framebuffer_space, batch, _is_perspective(P))
             if settings.show_wireframe and not _debug:
                 wire.append((data, MV, settings))
         if wire:
@@ -179,6 +179,92 @@ def draw(
         gpu.state.depth_test_set(depth_test)
         gpu.state.depth_mask_set(depth_mask)
         gpu.state.blend_set(blend)
+
+
+def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch) -> None:
+    shader.bind()
+    shader.uniform_float("mvp", _mathutils(MVP))
+    shader.uniform_block("params", ubo)
+    shader.uniform_sampler("positions", data.positions)
+    shader.uniform_sampler("quadrics", data.quadrics)
+    shader.uniform_sampler("tets", data.tets)
+    batch.draw_range(shader, elem_start=0, elem_count=12 * data.n_drawn)
+
+
+_hit_targets: dict[tuple[int, int], "HitTarget"] = {}
+
+
+class HitTarget:
+    """RGBA32F hit target (rgb = colour of the first hit, a = its window depth) with its
+    own DEPTH_COMPONENT32F buffer, the size of the viewport; reused across frames."""
+
+    def __init__(self, width: int, height: int) -> None:
+        import gpu
+
+        self.size = (int(width), int(height))
+        self.color = gpu.types.GPUTexture(self.size, format="RGBA32F")
+        self.depth = gpu.types.GPUTexture(self.size, format="DEPTH_COMPONENT32F")
+        self.framebuffer = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.color,))
+
+    @classmethod
+    def get(cls, width: int, height: int) -> "HitTarget":
+        key = (int(width), int(height))
+        target = _hit_targets.get(key)
+        if target is None:
+            _hit_targets.clear()  # one size at a time (the latest viewport)
+            target = _hit_targets[key] = cls(*key)
+        return target
+
+
+def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
+    """Three passes into a :class:`HitTarget`, then the composite into the bound framebuffer.
+
+    1. ROOT: the chord's root test only, no gl_FragDepth (so llvmpipe tests depth before
+       the shader), depth test LESS_EQUAL writing the rasterised entry depth: the depth
+       buffer ends with the entry of the nearest tet whose chord has a root.  Tets are
+       disjoint along the ray, so that tet holds the first hit.
+    2. SHADE: the full solve with depth test EQUAL, no depth write: only that tet's
+       fragments run; colour and hit depth go to the colour target.  Both passes run the
+       same vertex source, so the rasterised depths agree bit for bit.
+    3. near plane (when the box crosses it): the near variant with gl_FragDepth and depth
+       test LESS_EQUAL; its hits are either in front of the entry depth of pass 1's tet
+       (and win) or behind its exit (and lose).
+    4. composite: a full-screen pass writes colour and gl_FragDepth of the hits into the
+       bound framebuffer, depth-tested against the scene.
+    """
+    import gpu
+
+    w, h = int(viewport[2]), int(viewport[3])
+    target = HitTarget.get(w, h)
+    ubo = gpu.types.GPUUniformBuf(
+        gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
+                         _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective))
+    )
+    data._ubo = ubo
+    with target.framebuffer.bind():
+        gpu.state.viewport_set(0, 0, w, h)
+        target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0), depth=1.0)
+        gpu.state.depth_test_set("LESS_EQUAL")
+        gpu.state.depth_mask_set(True)
+        gpu.state.color_mask_set(False, False, False, False)
+        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, exact, False, "ROOT"), batch)
+        gpu.state.color_mask_set(True, True, True, True)
+        gpu.state.depth_test_set("EQUAL")
+        gpu.state.depth_mask_set(False)
+        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, exact, False, "SHADE"), batch)
+        if near:
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            _draw_tets(data, MVP, ubo, program.tetra_shader(True, shading, exact, False, "SHADE"), batch)
+    gpu.state.viewport_set(*(int(x) for x in viewport))
+    gpu.state.depth_test_set("LESS_EQUAL")
+    gpu.state.depth_mask_set(True)
+    shader = program.composite_shader(to_fb)
+    shader.bind()
+    shader.uniform_float("offset", (float(viewport[0]), float(viewport[1])))
+    shader.uniform_float("alpha", float(np.asarray(settings.color, dtype=np.float64).ravel()[3]))
+    shader.uniform_sampler("hits", target.color)
+    program.fullscreen_batch().draw(shader)
 
 
 def _draw_wireframe(wire, P: NDArray, to_fb: bool) -> None:

@@ -7,14 +7,19 @@ portable to Blender's Vulkan and Metal back ends:
   when the framebuffer is sRGB): 68 of 128 bytes;
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
 - samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
-- vertex attribute ``corner_slot`` (0..11, the corner of the tetrahedron's triangles);
+- vertex attribute ``corner_id`` = 8 m + slot (m the tetrahedron, slot 0..4: the centre
+  corner and the silhouette ring; an index buffer makes the four triangles);
 - varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
   the exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl),
   R_x, R_y, R_z of the exact gradient flat (30 floats), tetrahedron id and case flat
   (2 ints): 61 of llvmpipe's 128.
 
-Two variants: the default draws the projected tetrahedra; ``NEAR_PASS`` draws those
-crossing the near plane (fragment-side ray/tet clipping, data fetched from textures).
+Two geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS`` draws
+those crossing the near plane (fragment-side ray/tet clipping, data fetched from
+textures).  Stages (see shaders/draw.py): ``DIRECT`` (shade and write gl_FragDepth into
+the bound framebuffer; the debug view), ``ROOT`` (root test only, for early depth),
+``SHADE`` (colour and hit depth into a colour target), and the composite program
+(:func:`composite_shader`) that writes those into the bound framebuffer.
 
 The shader is built on first use and cached (never at import or register time).
 """
@@ -52,24 +57,33 @@ def glsl_source(name: str) -> str:
     return (_HERE / name).read_text(encoding="utf-8")
 
 
-def tetra_shader(near_pass: bool = False, shading: str = "PHONG", exact_normal: bool = True, to_framebuffer: bool = False):
+STAGES = ("DIRECT", "ROOT", "SHADE")
+
+
+def tetra_shader(
+    near_pass: bool = False, shading: str = "PHONG", exact_normal: bool = True, to_framebuffer: bool = False,
+    stage: str = "DIRECT",
+):
     """The cached GPUShader variant of the TetraQuad ray caster (built on first call).
 
     ``near_pass`` selects the variant for tetrahedra crossing the near plane (ray/tet
     clipping in the fragment stage); ``shading`` one of :data:`SHADING_IDS`;
     ``exact_normal`` the exact gradient of C rather than the blended-quadric normal;
-    ``to_framebuffer`` converts the colour with Blender's sRGB → framebuffer rule.
-    Variants are compile-time (llvmpipe pays for every instruction of a shader, taken
-    branch or not)."""
-    key = ("tetra", bool(near_pass), shading, bool(exact_normal), bool(to_framebuffer))
+    ``to_framebuffer`` converts the colour with Blender's sRGB → framebuffer rule;
+    ``stage`` one of :data:`STAGES`.  Variants are compile-time (llvmpipe pays for every
+    instruction of a shader, taken branch or not).  The vertex stage is the same source
+    in every stage, so the rasterised depth is the same bit for bit."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}")
+    key = ("tetra", bool(near_pass), shading, bool(exact_normal), bool(to_framebuffer), stage)
     shader = _cache.get(key)
     if shader is None:
-        shader = _build(bool(near_pass), SHADING_IDS[shading], bool(exact_normal), bool(to_framebuffer))
+        shader = _build(bool(near_pass), SHADING_IDS[shading], bool(exact_normal), bool(to_framebuffer), stage)
         _cache[key] = shader
     return shader
 
 
-def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bool):
+def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bool, stage: str = "DIRECT"):
     import gpu
 
     from ..core.projection import AREA_EPSILON
@@ -108,28 +122,90 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
     if near_pass:
         info.define("NEAR_PASS")
-    info.vertex_in(0, "FLOAT", "corner_slot")
+    root = stage == "ROOT"
+    write_depth = stage == "DIRECT" or (stage == "SHADE" and near_pass)
+    info.define("ROOT_PASS", "1" if root else "0")
+    info.define("TO_TARGET", "1" if stage == "SHADE" else "0")
+    info.define("WRITE_DEPTH", "1" if write_depth else "0")
+    info.define("SLOTS_LOG2", str(SLOTS_LOG2))
+    info.vertex_in(0, "INT", "corner_id")
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "frag_color")
-    info.depth_write("GREATER")
-    common = glsl_source("tetra_common.glsl")
+    if write_depth:
+        info.depth_write("GREATER")
+    common = glsl_source("tetra_common.glsl") + glsl_source("tetra_srgb.glsl")
     info.vertex_source(common + glsl_source("tetra_vert.glsl"))
     info.fragment_source(common + glsl_source("tetra_frag.glsl"))
     return gpu.shader.create_from_info(info)
 
 
-def corner_batch():
-    """The 12-vertex batch (attribute corner_slot = 0..11) drawn once per tetrahedron."""
-    batch = _cache.get("corners")
+#: The four triangles of a projected tetrahedron over its 5 corner slots (0 = centre,
+#: 1..4 = silhouette ring): indexed, so the vertex stage shades each slot once.
+CORNER_TRIANGLES = ((0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 1))
+#: Corner ids per tetrahedron (a power of two: id = 8 m + slot, no integer division).
+SLOTS_LOG2 = 3
+
+
+def corner_batch(n_tets: int):
+    """Indexed batch of at least ``n_tets`` tetrahedra, shared by every TetraQuad: vertex
+    attribute ``corner_id`` = 8 m + slot (m = position in the ``tets`` texture, slot
+    0..4), triangles :data:`CORNER_TRIANGLES` of each m.  One non-instanced draw of
+    ``12 n`` indices (``draw_range``): llvmpipe shades each referenced corner once and
+    pays no per-instance overhead.  Grown by powers of two."""
+    batch, capacity = _cache.get("corners", (None, 0))
+    if batch is None or capacity < n_tets:
+        import numpy as np
+        import gpu
+
+        capacity = max(1024, 1 << int(np.ceil(np.log2(max(n_tets, 1)))))
+        fmt = gpu.types.GPUVertFormat()
+        fmt.attr_add(id="corner_id", comp_type="I32", len=1, fetch_mode="INT")
+        vbo = gpu.types.GPUVertBuf(fmt, capacity << SLOTS_LOG2)
+        vbo.attr_fill("corner_id", np.arange(capacity << SLOTS_LOG2, dtype=np.int32))
+        tris = (np.arange(capacity, dtype=np.int32)[:, None, None] << SLOTS_LOG2) + np.array(CORNER_TRIANGLES, dtype=np.int32)
+        ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=tris.reshape(-1, 3))
+        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
+        _cache["corners"] = (batch, capacity)
+    return batch
+
+
+def composite_shader(to_framebuffer: bool = False):
+    """The cached program writing a hit target (rgb, window depth) into the bound
+    framebuffer: colour, gl_FragDepth (tetra_composite.glsl)."""
+    key = ("composite", bool(to_framebuffer))
+    shader = _cache.get(key)
+    if shader is None:
+        import gpu
+
+        info = gpu.types.GPUShaderCreateInfo()
+        info.push_constant("VEC2", "offset")
+        info.push_constant("FLOAT", "alpha")
+        info.push_constant("BOOL", "srgbTarget")
+        info.sampler(0, "FLOAT_2D", "hits")
+        info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
+        info.vertex_in(0, "VEC2", "pos")
+        info.fragment_out(0, "VEC4", "frag_color")
+        info.depth_write("ANY")
+        src = glsl_source("tetra_composite.glsl")
+        info.vertex_source("#define COMPOSITE_VERTEX\n" + src)
+        info.fragment_source(glsl_source("tetra_srgb.glsl") + src)
+        shader = gpu.shader.create_from_info(info)
+        _cache[key] = shader
+    return shader
+
+
+def fullscreen_batch():
+    """One triangle covering the viewport (attribute pos, clip x y)."""
+    batch = _cache.get("fullscreen")
     if batch is None:
         import gpu
 
         fmt = gpu.types.GPUVertFormat()
-        fmt.attr_add(id="corner_slot", comp_type="F32", len=1, fetch_mode="FLOAT")
-        vbo = gpu.types.GPUVertBuf(fmt, 12)
-        vbo.attr_fill("corner_slot", [float(i) for i in range(12)])
+        fmt.attr_add(id="pos", comp_type="F32", len=2, fetch_mode="FLOAT")
+        vbo = gpu.types.GPUVertBuf(fmt, 3)
+        vbo.attr_fill("pos", [(-1.0, -1.0), (3.0, -1.0), (-1.0, 3.0)])
         batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
-        _cache["corners"] = batch
+        _cache["fullscreen"] = batch
     return batch
 
 

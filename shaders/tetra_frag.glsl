@@ -13,10 +13,12 @@
  * [0, 1] into monotone pieces, searched from t = 1 down; the first piece with a sign
  * change is bisected (params.mode.z steps), then refined by Newton (params.mode.w).
  * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD / DEBUG),
- * EXACT_NORMAL (exact ∇C or the blended-quadric normal), NEAR_PASS.
+ * EXACT_NORMAL (exact ∇C or the blended-quadric normal), NEAR_PASS, and the stage of
+ * the early-depth scheme of shaders/draw.py: ROOT_PASS (root test only, no outputs),
+ * TO_TARGET (colour target = (rgb, hit depth)), WRITE_DEPTH (gl_FragDepth = hit depth).
  * Emits: frag_color (Phong with a headlight / normal / field heat map; through
  * srgb_to_framebuffer_space when compiled with TO_FRAMEBUFFER), gl_FragDepth of the hit
- * point; discards where F has no root.
+ * point (WRITE_DEPTH); discards where F has no root.
  */
 
 float cubic(vec4 F, float t)
@@ -239,6 +241,11 @@ void main()
   if (!live) {
     discard;
   }
+#if ROOT_PASS
+  /* the root test only: the depth test keeps the rasterised entry depth of the nearest
+   * tetrahedron whose chord has a root (tets are disjoint along the ray, so that one
+   * holds the first hit); no gl_FragDepth, so the depth test runs before the shader */
+#else
   if (live) {
     float t = refine_root(F, lo, hi, s_hi, params.mode.z, params.mode.w, live);
     vec3 p = mix(p_out, p_in, t);
@@ -247,8 +254,15 @@ void main()
     if (depth > 1.0) {
       discard;
     }
-    gl_FragDepth = max(depth, gl_FragCoord.z);
+    depth = max(depth, gl_FragCoord.z);
+#  if WRITE_DEPTH
+    gl_FragDepth = depth;
+#  endif
     frag_color = shade(p, t, Q_in, Q_out, Rx, Ry, Rz);
+#  if TO_TARGET
+    frag_color.a = depth; /* hit colour and window depth, composited by tetra_composite */
+#  endif
   }
+#endif
 #endif /* SHADING != SHADING_DEBUG */
 }

@@ -1,8 +1,10 @@
 /* Vertex stage = the seed's geometry stage (brief §2.2; CPU twin: core/projection.py).
  *
- * Receives: one instance per tetrahedron (gl_InstanceID = position in the `tets`
- * texture) and the vertex attribute `corner_slot` (0..11 = triangle * 3 + corner of the
- * tetrahedron's four screen triangles); the textures and `mvp` of tetra_common.glsl.
+ * Receives: the vertex attribute `corner_id` = 8 m + slot (m = the tetrahedron's
+ * position in the `tets` texture; slot 0 = the centre corner, 1..4 = the silhouette
+ * ring; an index buffer makes the four triangles (0 1 2) (0 2 3) (0 3 4) (0 4 1), so
+ * the vertex stage runs 5 times per tetrahedron, not 12, in one draw without
+ * instancing); the textures and `mvp` of tetra_common.glsl.
  * Every invocation projects its tetrahedron's four vertices, classifies the projection
  * by the signs of the points' affine dependence λ (four triangles when the diagonals
  * v1v3 and v2v4 cross, else three around the inner vertex v3; only a zero hull area is
@@ -57,10 +59,8 @@ void emit_nothing()
 
 void main()
 {
-  int m = gl_InstanceID;
-  int corner = int(corner_slot + 0.5);
-  int tri = corner / 3;
-  int k = corner - 3 * tri;
+  int m = corner_id >> SLOTS_LOG2;
+  int slot = corner_id & ((1 << SLOTS_LOG2) - 1);
 
   ivec4 vid = fetch_tet(m);
   vec3 V[4];
@@ -106,9 +106,9 @@ void main()
     hi = min(hi, vec2(1.0));
     emit_nothing();
     v_case = CASE_NEAR;
-    if (tri < 2 && lo.x < hi.x && lo.y < hi.y) {
-      /* rect corners: tri 0 = (lo,lo) (hi,lo) (hi,hi); tri 1 = (lo,lo) (hi,hi) (lo,hi) */
-      int q = (tri == 0) ? k : ((k == 0) ? 0 : k + 1);
+    if (lo.x < hi.x && lo.y < hi.y) {
+      /* rect corners: slots 0..3 = (lo,lo) (hi,lo) (hi,hi) (lo,hi), slot 4 = slot 0 */
+      int q = slot & 3;
       vec2 s = vec2((q == 1 || q == 2) ? hi.x : lo.x, (q >= 2) ? hi.y : lo.y);
       gl_Position = vec4(s, -1.0 + 1e-6, 1.0);
     }
@@ -204,29 +204,22 @@ void main()
     tcase = v3_front ? CASE_THREE_FRONT : CASE_THREE_BACK;
   }
   v_case = tcase;
-  if (!(area > AREA_EPSILON) || (!four && tri == 3)) {
+  if (!(area > AREA_EPSILON)) {
     emit_nothing();
     v_case = CASE_DEGENERATE;
     return;
   }
 
-  /* --- this invocation's corner: the centre (in/out) or a silhouette vertex */
+  /* --- this invocation's corner: the centre (slot 0, in/out) or a silhouette vertex
+   * (slots 1..4 = ring v1 v2 v3 v4; three triangles: v1 v2 v4 v1, the fourth triangle
+   * (c, v1, v1) has no area) */
   vec4 w_in, w_out;
-  if (k == 0) {
+  if (slot == 0) {
     w_in = c_in;
     w_out = c_out;
   }
   else {
-    int ring_pos = (tri + k - 1);
-    vec4 ring;
-    if (four) {
-      ring_pos = ring_pos % 4;
-      ring = (ring_pos == 0) ? E1 : (ring_pos == 1) ? E2 : (ring_pos == 2) ? E3 : E4;
-    }
-    else {
-      ring_pos = ring_pos % 3;
-      ring = (ring_pos == 0) ? E1 : (ring_pos == 1) ? E2 : E4;
-    }
+    vec4 ring = (slot == 1 || slot == 4 && !four) ? E1 : (slot == 2) ? E2 : (slot == 3) ? (four ? E3 : E4) : E4;
     w_in = ring;
     w_out = ring;
   }

@@ -351,3 +351,48 @@ def test_edge_on_tets_leave_no_holes(draw_module, edge_on_tqs, name, shape):
     extra = int((interior(~ref.hit) & hit_gpu).sum())
     assert missing == 0 and extra == 0, f"{name}/{shape}: {missing} holes, {extra} stray pixels inside"
     assert_matches(depth, ref.hit, ref.depth, f"{name}/{shape}")
+
+
+# ---------------------------------------------------------------------------------------
+# the early-depth scheme (root test, full solve of the nearest tet with a root, composite)
+
+
+@pytest.mark.parametrize("name", ["front", "inside_box", "ortho_cut"])
+def test_early_depth_matches_the_single_pass(draw_module, general_tq, name, monkeypatch):
+    V, P = CAMERAS[name]()
+    s = draw_module.DisplaySettings(shading="NORMAL")
+    monkeypatch.setattr(draw_module, "EARLY_DEPTH", False)
+    rgba_1, depth_1 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    monkeypatch.setattr(draw_module, "EARLY_DEPTH", True)
+    rgba_2, depth_2 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    hit_1, hit_2 = depth_1 < 1, depth_2 < 1
+    assert hit_1.sum() > 0.05 * hit_1.size
+    assert (hit_1 != hit_2).sum() <= 2, f"{name}: {(hit_1 != hit_2).sum()} pixels differ"
+    both = hit_1 & hit_2
+    assert np.median(np.abs(depth_1[both] - depth_2[both])) < 1e-6
+    assert np.percentile(np.abs(rgba_1[both] - rgba_2[both]), 99) < 1e-3
+
+
+def test_draw_into_a_viewport_offset(draw_module, general_tq):
+    """draw() into a sub-rectangle of the bound framebuffer: the composite reads its hit
+    target at the viewport's offset."""
+    import gpu
+
+    from tetraquads.shaders.gpu_data import upload
+
+    V, P = CAMERAS["front"]()
+    _, ref = draw_module.render_tetraquad(general_tq, V, P, 48, 48)
+    data = upload(general_tq)
+    target = draw_module.OffscreenTarget(80, 70)
+    with target.framebuffer.bind():
+        target.framebuffer.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+        gpu.state.viewport_set(20, 6, 48, 48)
+        draw_module.draw([(data, np.eye(4), draw_module.DisplaySettings())], V, P, (48, 48), to_framebuffer_space=False)
+    _, depth = target.read()  # row 0 = top: viewport rows 6..53 from the bottom
+    sub = depth[70 - 6 - 48 : 70 - 6, 20:68]
+    assert (ref < 1).sum() > 100
+    np.testing.assert_array_equal(sub < 1, ref < 1)
+    np.testing.assert_allclose(sub, ref, atol=1e-6)
+    outside = np.ones_like(depth, dtype=bool)
+    outside[70 - 6 - 48 : 70 - 6, 20:68] = False
+    assert np.all(depth[outside] == 1.0)

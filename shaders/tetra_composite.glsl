@@ -1,0 +1,29 @@
+/* Composite of the early-depth scheme (shaders/draw.py): one full-screen triangle.
+ *
+ * Receives: sampler `hits` (RGBA32F, the size of the viewport: rgb = shaded colour of
+ * the first hit, a = its window depth, 1 where nothing was hit), push constants
+ * `offset` (the viewport's lower-left corner in the bound framebuffer), `alpha` (the
+ * display colour's alpha) and Blender's `srgbTarget`.
+ * Emits: frag_color and gl_FragDepth of the hit; discards empty pixels, so the depth
+ * test (LESS_EQUAL) against the scene decides what is in front.
+ */
+
+#ifdef COMPOSITE_VERTEX
+void main()
+{
+  gl_Position = vec4(pos, 0.0, 1.0);
+}
+#else
+void main()
+{
+  vec4 h = texelFetch(hits, ivec2(gl_FragCoord.xy - offset), 0);
+  if (!(h.a < 1.0)) {
+    discard;
+  }
+  gl_FragDepth = h.a;
+  frag_color = vec4(h.rgb, alpha);
+#  if TO_FRAMEBUFFER
+  frag_color = srgb_to_framebuffer_space(frag_color);
+#  endif
+}
+#endif
