@@ -182,12 +182,7 @@ def draw(
 
 
 def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch) -> None:
-    shader.bind()
-    shader.uniform_float("mvp", _mathutils(MVP))
-    shader.uniform_block("params", ubo)
-    shader.uniform_sampler("positions", data.positions)
-    shader.uniform_sampler("quadrics", data.quadrics)
-    shader.uniform_sampler("tets", data.tets)
+    _bind_tet_shader(shader, data, MVP, ubo)
     batch.draw_range(shader, elem_start=0, elem_count=12 * data.n_drawn)
 
 
@@ -195,15 +190,19 @@ _hit_targets: dict[tuple[int, int], "HitTarget"] = {}
 
 
 class HitTarget:
-    """RGBA32F hit target (rgb = colour of the first hit, a = its window depth) with its
-    own DEPTH_COMPONENT32F buffer, the size of the viewport; reused across frames."""
+    """Targets of the early-depth scheme, the size of the viewport, reused across frames:
+    ``ids`` (R32F, the tetrahedron of each pixel's first hit, −1 for none), ``hits``
+    (RGBA32F: rgb = colour of the first hit, a = its window depth, 1 for none) and one
+    DEPTH_COMPONENT32F buffer shared by their framebuffers."""
 
     def __init__(self, width: int, height: int) -> None:
         import gpu
 
         self.size = (int(width), int(height))
+        self.ids = gpu.types.GPUTexture(self.size, format="R32F")
         self.color = gpu.types.GPUTexture(self.size, format="RGBA32F")
         self.depth = gpu.types.GPUTexture(self.size, format="DEPTH_COMPONENT32F")
+        self.ids_framebuffer = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.ids,))
         self.framebuffer = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.color,))
 
     @classmethod
@@ -216,16 +215,27 @@ class HitTarget:
         return target
 
 
+def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
+    shader.bind()
+    shader.uniform_float("mvp", _mathutils(MVP))
+    shader.uniform_block("params", ubo)
+    shader.uniform_sampler("positions", data.positions)
+    shader.uniform_sampler("quadrics", data.quadrics)
+    shader.uniform_sampler("tets", data.tets)
+
+
 def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
-    """Three passes into a :class:`HitTarget`, then the composite into the bound framebuffer.
+    """Root test, resolve and near passes into a :class:`HitTarget`, then the composite
+    into the bound framebuffer.
 
     1. ROOT: the chord's root test only, no gl_FragDepth (so llvmpipe tests depth before
-       the shader), depth test LESS_EQUAL writing the rasterised entry depth: the depth
-       buffer ends with the entry of the nearest tet whose chord has a root.  Tets are
+       the shader), depth test LESS_EQUAL writing the rasterised entry depth and the
+       tet's id: the target ends with the nearest tet whose chord has a root.  Tets are
        disjoint along the ray, so that tet holds the first hit.
-    2. SHADE: the full solve with depth test EQUAL, no depth write: only that tet's
-       fragments run; colour and hit depth go to the colour target.  Both passes run the
-       same vertex source, so the rasterised depths agree bit for bit.
+    2. RESOLVE: one full-screen pass at the far plane, depth test GREATER (pixels without
+       a tet are rejected before shading): the pixel's ray clipped by that tet, the
+       root and the shading; colour and hit depth go to the colour target.  Each pixel
+       is solved once, with no second vertex stage.
     3. near plane (when the box crosses it): the near variant with gl_FragDepth and depth
        test LESS_EQUAL; its hits are either in front of the entry depth of pass 1's tet
        (and win) or behind its exit (and lose).
@@ -241,17 +251,21 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
                          _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective))
     )
     data._ubo = ubo
-    with target.framebuffer.bind():
+    with target.ids_framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)
-        target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0), depth=1.0)
+        target.ids_framebuffer.clear(color=(-1.0, 0.0, 0.0, 0.0), depth=1.0)
         gpu.state.depth_test_set("LESS_EQUAL")
         gpu.state.depth_mask_set(True)
-        gpu.state.color_mask_set(False, False, False, False)
-        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, exact, False, "ROOT"), batch)
-        gpu.state.color_mask_set(True, True, True, True)
-        gpu.state.depth_test_set("EQUAL")
+        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch)
+    with target.framebuffer.bind():
+        gpu.state.viewport_set(0, 0, w, h)
+        target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
+        gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
-        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, exact, False, "SHADE"), batch)
+        shader = program.resolve_shader(shading, exact)
+        _bind_tet_shader(shader, data, MVP, ubo)
+        shader.uniform_sampler("ids", target.ids)
+        program.fullscreen_batch().draw(shader)
         if near:
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)

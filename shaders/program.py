@@ -125,6 +125,8 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     root = stage == "ROOT"
     write_depth = stage == "DIRECT" or (stage == "SHADE" and near_pass)
     info.define("ROOT_PASS", "1" if root else "0")
+    info.define("RESOLVE_PASS", "0")
+    info.define("CLIP_EPS", "0.0")
     info.define("TO_TARGET", "1" if stage == "SHADE" else "0")
     info.define("WRITE_DEPTH", "1" if write_depth else "0")
     info.define("SLOTS_LOG2", str(SLOTS_LOG2))
@@ -183,12 +185,58 @@ def composite_shader(to_framebuffer: bool = False):
         info.push_constant("BOOL", "srgbTarget")
         info.sampler(0, "FLOAT_2D", "hits")
         info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
+        info.define("RESOLVE_PASS", "0")
+        info.define("FULLSCREEN_Z", "0.0")
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "frag_color")
         info.depth_write("ANY")
         src = glsl_source("tetra_composite.glsl")
         info.vertex_source("#define COMPOSITE_VERTEX\n" + src)
         info.fragment_source(glsl_source("tetra_srgb.glsl") + src)
+        shader = gpu.shader.create_from_info(info)
+        _cache[key] = shader
+    return shader
+
+
+#: Barycentric slack of the resolve pass's ray/tet clipping (see tetra_frag.glsl).
+RESOLVE_CLIP_EPS = 1e-5
+
+
+def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
+    """The cached full-screen program of the early-depth scheme's second pass: for each
+    pixel, the tetrahedron id left by the ROOT pass (sampler ``ids``), its chord by ray/tet
+    clipping, the root and the shading, written as (rgb, hit depth) to the colour target."""
+    key = ("resolve", shading, bool(exact_normal))
+    shader = _cache.get(key)
+    if shader is None:
+        import gpu
+
+        from .gpu_data import TEXTURE_WIDTH_LOG2
+
+        info = gpu.types.GPUShaderCreateInfo()
+        info.typedef_source(PARAMS_STRUCT)
+        info.push_constant("MAT4", "mvp")
+        info.push_constant("BOOL", "srgbTarget")
+        info.uniform_buf(0, "TetraParams", "params")
+        info.sampler(0, "FLOAT_2D", "positions")
+        info.sampler(1, "FLOAT_2D", "quadrics")
+        info.sampler(2, "FLOAT_2D", "tets")
+        info.sampler(3, "FLOAT_2D", "ids")
+        info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
+        info.define("SHADING", str(SHADING_IDS[shading]))
+        info.define("EXACT_NORMAL", "1" if exact_normal else "0")
+        info.define("TO_FRAMEBUFFER", "0")
+        info.define("ROOT_PASS", "0")
+        info.define("RESOLVE_PASS", "1")
+        info.define("CLIP_EPS", repr(float(RESOLVE_CLIP_EPS)))
+        info.define("TO_TARGET", "1")
+        info.define("WRITE_DEPTH", "0")
+        info.define("FULLSCREEN_Z", "0.9999999")
+        info.vertex_in(0, "VEC2", "pos")
+        info.fragment_out(0, "VEC4", "frag_color")
+        common = glsl_source("tetra_common.glsl") + glsl_source("tetra_srgb.glsl")
+        info.vertex_source("#define COMPOSITE_VERTEX\n" + glsl_source("tetra_composite.glsl"))
+        info.fragment_source(common + glsl_source("tetra_frag.glsl"))
         shader = gpu.shader.create_from_info(info)
         _cache[key] = shader
     return shader

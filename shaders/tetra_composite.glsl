@@ -6,14 +6,17 @@
  * display colour's alpha) and Blender's `srgbTarget`.
  * Emits: frag_color and gl_FragDepth of the hit; discards empty pixels, so the depth
  * test (LESS_EQUAL) against the scene decides what is in front.
+ * Its vertex stage (COMPOSITE_VERTEX) also serves the RESOLVE pass of tetra_frag.glsl,
+ * at FULLSCREEN_Z just inside the far plane (z = w is clipped) with depth test GREATER, so pixels without a
+ * tetrahedron are rejected before the fragment stage.
  */
 
 #ifdef COMPOSITE_VERTEX
 void main()
 {
-  gl_Position = vec4(pos, 0.0, 1.0);
+  gl_Position = vec4(pos, FULLSCREEN_Z, 1.0);
 }
-#else
+#elif !RESOLVE_PASS
 void main()
 {
   vec4 h = texelFetch(hits, ivec2(gl_FragCoord.xy - offset), 0);

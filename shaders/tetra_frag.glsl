@@ -14,8 +14,10 @@
  * change is bisected (params.mode.z steps), then refined by Newton (params.mode.w).
  * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD / DEBUG),
  * EXACT_NORMAL (exact ∇C or the blended-quadric normal), NEAR_PASS, and the stage of
- * the early-depth scheme of shaders/draw.py: ROOT_PASS (root test only, no outputs),
- * TO_TARGET (colour target = (rgb, hit depth)), WRITE_DEPTH (gl_FragDepth = hit depth).
+ * the early-depth scheme of shaders/draw.py: ROOT_PASS (root test only, writes the
+ * tetrahedron id), RESOLVE_PASS (full-screen: the pixel's ray clipped by the tet of the
+ * `ids` target, like NEAR_PASS), TO_TARGET (colour target = (rgb, hit depth)),
+ * WRITE_DEPTH (gl_FragDepth = hit depth).
  * Emits: frag_color (Phong with a headlight / normal / field heat map; through
  * srgb_to_framebuffer_space when compiled with TO_FRAMEBUFFER), gl_FragDepth of the hit
  * point (WRITE_DEPTH); discards where F has no root.
@@ -161,8 +163,18 @@ void main()
 
   vec3 p_in, p_out;
   mat4 Q_in, Q_out, Rx, Ry, Rz;
-#ifdef NEAR_PASS
-  /* the pixel's ray from the near plane to the far plane, clipped by the tet */
+#if defined(NEAR_PASS) || RESOLVE_PASS
+  /* the pixel's ray from the near plane to the far plane, clipped by the tet (RESOLVE:
+   * the tet the root pass kept for this pixel, clipped at λ >= -CLIP_EPS so rounding
+   * cannot lose a pixel at the tet's rim) */
+#  if RESOLVE_PASS
+  int m = int(texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r + 0.5);
+  if (m < 0) {
+    discard;
+  }
+#  else
+  int m = v_tet;
+#  endif
   vec3 V[4];
   mat4 Qv[4];
   mat3 Einv;
@@ -170,19 +182,19 @@ void main()
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
   vec4 h1 = params.inv_mvp * vec4(ndc, 1.0, 1.0);
   vec3 r0 = h0.xyz / h0.w, r1 = h1.xyz / h1.w;
-  fetch_tet_data(v_tet, V, Qv, Einv);
+  fetch_tet_data(m, V, Qv, Einv);
   vec4 l0 = barycentric(r0, V[0], Einv);
   vec4 l1 = barycentric(r1, V[0], Einv);
   float s_enter = 0.0, s_exit = 1.0;
   for (int i = 0; i < 4; i++) {
     float dl = l1[i] - l0[i];
     if (dl > 0.0) {
-      s_enter = max(s_enter, -l0[i] / dl);
+      s_enter = max(s_enter, (-CLIP_EPS - l0[i]) / dl);
     }
     else if (dl < 0.0) {
-      s_exit = min(s_exit, -l0[i] / dl);
+      s_exit = min(s_exit, (-CLIP_EPS - l0[i]) / dl);
     }
-    else if (l0[i] < 0.0) {
+    else if (l0[i] < -CLIP_EPS) {
       discard;
     }
   }
@@ -242,9 +254,11 @@ void main()
     discard;
   }
 #if ROOT_PASS
-  /* the root test only: the depth test keeps the rasterised entry depth of the nearest
-   * tetrahedron whose chord has a root (tets are disjoint along the ray, so that one
-   * holds the first hit); no gl_FragDepth, so the depth test runs before the shader */
+  /* the root test only: the depth test keeps the rasterised entry depth, and the colour
+   * target the id, of the nearest tetrahedron whose chord has a root (tets are disjoint
+   * along the ray, so that one holds the first hit); no gl_FragDepth, so the depth test
+   * runs before the shader */
+  frag_color = vec4(float(v_tet), 0.0, 0.0, 1.0);
 #else
   if (live) {
     float t = refine_root(F, lo, hi, s_hi, params.mode.z, params.mode.w, live);
@@ -254,7 +268,9 @@ void main()
     if (depth > 1.0) {
       discard;
     }
-    depth = max(depth, gl_FragCoord.z);
+#  if !RESOLVE_PASS
+    depth = max(depth, gl_FragCoord.z); /* not in front of the rasterised entry */
+#  endif
 #  if WRITE_DEPTH
     gl_FragDepth = depth;
 #  endif
