@@ -75,9 +75,15 @@ def test_display_values_clamp_and_redraw_callback_runs():
 def test_build_properties_defaults():
     obj = bpy.data.objects.new("Holder", None)
     b = obj.tetraquad_build
-    assert b.resolution == pytest.approx(0.03)
-    assert b.samples == 100_000
-    assert b.method == "LOCAL"
+    # the panel's defaults are the core's (batch.py builds with the same ones)
+    from tetraquads.core.build import BuildParams
+
+    core = BuildParams()
+    assert b.resolution == pytest.approx(core.resolution)
+    assert b.samples == core.samples == 100_000
+    assert b.method == core.method.upper()
+    assert b.gradient_weight == pytest.approx(core.gradient_weight)
+    assert b.refinement_steps == core.refinement_steps
     assert {i.identifier for i in rna(b, "method").enum_items} == {"LOCAL", "GLOBAL"}
     assert set(b.as_dict()) == set(BUILD)
     assert set(properties.BUILD_FIELDS) == set(BUILD)
