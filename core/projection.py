@@ -281,3 +281,63 @@ def may_contain_surface(
         S = bernstein_coefficients(vertices, t[s : s + chunk], quadrics).reshape(-1, 64)
         out[s : s + chunk] = (S.min(axis=1) <= 0.0) & (S.max(axis=1) >= 0.0)
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# back-facing culling: tetrahedra whose surface can only be left along the view rays
+
+
+def gradient_cones(
+    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per tet a cone (unit axis a (M, 3), sin θ (M,)) holding ∇C over the whole tet.
+
+    With C = Σ_ijk S_ijk λ_i λ_j λ_k (:func:`bernstein_coefficients`) and λ affine in p,
+    ∇C = Σ_i (∂C/∂λ_i) ∇λ_i = Σ_jk λ_j λ_k b_jk with b_jk = 3 Σ_i S_ijk ∇λ_i; the weights
+    λ_j λ_k are ≥ 0 and sum to 1, so ∇C lies in the convex hull of the 16 b_jk, hence in
+    the cone around their mean direction through the widest of them.  Tets where that
+    cone is not acute (or some b_jk vanishes) get sin θ = 2: never culled.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets)
+    axis = np.zeros((len(t), 3))
+    sin_t = np.full(len(t), 2.0)
+    for s in range(0, len(t), chunk):
+        tt = t[s : s + chunk]
+        S = bernstein_coefficients(v, tt, quadrics)
+        P = v[tt]
+        G = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))  # rows: ∇λ_1..3
+        g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
+        b = 3.0 * np.einsum("mijk,mid->mjkd", S, g).reshape(len(tt), 16, 3)
+        n = np.linalg.norm(b, axis=2)
+        ok = (n > 0).all(axis=1)
+        u = b / np.where(n > 0, n, 1.0)[..., None]
+        a = u.sum(axis=1)
+        a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
+        cos_t = np.einsum("mkd,md->mk", u, a).min(axis=1)
+        ok &= cos_t > 1e-6
+        axis[s : s + chunk] = a
+        sin_t[s : s + chunk] = np.where(ok, np.sqrt(np.clip(1.0 - cos_t**2, 0.0, 1.0)), 2.0)
+    return axis, sin_t
+
+
+def positive_on_boundary(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> bool:
+    """True when C > 0 on every boundary face of the tet mesh (Bernstein coefficients of
+    C restricted to each face, those without the opposite vertex, all > 0).  Then every
+    ray from outside the mesh's box enters the domain with C > 0, and its first hit is
+    where C falls through 0: tets where C only rises along the rays cannot hold it."""
+    t = np.asarray(tets, dtype=np.int64)
+    opp = np.repeat(np.arange(4)[None], len(t), axis=0)  # face f of tet m: without vertex f
+    faces = np.stack([np.delete(t, f, axis=1) for f in range(4)], axis=1)  # (M, 4, 3)
+    key = np.sort(faces, axis=2).reshape(-1, 3)
+    n = int(t.max()) + 1 if t.size else 1
+    code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
+    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
+    once = (counts[inv] == 1).reshape(len(t), 4)
+    m, f = np.nonzero(once)
+    if len(m) == 0:
+        return True
+    S = bernstein_coefficients(vertices, t[m], quadrics)  # (B, 4, 4, 4)
+    keep = np.arange(4)[None] != opp[m, f][:, None]  # (B, 4) indices on the face
+    mask = keep[:, :, None, None] & keep[:, None, :, None] & keep[:, None, None, :]
+    return bool(np.where(mask, S, np.inf).min() > 0.0)

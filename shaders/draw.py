@@ -34,6 +34,10 @@ FRONT_TO_BACK = True
 #: Root-test pass with early depth, full solve only for the nearest tet with a root
 #: (:func:`_draw_early_depth`); False: one pass writing gl_FragDepth.
 EARLY_DEPTH = True
+#: Skip, in the root pass, tets where C only rises along the view rays (their roots
+#: are exits, never first hits), when C > 0 on the mesh boundary and the near plane
+#: misses the box (every ray then enters the domain with C > 0).
+BACKFACE_CULLING = True
 NORMAL_MODES = ("GRADIENT", "BLENDED")
 
 
@@ -83,7 +87,7 @@ def _mathutils(m: NDArray[np.float64]):
 
 def _pack_params(
     model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
-    perspective: bool, debug: bool = False,
+    perspective: bool, debug: bool = False, cull: bool = False,
 ) -> NDArray[np.float32]:
     """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major)."""
     normal = np.eye(4)
@@ -94,12 +98,15 @@ def _pack_params(
          max(int(settings.newton_iterations), 0)],
         dtype=np.int32,
     )
-    flags = np.array([int(to_fb), int(perspective), 0, 0], dtype=np.int32)
+    flags = np.array([int(to_fb), int(perspective), int(cull), 0], dtype=np.int32)
+    inv_mv = np.linalg.inv(model_view)
+    # object-space eye (x, y, z, 1), or for orthographic views the ray direction (·, 0)
+    eye = inv_mv[:, 3] if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
     floats = np.concatenate([
         model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
-    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32)])
+    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye.astype(np.float32)])
     assert out.size == program.PARAMS_FLOATS
     return out
 
@@ -222,6 +229,7 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("positions", data.positions)
     shader.uniform_sampler("quadrics", data.quadrics)
     shader.uniform_sampler("tets", data.tets)
+    shader.uniform_sampler("cones", data.cones)
 
 
 def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
@@ -248,7 +256,8 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     target = HitTarget.get(w, h)
     ubo = gpu.types.GPUUniformBuf(
         gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
-                         _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective))
+                         _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective,
+                                      cull=BACKFACE_CULLING and data.cull_ok and not near))
     )
     data._ubo = ubo
     with target.ids_framebuffer.bind():

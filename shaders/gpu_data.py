@@ -7,6 +7,8 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
 - ``quadrics``: three texels per vertex, the packed (a..j, 0, 0) 48 bytes / vertex
 - ``tets``: one texel per drawn tetrahedron, its 4 vertex indices as floats (exact
   below 2²⁴ vertices)                                           16 bytes / tet
+- ``cones``: one texel per drawn tetrahedron, the cone holding ∇C over it (axis,
+  sin θ; core.projection.gradient_cones) for back-facing culling  16 bytes / tet
 
 Only tetrahedra that may hold a piece of the surface are uploaded
 (:func:`core.projection.may_contain_surface`, exact: the others cannot produce a pixel),
@@ -20,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.errors import TetraQuadError
-from ..core.projection import may_contain_surface
+from ..core.projection import gradient_cones, may_contain_surface, positive_on_boundary
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
@@ -85,7 +87,8 @@ class GPUTetraQuad:
         self._edges = None
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
-        self.positions = self.quadrics = self.tets = None
+        self.positions = self.quadrics = self.tets = self.cones = None
+        self.cull_ok = False
         if self.n_drawn == 0:
             return
         pos = np.zeros((len(used), 4), dtype=np.float32)
@@ -95,7 +98,13 @@ class GPUTetraQuad:
         self.positions, b0 = _texture(pos)
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
-        self.nbytes = b0 + b1 + b2
+        #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
+        #: drawn tet the cone of ∇C (axis, sin θ), in draw order like ``tets``
+        self.cull_ok = positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
+        axis, sin_t = gradient_cones(tq.vertices, tets, tq.quadrics)
+        self._cones_src = np.concatenate([axis, sin_t[:, None]], axis=1).astype(np.float32)
+        self.cones, b3 = _texture(self._cones_src)
+        self.nbytes = b0 + b1 + b2 + b3
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
         """Order the drawn tets front to back along ``forward`` (object-space viewing
@@ -112,6 +121,7 @@ class GPUTetraQuad:
         order = np.argsort(self._centroids @ np.asarray(bucket, dtype=np.float64), kind="stable")
         texture, _ = _texture(self._local[order].astype(np.float32))
         self.tets = texture
+        self.cones, _ = _texture(self._cones_src[order])
         self.tet_ids = self._keep_ids[order]
 
     @property
@@ -135,7 +145,7 @@ class GPUTetraQuad:
 
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
-        self.positions = self.quadrics = self.tets = None
+        self.positions = self.quadrics = self.tets = self.cones = None
         self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0

@@ -41,10 +41,11 @@ struct TetraParams {
   vec4 viewport;
   ivec4 mode;
   ivec4 flags;
+  vec4 eye;
 };
 """
-#: floats in the packed TetraParams (3 mat4 + 4 vec4)
-PARAMS_FLOATS = 3 * 16 + 4 * 4
+#: floats in the packed TetraParams (3 mat4 + 5 vec4)
+PARAMS_FLOATS = 3 * 16 + 5 * 4
 
 #: Shading ids of params.mode.x (tetra_common.glsl).
 SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2, "DEBUG": 3}
@@ -115,6 +116,7 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.sampler(0, "FLOAT_2D", "positions")
     info.sampler(1, "FLOAT_2D", "quadrics")
     info.sampler(2, "FLOAT_2D", "tets")
+    info.sampler(3, "FLOAT_2D", "cones")
     info.define("AREA_EPSILON", repr(float(AREA_EPSILON)))
     info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
     info.define("SHADING", str(shading))
@@ -221,7 +223,8 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info.sampler(0, "FLOAT_2D", "positions")
         info.sampler(1, "FLOAT_2D", "quadrics")
         info.sampler(2, "FLOAT_2D", "tets")
-        info.sampler(3, "FLOAT_2D", "ids")
+        info.sampler(3, "FLOAT_2D", "cones")
+        info.sampler(4, "FLOAT_2D", "ids")
         info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
         info.define("SHADING", str(SHADING_IDS[shading]))
         info.define("EXACT_NORMAL", "1" if exact_normal else "0")

@@ -396,3 +396,44 @@ def test_draw_into_a_viewport_offset(draw_module, general_tq):
     outside = np.ones_like(depth, dtype=bool)
     outside[70 - 6 - 48 : 70 - 6, 20:68] = False
     assert np.all(depth[outside] == 1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# back-facing culling in the root pass
+
+
+@pytest.mark.parametrize("name", ["front", "below", "ortho"])
+def test_backface_culling_changes_nothing(draw_module, general_tq, name, monkeypatch):
+    from tetraquads.shaders.gpu_data import upload
+
+    assert upload(general_tq).cull_ok  # C > 0 on the box: culling applies
+    V, P = CAMERAS[name]()
+    s = draw_module.DisplaySettings(shading="NORMAL")
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
+    rgba_1, depth_1 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
+    rgba_2, depth_2 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
+    np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
+    ref = raycast(general_tq, V, P, SIZE, SIZE)
+    assert_matches(depth_2, ref.hit, ref.depth, name)
+
+
+def test_backface_culling_is_guarded(draw_module):
+    """C < 0 outside (the first hits are where C rises through 0): culling those tets
+    would show the sphere's far side, so the upload refuses it; forced on, it does."""
+    from tetraquads.shaders.gpu_data import upload
+
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=5, jitter=0.15)
+    neg = TetraQuad(tq.vertices, tq.tets, -tq.quadrics)
+    V, P = camera.frame_bounds(*neg.bounds(), 1.0, margin=0.8)
+    data = upload(neg)
+    assert not data.cull_ok
+    _, depth = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
+    ref = raycast(neg, V, P, 64, 64)
+    assert_matches(depth, ref.hit, ref.depth, "guarded")
+    data.cull_ok = True  # forced: the culling is live in the root pass
+    _, forced = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
+    both = (forced < 1) & ref.hit
+    assert both.sum() > 0.9 * ref.hit.sum()
+    assert (forced[both] - ref.depth[both] > 1e-3).mean() > 0.05  # behind the true first hits

@@ -337,3 +337,35 @@ def test_axis_aligned_grid_projections_tile_every_ray(name, rng):
         p_out /= np.einsum("mpc,mc->mp", b, 1.0 / w_o)[..., None]
         total += np.where(inside, np.linalg.norm(p_out - p_in, axis=-1), 0.0).sum(axis=0)
     np.testing.assert_allclose(total, expected, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------
+# back-facing culling data
+
+
+def test_gradient_cones_hold_the_gradient(rng):
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 6, jitter=0.2, seed=2)
+    base = q.pack(q.ellipsoid((0.05, 0.0, -0.05), (0.75, 0.6, 0.65)))
+    k = base + 0.05 * rng.normal(size=(len(v), 10))
+    tq = TetraQuad(v, t, q.unpack(k))
+    keep = pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
+    ids = np.flatnonzero(keep)
+    axis, sin_t = pr.gradient_cones(tq.vertices, tq.tets[ids], tq.quadrics)
+    ok = sin_t <= 1
+    assert ok.mean() > 0.5  # most band tets have an acute cone
+    np.testing.assert_allclose(np.linalg.norm(axis[ok], axis=1), 1.0)
+    lam = rng.dirichlet((1, 1, 1, 1), size=(len(ids), 30))
+    p = np.einsum("msk,mkd->msd", lam, tq.vertices[tq.tets[ids]])
+    g = tq.gradient(p.reshape(-1, 3), np.repeat(ids, 30), mode="exact").reshape(len(ids), 30, 3)
+    cos = np.einsum("msd,md->ms", g, axis) / np.linalg.norm(g, axis=2)
+    cos_t = np.sqrt(1 - np.minimum(sin_t, 1) ** 2)
+    assert (cos[ok] >= cos_t[ok, None] - 1e-9).all()
+
+
+def test_positive_on_boundary():
+    tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=5, jitter=0.1)
+    assert pr.positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
+    neg = TetraQuad(tq.vertices, tq.tets, -tq.quadrics)  # C < 0 outside
+    assert not pr.positive_on_boundary(neg.vertices, neg.tets, neg.quadrics)
+    big = constant_tetraquad(q.sphere((0, 0, 0), 1.2), n=5, jitter=0.0)  # pokes out of the box
+    assert not pr.positive_on_boundary(big.vertices, big.tets, big.quadrics)
