@@ -7,13 +7,16 @@ model matrix, its display settings) into the currently bound framebuffer, depth-
 back straight-alpha RGBA and window depth (row 0 = top, like core.camera's images).
 
 Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs every
-instruction of the fragment shader for every rasterised fragment — discards, ifs and
-loops do not skip work — and it tests depth after a shader that writes gl_FragDepth, so
-drawing order does not matter there.  The time is the fragment count (every band
-tetrahedron's projection: ~18 layers per covered pixel on a Kuhn grid) times the
-shader's length, plus the vertex stage (12 invocations per drawn tet).  Hence the
-compile-time shader variants, the exact Bernstein culling of tets that cannot hold the
-surface, and the near-plane pass only when the object's box crosses the near plane.
+instruction of the fragment shader for every fragment it shades — discards, ifs and
+loops do not skip work — but it skips whole blocks that fail an early depth test, which
+it only does for shaders that do not write gl_FragDepth.  A band of tetrahedra has ~20
+layers per covered pixel.  Hence the early-depth scheme (:func:`_draw_early_depth`): a
+short root-test pass without gl_FragDepth keeps, per pixel, the nearest tet whose chord
+has a root (tets are disjoint along a ray, so it holds the first hit), back-facing tets
+are culled there, and one full-screen pass solves each covered pixel once.  The vertex
+stage shades 5 corners per tet in one indexed draw.  Also the compile-time shader
+variants, the exact Bernstein culling of tets that cannot hold the surface, and the
+near-plane pass only when the object's box crosses the near plane.
 """
 
 from __future__ import annotations
@@ -28,8 +31,7 @@ from . import program
 from .gpu_data import GPUTetraQuad, upload
 
 SHADINGS = ("PHONG", "NORMAL", "FIELD")
-#: Draw tetrahedra roughly front to back (helps GPUs' early depth rejection; llvmpipe
-#: tests depth after shaders that write gl_FragDepth, so there it changes nothing).
+#: Draw tetrahedra roughly front to back (early depth rejection in the root pass).
 FRONT_TO_BACK = True
 #: Root-test pass with early depth, full solve only for the nearest tet with a root
 #: (:func:`_draw_early_depth`); False: one pass writing gl_FragDepth.
@@ -217,7 +219,8 @@ class HitTarget:
         key = (int(width), int(height))
         target = _hit_targets.get(key)
         if target is None:
-            _hit_targets.clear()  # one size at a time (the latest viewport)
+            while len(_hit_targets) >= 4:  # a few viewports' sizes, oldest dropped
+                _hit_targets.pop(next(iter(_hit_targets)))
             target = _hit_targets[key] = cls(*key)
         return target
 

@@ -6,20 +6,24 @@ portable to Blender's Vulkan and Metal back ends:
 - push constants ``mvp`` (mat4: object → clip) and ``srgbTarget`` (bool, set by Blender
   when the framebuffer is sRGB): 68 of 128 bytes;
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
-- samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
+- samplers ``positions``, ``quadrics``, ``tets``, ``cones`` (RGBA32F, 2D layout,
+  ``texelFetch``);
 - vertex attribute ``corner_id`` = 8 m + slot (m the tetrahedron, slot 0..4: the centre
   corner and the silhouette ring; an index buffer makes the four triangles);
 - varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
   the exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl),
-  R_x, R_y, R_z of the exact gradient flat (30 floats), tetrahedron id and case flat
-  (2 ints): 61 of llvmpipe's 128.
+  R_x, R_y, R_z of the exact gradient flat (30 floats; not in the ROOT stage, which
+  needs no normal), tetrahedron id and case flat (2 ints): 61 (ROOT: 31) of llvmpipe's
+  128.
 
 Two geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS`` draws
 those crossing the near plane (fragment-side ray/tet clipping, data fetched from
 textures).  Stages (see shaders/draw.py): ``DIRECT`` (shade and write gl_FragDepth into
-the bound framebuffer; the debug view), ``ROOT`` (root test only, for early depth),
-``SHADE`` (colour and hit depth into a colour target), and the composite program
-(:func:`composite_shader`) that writes those into the bound framebuffer.
+the bound framebuffer: the single-pass path and the debug view), ``ROOT`` (root test
+only, writes the tet id; back-facing culling in its vertex stage), ``SHADE`` (colour and
+hit depth into a colour target; used by the near pass), and two full-screen programs:
+:func:`resolve_shader` (the pixel's ray clipped by the tet the root pass kept) and
+:func:`composite_shader` (hits → the bound framebuffer).
 
 The shader is built on first use and cached (never at import or register time).
 """
