@@ -235,6 +235,22 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("cones", data.cones)
 
 
+def screen_rect(bounds: tuple[NDArray, NDArray], mvp: NDArray, width: int, height: int) -> tuple[float, ...]:
+    """NDC rectangle (x0, y0, x1, y1) holding the projection of the box (object space),
+    one pixel of margin, clamped to the viewport; the whole viewport when the box
+    crosses the near plane."""
+    if crosses_near_plane(bounds, mvp):
+        return (-1.0, -1.0, 1.0, 1.0)
+    lo, hi = bounds
+    corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
+    clip = corners @ mvp.T
+    xy = clip[:, :2] / clip[:, 3:]
+    pad = np.array([2.0 / max(width, 1), 2.0 / max(height, 1)])
+    a = np.clip(xy.min(axis=0) - pad, -1.0, 1.0)
+    b = np.clip(xy.max(axis=0) + pad, -1.0, 1.0)
+    return (float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+
+
 def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
     """Root test, resolve and near passes into a :class:`HitTarget`, then the composite
     into the bound framebuffer.
@@ -243,15 +259,15 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        the shader), depth test LESS_EQUAL writing the rasterised entry depth and the
        tet's id: the target ends with the nearest tet whose chord has a root.  Tets are
        disjoint along the ray, so that tet holds the first hit.
-    2. RESOLVE: one full-screen pass at the far plane, depth test GREATER (pixels without
-       a tet are rejected before shading): the pixel's ray clipped by that tet, the
-       root and the shading; colour and hit depth go to the colour target.  Each pixel
-       is solved once, with no second vertex stage.
+    2. RESOLVE: one pass over the object's screen rectangle at the far plane, depth
+       test GREATER (pixels without a tet are rejected before shading): the pixel's ray
+       clipped by that tet, the root and the shading; colour and hit depth go to the
+       colour target.  Each pixel is solved once, with no second vertex stage.
     3. near plane (when the box crosses it): the near variant with gl_FragDepth and depth
        test LESS_EQUAL; its hits are either in front of the entry depth of pass 1's tet
        (and win) or behind its exit (and lose).
-    4. composite: a full-screen pass writes colour and gl_FragDepth of the hits into the
-       bound framebuffer, depth-tested against the scene.
+    4. composite: a pass over the same rectangle writes colour and gl_FragDepth of the
+       hits into the bound framebuffer, depth-tested against the scene.
     """
     import gpu
 
@@ -274,8 +290,10 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
         target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
         gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
+        rect = screen_rect(data.bounds, MVP, w, h)
         shader = program.resolve_shader(shading, exact)
         _bind_tet_shader(shader, data, MVP, ubo)
+        shader.uniform_float("rect", rect)
         shader.uniform_sampler("ids", target.ids)
         program.fullscreen_batch().draw(shader)
         if near:
@@ -287,6 +305,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     gpu.state.depth_mask_set(True)
     shader = program.composite_shader(to_fb)
     shader.bind()
+    shader.uniform_float("rect", rect)
     shader.uniform_float("offset", (float(viewport[0]), float(viewport[1])))
     shader.uniform_float("alpha", float(np.asarray(settings.color, dtype=np.float64).ravel()[3]))
     shader.uniform_sampler("hits", target.color)

@@ -186,6 +186,7 @@ def composite_shader(to_framebuffer: bool = False):
         import gpu
 
         info = gpu.types.GPUShaderCreateInfo()
+        info.push_constant("VEC4", "rect")
         info.push_constant("VEC2", "offset")
         info.push_constant("FLOAT", "alpha")
         info.push_constant("BOOL", "srgbTarget")
@@ -222,6 +223,7 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info = gpu.types.GPUShaderCreateInfo()
         info.typedef_source(PARAMS_STRUCT)
         info.push_constant("MAT4", "mvp")
+        info.push_constant("VEC4", "rect")
         info.push_constant("BOOL", "srgbTarget")
         info.uniform_buf(0, "TetraParams", "params")
         info.sampler(0, "FLOAT_2D", "positions")
@@ -250,15 +252,16 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
 
 
 def fullscreen_batch():
-    """One triangle covering the viewport (attribute pos, clip x y)."""
+    """Two triangles over the unit square (attribute pos); the full-screen programs map it
+    onto their push constant ``rect`` (NDC x0 y0 x1 y1: the object's screen rectangle)."""
     batch = _cache.get("fullscreen")
     if batch is None:
         import gpu
 
         fmt = gpu.types.GPUVertFormat()
         fmt.attr_add(id="pos", comp_type="F32", len=2, fetch_mode="FLOAT")
-        vbo = gpu.types.GPUVertBuf(fmt, 3)
-        vbo.attr_fill("pos", [(-1.0, -1.0), (3.0, -1.0), (-1.0, 3.0)])
+        vbo = gpu.types.GPUVertBuf(fmt, 6)
+        vbo.attr_fill("pos", [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
         batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
         _cache["fullscreen"] = batch
     return batch

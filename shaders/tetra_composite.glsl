@@ -1,7 +1,8 @@
 /* Composite of the early-depth scheme (shaders/draw.py): one full-screen triangle.
  *
  * Receives: sampler `hits` (RGBA32F, the size of the viewport: rgb = shaded colour of
- * the first hit, a = its window depth, 1 where nothing was hit), push constants
+ * the first hit, a = its window depth, 1 where nothing was hit), push constants `rect`
+ * (the NDC rectangle covered: x0 y0 x1 y1, the unit square `pos` is mapped onto it),
  * `offset` (the viewport's lower-left corner in the bound framebuffer), `alpha` (the
  * display colour's alpha) and Blender's `srgbTarget`.
  * Emits: frag_color and gl_FragDepth of the hit; discards empty pixels, so the depth
@@ -14,7 +15,7 @@
 #ifdef COMPOSITE_VERTEX
 void main()
 {
-  gl_Position = vec4(pos, FULLSCREEN_Z, 1.0);
+  gl_Position = vec4(mix(rect.xy, rect.zw, pos), FULLSCREEN_Z, 1.0);
 }
 #elif !RESOLVE_PASS
 void main()

@@ -115,16 +115,11 @@ vec3 heat(float x)
                1.0);
 }
 
-/* Colour of the hit p = p(t): normal (blended quadric 2 Q(p)[0:3,:] p̂, or the exact
- * gradient of C, which adds Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i = (p̂ R_x p̂ᵀ, p̂ R_y p̂ᵀ, p̂ R_z p̂ᵀ)),
- * then the shading mode. */
-vec4 shade(vec3 p, float t, mat4 Q_in, mat4 Q_out, mat4 Rx, mat4 Ry, mat4 Rz)
+/* Colour of the hit p with normal ∇C (or the blended-quadric normal), by the shading
+ * mode, with a headlight. */
+vec4 shade(vec3 p, vec3 grad)
 {
   vec4 ph = vec4(p, 1.0);
-  vec3 grad = 2.0 * ((t * Q_in + (1.0 - t) * Q_out) * ph).xyz;
-#if EXACT_NORMAL
-  grad += vec3(dot(ph, Rx * ph), dot(ph, Ry * ph), dot(ph, Rz * ph));
-#endif
   vec3 n = normalize(mat3(params.normal_matrix) * grad);
   vec3 eye_pos = (params.model_view * ph).xyz;
   vec3 to_eye = (params.flags.y != 0) ? normalize(-eye_pos) : vec3(0.0, 0.0, 1.0);
@@ -162,7 +157,7 @@ void main()
 #else
 
   vec3 p_in, p_out;
-  mat4 Q_in, Q_out, Rx, Ry, Rz;
+  mat4 Q_in, Q_out;
 #if defined(NEAR_PASS) || RESOLVE_PASS
   /* the pixel's ray from the near plane to the far plane, clipped by the tet (RESOLVE:
    * the tet the root pass kept for this pixel, clipped at λ >= -CLIP_EPS so rounding
@@ -209,25 +204,12 @@ void main()
   p_out = mix(r0, r1, s_exit);
   Q_in = w_in[0] * Qv[0] + w_in[1] * Qv[1] + w_in[2] * Qv[2] + w_in[3] * Qv[3];
   Q_out = w_out[0] * Qv[0] + w_out[1] * Qv[1] + w_out[2] * Qv[2] + w_out[3] * Qv[3];
-  /* R_d = Σ_i (∂λ_i/∂x_d) Q_i; ∇λ_1..3 are the rows of Einv */
-  mat3 G = transpose(Einv);
-  vec3 g0 = -(G[0] + G[1] + G[2]);
-  Rx = g0.x * Qv[0] + G[0].x * Qv[1] + G[1].x * Qv[2] + G[2].x * Qv[3];
-  Ry = g0.y * Qv[0] + G[0].y * Qv[1] + G[1].y * Qv[2] + G[2].y * Qv[3];
-  Rz = g0.z * Qv[0] + G[0].z * Qv[1] + G[1].z * Qv[2] + G[2].z * Qv[3];
 #else
   p_in = v_p_in;
   Q_in = unpack_quadric(v_q_in_0, v_q_in_1, v_q_in_2);
   float w_out = 1.0 / v_k_out;
   p_out = v_p_out_k * w_out;
   Q_out = unpack_quadric(v_q_out_0 * w_out, v_q_out_1 * w_out, v_q_out_2 * w_out);
-#  if EXACT_NORMAL
-  Rx = unpack_quadric(v_rx_0, v_rx_1, v_rx_2);
-  Ry = unpack_quadric(v_ry_0, v_ry_1, v_ry_2);
-  Rz = unpack_quadric(v_rz_0, v_rz_1, v_rz_2);
-#  else
-  Rx = Ry = Rz = mat4(0.0);
-#  endif
 #endif
 
   /* chord cubic (core/quadric.chord_cubic): a = p̂_in, b = p̂_out, d = a - b, D = A - B */
@@ -274,7 +256,23 @@ void main()
 #  if WRITE_DEPTH
     gl_FragDepth = depth;
 #  endif
-    frag_color = shade(p, t, Q_in, Q_out, Rx, Ry, Rz);
+    /* normal: the blended quadric's 2 Q(p)[0:3,:] p̂; the exact gradient of C adds
+     * Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i = (p̂ R_x p̂ᵀ, p̂ R_y p̂ᵀ, p̂ R_z p̂ᵀ) */
+    vec4 ph = vec4(p, 1.0);
+    vec3 grad = 2.0 * ((t * Q_in + (1.0 - t) * Q_out) * ph).xyz;
+#  if EXACT_NORMAL
+#    if defined(NEAR_PASS) || RESOLVE_PASS
+    /* per vertex (∇λ_1..3 = the rows of Einv, ∇λ_0 = -their sum): no R_x, R_y, R_z */
+    vec4 c4 = vec4(dot(ph, Qv[0] * ph), dot(ph, Qv[1] * ph), dot(ph, Qv[2] * ph), dot(ph, Qv[3] * ph));
+    grad += (c4.yzw - c4.x) * Einv;
+#    else
+    mat4 Rx = unpack_quadric(v_rx_0, v_rx_1, v_rx_2);
+    mat4 Ry = unpack_quadric(v_ry_0, v_ry_1, v_ry_2);
+    mat4 Rz = unpack_quadric(v_rz_0, v_rz_1, v_rz_2);
+    grad += vec3(dot(ph, Rx * ph), dot(ph, Ry * ph), dot(ph, Rz * ph));
+#    endif
+#  endif
+    frag_color = shade(p, grad);
 #  if TO_TARGET
     frag_color.a = depth; /* hit colour and window depth, composited by tetra_composite */
 #  endif
