@@ -341,3 +341,33 @@ def positive_on_boundary(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLi
     keep = np.arange(4)[None] != opp[m, f][:, None]  # (B, 4) indices on the face
     mask = keep[:, :, None, None] & keep[:, None, :, None] & keep[:, None, None, :]
     return bool(np.where(mask, S, np.inf).min() > 0.0)
+
+
+def facing_away(
+    centres: ArrayLike, radii: ArrayLike, axis: ArrayLike, sin_theta: ArrayLike, eye: ArrayLike
+) -> NDArray[np.bool_]:
+    """(M,) True where ∇C·d > 0 over the whole tet for every ray direction d through it,
+    so C only rises along the rays there and its roots are exits, never first hits.
+
+    ∇C lies in the tet's cone (``axis``, half-angle θ, :func:`gradient_cones`); the ray
+    directions through the tet's bounding sphere (``centres``, ``radii``) lie in the cone
+    around d_c = centre − eye of half-angle φ = asin(r / |d_c|) (``eye`` = (x, y, z, 1);
+    for orthographic views (d, 0), the ray direction, φ = 0).  Culled when
+    ∠(a, d_c) + θ + φ < 90° − 10⁻³.
+    """
+    c = np.asarray(centres, dtype=np.float64)
+    e = np.asarray(eye, dtype=np.float64)
+    s = np.asarray(sin_theta, dtype=np.float64)
+    if e[3] != 0.0:
+        d = c - e[:3] / e[3]
+        dist = np.linalg.norm(d, axis=1)
+        inside = ~(dist > 1.0001 * np.asarray(radii, dtype=np.float64))
+        phi = np.arcsin(np.clip(np.asarray(radii) / np.where(inside, 1.0, dist), 0.0, 1.0))
+    else:
+        d = np.broadcast_to(e[:3], c.shape)
+        dist = np.full(len(c), np.linalg.norm(e[:3]))
+        inside = np.zeros(len(c), dtype=bool)
+        phi = np.zeros(len(c))
+    cos_a = np.einsum("md,md->m", np.asarray(axis, dtype=np.float64), d) / np.maximum(dist, 1e-300)
+    alpha = np.arccos(np.clip(cos_a, -1.0, 1.0))
+    return (s <= 1.0) & ~inside & (alpha + np.arcsin(np.clip(s, 0.0, 1.0)) + phi < 0.5 * np.pi - 1e-3)

@@ -89,7 +89,7 @@ def _mathutils(m: NDArray[np.float64]):
 
 def _pack_params(
     model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
-    perspective: bool, debug: bool = False, cull: bool = False,
+    perspective: bool, debug: bool = False,
 ) -> NDArray[np.float32]:
     """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major)."""
     normal = np.eye(4)
@@ -100,17 +100,20 @@ def _pack_params(
          max(int(settings.newton_iterations), 0)],
         dtype=np.int32,
     )
-    flags = np.array([int(to_fb), int(perspective), int(cull), 0], dtype=np.int32)
-    inv_mv = np.linalg.inv(model_view)
-    # object-space eye (x, y, z, 1), or for orthographic views the ray direction (·, 0)
-    eye = inv_mv[:, 3] if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
+    flags = np.array([int(to_fb), int(perspective), 0, 0], dtype=np.int32)
     floats = np.concatenate([
         model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
-    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye.astype(np.float32)])
+    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32)])
     assert out.size == program.PARAMS_FLOATS
     return out
+
+
+def object_eye(model_view: NDArray, perspective: bool) -> NDArray[np.float64]:
+    """Object-space eye (x, y, z, 1), or for orthographic views the ray direction (d, 0)."""
+    inv_mv = np.linalg.inv(model_view)
+    return inv_mv[:, 3].copy() if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
 
 
 def crosses_near_plane(bounds: tuple[NDArray, NDArray], mvp: NDArray) -> bool:
@@ -190,9 +193,9 @@ def draw(
         gpu.state.blend_set(blend)
 
 
-def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch) -> None:
+def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None) -> None:
     _bind_tet_shader(shader, data, MVP, ubo)
-    batch.draw_range(shader, elem_start=0, elem_count=12 * data.n_drawn)
+    batch.draw_range(shader, elem_start=0, elem_count=12 * (data.n_drawn if count is None else count))
 
 
 _hit_targets: dict[tuple[int, int], "HitTarget"] = {}
@@ -232,7 +235,6 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("positions", data.positions)
     shader.uniform_sampler("quadrics", data.quadrics)
     shader.uniform_sampler("tets", data.tets)
-    shader.uniform_sampler("cones", data.cones)
 
 
 def screen_rect(bounds: tuple[NDArray, NDArray], mvp: NDArray, width: int, height: int) -> tuple[float, ...]:
@@ -258,7 +260,10 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     1. ROOT: the chord's root test only, no gl_FragDepth (so llvmpipe tests depth before
        the shader), depth test LESS_EQUAL writing the rasterised entry depth and the
        tet's id: the target ends with the nearest tet whose chord has a root.  Tets are
-       disjoint along the ray, so that tet holds the first hit.
+       disjoint along the ray, so that tet holds the first hit.  Tets facing away from
+       the eye are not drawn here (:meth:`GPUTetraQuad.cull_for_eye`) when every ray
+       enters the domain with C > 0 (C > 0 on the mesh boundary, the near plane misses
+       the box): there C only rises along the rays, so their roots are never first hits.
     2. RESOLVE: one pass over the object's screen rectangle at the far plane, depth
        test GREATER (pixels without a tet are rejected before shading): the pixel's ray
        clipped by that tet, the root and the shading; colour and hit depth go to the
@@ -273,18 +278,17 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
 
     w, h = int(viewport[2]), int(viewport[3])
     target = HitTarget.get(w, h)
-    ubo = gpu.types.GPUUniformBuf(
-        gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
-                         _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective,
-                                      cull=BACKFACE_CULLING and data.cull_ok and not near))
-    )
+    params = _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective)
+    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
+    cull = BACKFACE_CULLING and data.cull_ok and not near
+    n_root = data.cull_for_eye(object_eye(MV, perspective) if cull else None)
     data._ubo = ubo
     with target.ids_framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)
         target.ids_framebuffer.clear(color=(-1.0, 0.0, 0.0, 0.0), depth=1.0)
         gpu.state.depth_test_set("LESS_EQUAL")
         gpu.state.depth_mask_set(True)
-        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch)
+        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch, n_root)
     with target.framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)
         target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))

@@ -7,8 +7,6 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
 - ``quadrics``: three texels per vertex, the packed (a..j, 0, 0) 48 bytes / vertex
 - ``tets``: one texel per drawn tetrahedron, its 4 vertex indices as floats (exact
   below 2²⁴ vertices)                                           16 bytes / tet
-- ``cones``: one texel per drawn tetrahedron, the cone holding ∇C over it (axis,
-  sin θ; core.projection.gradient_cones) for back-facing culling  16 bytes / tet
 
 Only tetrahedra that may hold a piece of the surface are uploaded
 (:func:`core.projection.may_contain_surface`, exact: the others cannot produce a pixel),
@@ -22,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.errors import TetraQuadError
-from ..core.projection import gradient_cones, may_contain_surface, positive_on_boundary
+from ..core.projection import facing_away, gradient_cones, may_contain_surface, positive_on_boundary
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
@@ -87,8 +85,11 @@ class GPUTetraQuad:
         self._edges = None
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
-        self.positions = self.quadrics = self.tets = self.cones = None
+        self.positions = self.quadrics = self.tets = None
         self.cull_ok = False
+        self._order = np.arange(self.n_drawn)
+        self._view_key = None
+        self.n_front = self.n_drawn
         if self.n_drawn == 0:
             return
         pos = np.zeros((len(used), 4), dtype=np.float32)
@@ -99,12 +100,11 @@ class GPUTetraQuad:
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
         #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
-        #: drawn tet the cone of ∇C (axis, sin θ), in draw order like ``tets``
+        #: drawn tet the cone of ∇C and the bounding sphere (CPU side)
         self.cull_ok = positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
-        axis, sin_t = gradient_cones(tq.vertices, tets, tq.quadrics)
-        self._cones_src = np.concatenate([axis, sin_t[:, None]], axis=1).astype(np.float32)
-        self.cones, b3 = _texture(self._cones_src)
-        self.nbytes = b0 + b1 + b2 + b3
+        self._cone_axis, self._cone_sin = gradient_cones(tq.vertices, tets, tq.quadrics)
+        self._radii = np.linalg.norm(tq.vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
+        self.nbytes = b0 + b1 + b2
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
         """Order the drawn tets front to back along ``forward`` (object-space viewing
@@ -118,11 +118,39 @@ class GPUTetraQuad:
         if bucket == self._bucket:
             return
         self._bucket = bucket
-        order = np.argsort(self._centroids @ np.asarray(bucket, dtype=np.float64), kind="stable")
+        self._order = np.argsort(self._centroids @ np.asarray(bucket, dtype=np.float64), kind="stable")
+        self._view_key = None
+        self._upload_order(self._order)
+        self.n_front = self.n_drawn
+
+    def _upload_order(self, order: NDArray[np.int64]) -> None:
         texture, _ = _texture(self._local[order].astype(np.float32))
         self.tets = texture
-        self.cones, _ = _texture(self._cones_src[order])
         self.tet_ids = self._keep_ids[order]
+
+    def cull_for_eye(self, eye: NDArray[np.float64] | None) -> int:
+        """Move the tets facing away from ``eye`` (object space (x, y, z, 1), or the ray
+        direction (d, 0); :func:`core.projection.facing_away`) behind the others in the
+        ``tets`` texture, keeping the front-to-back order, and return how many come
+        first (``n_front``): the root pass draws only those.  ``None``: no culling."""
+        if self.n_drawn == 0:
+            return 0
+        if eye is None:
+            key = None
+        else:
+            key = (self._bucket, tuple(np.round(np.asarray(eye, dtype=np.float64), 9)))
+        if key == self._view_key:
+            return self.n_front
+        if eye is None:
+            order, n_front = self._order, self.n_drawn
+        else:
+            away = facing_away(self._centroids, self._radii, self._cone_axis, self._cone_sin, eye)[self._order]
+            order = np.concatenate([self._order[~away], self._order[away]])
+            n_front = int((~away).sum())
+        self._upload_order(order)
+        self._view_key = key
+        self.n_front = n_front
+        return n_front
 
     @property
     def bytes_per_tet(self) -> float:
@@ -145,7 +173,7 @@ class GPUTetraQuad:
 
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
-        self.positions = self.quadrics = self.tets = self.cones = None
+        self.positions = self.quadrics = self.tets = None
         self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0

@@ -6,8 +6,7 @@ portable to Blender's Vulkan and Metal back ends:
 - push constants ``mvp`` (mat4: object → clip) and ``srgbTarget`` (bool, set by Blender
   when the framebuffer is sRGB): 68 of 128 bytes;
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
-- samplers ``positions``, ``quadrics``, ``tets``, ``cones`` (RGBA32F, 2D layout,
-  ``texelFetch``);
+- samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
 - vertex attribute ``corner_id`` = 8 m + slot (m the tetrahedron, slot 0..4: the centre
   corner and the silhouette ring; an index buffer makes the four triangles);
 - varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
@@ -20,7 +19,7 @@ Two geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS``
 those crossing the near plane (fragment-side ray/tet clipping, data fetched from
 textures).  Stages (see shaders/draw.py): ``DIRECT`` (shade and write gl_FragDepth into
 the bound framebuffer: the single-pass path and the debug view), ``ROOT`` (root test
-only, writes the tet id; back-facing culling in its vertex stage), ``SHADE`` (colour and
+only, writes the tet id; drawn for the tets not facing away, see draw.py), ``SHADE`` (colour and
 hit depth into a colour target; used by the near pass), and two full-screen programs:
 :func:`resolve_shader` (the pixel's ray clipped by the tet the root pass kept) and
 :func:`composite_shader` (hits → the bound framebuffer).
@@ -45,11 +44,10 @@ struct TetraParams {
   vec4 viewport;
   ivec4 mode;
   ivec4 flags;
-  vec4 eye;
 };
 """
-#: floats in the packed TetraParams (3 mat4 + 5 vec4)
-PARAMS_FLOATS = 3 * 16 + 5 * 4
+#: floats in the packed TetraParams (3 mat4 + 4 vec4)
+PARAMS_FLOATS = 3 * 16 + 4 * 4
 
 #: Shading ids of params.mode.x (tetra_common.glsl).
 SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2, "DEBUG": 3}
@@ -120,7 +118,6 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.sampler(0, "FLOAT_2D", "positions")
     info.sampler(1, "FLOAT_2D", "quadrics")
     info.sampler(2, "FLOAT_2D", "tets")
-    info.sampler(3, "FLOAT_2D", "cones")
     info.define("AREA_EPSILON", repr(float(AREA_EPSILON)))
     info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
     info.define("SHADING", str(shading))
@@ -229,8 +226,7 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info.sampler(0, "FLOAT_2D", "positions")
         info.sampler(1, "FLOAT_2D", "quadrics")
         info.sampler(2, "FLOAT_2D", "tets")
-        info.sampler(3, "FLOAT_2D", "cones")
-        info.sampler(4, "FLOAT_2D", "ids")
+        info.sampler(3, "FLOAT_2D", "ids")
         info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
         info.define("SHADING", str(SHADING_IDS[shading]))
         info.define("EXACT_NORMAL", "1" if exact_normal else "0")

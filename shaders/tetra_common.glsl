@@ -3,10 +3,8 @@
  * Receives (declared in shaders/program.py): samplers `positions` (one RGBA32F texel per
  * vertex: x, y, z, 0), `quadrics` (three texels per vertex: the packed coefficients
  * a..j of core/quadric.py, then two zeros), `tets` (one texel per tetrahedron: its four
- * vertex indices stored as floats), `cones` (one texel per tetrahedron: the cone of ∇C,
- * axis and sin θ, for back-facing culling); push constants `mvp` (object -> clip) and
- * Blender's `srgbTarget`; uniform buffer `params` (struct TetraParams; `eye` = the
- * object-space eye, or the ray direction with w = 0 for orthographic views).
+ * vertex indices stored as floats); push constants `mvp` (object -> clip) and Blender's
+ * `srgbTarget`; uniform buffer `params` (struct TetraParams).
  * Emits nothing: helper functions only.
  */
 

@@ -57,37 +57,6 @@ void emit_nothing()
 #endif
 }
 
-/* Back-facing culling (root pass): true when ∇C·d > 0 over the whole tet for every ray
- * direction d through it, i.e. C only rises along the rays there, so its roots are
- * exits and never a first hit (shaders/draw.py says when that holds).  ∇C lies in the
- * tet's cone (axis a, half-angle θ; core/projection.gradient_cones), the directions from
- * the eye to the tet's bounding sphere in a cone (d_c, φ): cull when ∠(a, d_c) + θ + φ
- * stays below 90°, with a margin. */
-bool facing_away(int m, vec3 V[4])
-{
-  vec4 cone = texelFetch(cones, texel_of(m), 0);
-  if (cone.w > 1.0) {
-    return false;
-  }
-  vec3 centre = 0.25 * (V[0] + V[1] + V[2] + V[3]);
-  float r = 0.0;
-  for (int i = 0; i < 4; i++) {
-    r = max(r, distance(V[i], centre));
-  }
-  vec3 d = params.eye.xyz; /* orthographic: the ray direction */
-  float phi = 0.0;
-  if (params.eye.w != 0.0) {
-    d = centre - params.eye.xyz;
-    if (!(length(d) > 1.0001 * r)) {
-      return false;
-    }
-    phi = asin(r / length(d));
-  }
-  float dist = length(d);
-  float alpha = acos(clamp(dot(cone.xyz, d / dist), -1.0, 1.0));
-  return alpha + asin(cone.w) + phi < 1.5707963 - 1e-3;
-}
-
 void main()
 {
   int m = corner_id >> SLOTS_LOG2;
@@ -151,14 +120,6 @@ void main()
     v_case = CASE_NEAR;
     return;
   }
-
-#if ROOT_PASS
-  if (params.flags.z != 0 && facing_away(m, V)) {
-    emit_nothing();
-    v_case = CASE_DEGENERATE;
-    return;
-  }
-#endif
 
   /* --- combinatorics from the affine dependence λ of the four screen points
    * (core/projection.affine_dependence): Σ λ_i ŝ_i = 0, |λ_i| / 2 = area of the other

@@ -369,3 +369,23 @@ def test_positive_on_boundary():
     assert not pr.positive_on_boundary(neg.vertices, neg.tets, neg.quadrics)
     big = constant_tetraquad(q.sphere((0, 0, 0), 1.2), n=5, jitter=0.0)  # pokes out of the box
     assert not pr.positive_on_boundary(big.vertices, big.tets, big.quadrics)
+
+
+@pytest.mark.parametrize("eye", [(0.3, -3.0, 1.2, 1.0), (0.0, 0.6, -0.8, 0.0)])
+def test_facing_away_means_c_rises_along_every_ray(rng, eye):
+    tq = constant_tetraquad(q.sphere((0.05, 0, 0), 0.6), n=8, jitter=0.2)
+    ids = np.flatnonzero(pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics))
+    P = tq.vertices[tq.tets[ids]]
+    centres = P.mean(axis=1)
+    radii = np.linalg.norm(P - centres[:, None], axis=2).max(axis=1)
+    axis, sin_t = pr.gradient_cones(tq.vertices, tq.tets[ids], tq.quadrics)
+    away = pr.facing_away(centres, radii, axis, sin_t, np.asarray(eye))
+    assert 0.2 < away.mean() < 0.8  # about the far half of the band
+    lam = rng.dirichlet((1, 1, 1, 1), size=(len(ids), 20))
+    p = np.einsum("msk,mkd->msd", lam, P)
+    e = np.asarray(eye)
+    d = p - e[:3] if e[3] else np.broadcast_to(e[:3], p.shape)
+    g = tq.gradient(p.reshape(-1, 3), np.repeat(ids, 20), mode="exact").reshape(p.shape)
+    slope = np.einsum("msd,msd->ms", g, d)
+    assert (slope[away] > 0).all()
+    assert (slope[~away] < 0).any(axis=1).mean() > 0.5  # the kept ones mostly face the eye somewhere
