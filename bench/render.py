@@ -7,7 +7,8 @@ jittered Kuhn grid) and a bunny-like surface (plane quadrics fitted to the Stanf
 bunny's nearest surface points on a tet grid; skipped when ../shared/data is absent),
 times the shared draw function offscreen at each size against drawing a triangle mesh of
 the same surface (its extracted zero set, core.extract) with Blender's builtin
-SMOOTH_COLOR shader, in the same process.  Each figure is the median of several frames;
+SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass ray caster
+that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False).  Each figure is the median of several frames;
 a frame is clear + draw + a one-pixel read back (which waits for the GPU).  Prints a table
 with the ratio and the GPU bytes per tetrahedron (over all tets; only tets that may hold
 the surface are uploaded).
@@ -107,6 +108,8 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=7)
     ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
     ap.add_argument("--no-cull", action="store_true", help="also time uploading every tet (no surface culling)")
+    ap.add_argument("--single-pass", action="store_true",
+                    help="also time the single-pass ray caster (gl_FragDepth, no early depth, no back-facing culling)")
     args = ap.parse_args(argv)
 
     import bpy  # noqa: F401
@@ -133,6 +136,8 @@ def main(argv=None) -> None:
     header = f"{'case':<14}{'tets':>9}{'drawn':>8}{'tris':>8}{'B/tet':>7}{'upload ms':>10}"
     for s in args.sizes:
         header += f"{f'TQ {s}² ms':>13}{f'mesh {s}² ms':>14}{'ratio':>7}"
+        if args.single_pass:
+            header += f"{'1-pass ms':>11}{'ratio':>7}"
     print(header)
     for label, make in cases:
         tq = make()
@@ -167,6 +172,13 @@ def main(argv=None) -> None:
                 ms_tq = time_frames(target.framebuffer, size, args.frames, draw_tq)
                 ms_mesh = time_frames(target.framebuffer, size, args.frames, draw_mesh)
                 row += f"{ms_tq:>13.1f}{ms_mesh:>14.1f}{ms_tq / ms_mesh:>7.2f}"
+                if args.single_pass:
+                    D.EARLY_DEPTH = False
+                    try:
+                        ms_1 = time_frames(target.framebuffer, size, args.frames, draw_tq)
+                    finally:
+                        D.EARLY_DEPTH = True
+                    row += f"{ms_1:>11.1f}{ms_1 / ms_mesh:>7.2f}"
             print(row, flush=True)
             data.free()
 

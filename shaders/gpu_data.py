@@ -58,8 +58,9 @@ class GPUTetraQuad:
     ``tet_ids`` (original index of each uploaded tet, in the current draw order).
 
     The ``tets`` texture is kept sorted roughly front to back for the latest view
-    direction (:meth:`sort_for_view`, re-sorted when the direction leaves its bucket):
-    with ``depth_write('GREATER')`` a GPU can reject hidden fragments before shading.
+    direction (:meth:`sort_for_view`, re-sorted when the direction leaves its bucket),
+    for early depth rejection in the root pass; :meth:`cull_for_eye` then moves the
+    tets facing away from the eye behind the others (``n_front`` come first).
     """
 
     def __init__(self, tq, cull: bool = True) -> None:
