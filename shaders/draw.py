@@ -164,7 +164,7 @@ def draw(
         gpu.state.blend_set("NONE")
         wire = []
         for data, model, settings in items:
-            M = _as_np(model)
+            M = _as_np(model) @ data.frame  # the data's local frame → world
             MV = V @ M
             MVP = P @ MV
             ubo = gpu.types.GPUUniformBuf(

@@ -8,6 +8,12 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
 - ``tets``: one texel per drawn tetrahedron, its 4 vertex indices as floats (exact
   below 2²⁴ vertices)                                           16 bytes / tet
 
+Everything is stored in a local frame centred on the object's bounding box
+(``frame`` maps it to object space; the quadrics are translated exactly in float64,
+Q' = Tᵀ Q T): the cubic's coefficients are then computed in float32 without the
+cancellation that large coordinates cause (measured on the bunny scan: 43 lost pixels
+of 13,430 at 400×300 in place, 6 in the local frame).
+
 Only tetrahedra that may hold a piece of the surface are uploaded
 (:func:`core.projection.may_contain_surface`, exact: the others cannot produce a pixel),
 and only the vertices they use.  The tet-edge line batch of the wireframe overlay is
@@ -20,6 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.errors import TetraQuadError
+from ..core.quadric import pack
+from ..core.quadric import transform as quadric_transform
 from ..core.projection import facing_away, gradient_cones, may_contain_surface, positive_on_boundary
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
@@ -68,21 +76,27 @@ class GPUTetraQuad:
 
         if tq.n_vertices >= MAX_VERTICES:
             raise TetraQuadError(f"too many vertices for the GPU ray caster: {tq.n_vertices} (at most {MAX_VERTICES - 1})")
-        keep = may_contain_surface(tq.vertices, tq.tets, tq.quadrics) if cull else np.ones(tq.n_tets, bool)
+        origin = 0.5 * (tq.vertices.min(axis=0) + tq.vertices.max(axis=0))
+        #: local frame → object space (a translation)
+        self.frame = np.eye(4)
+        self.frame[:3, 3] = origin
+        vertices = tq.vertices - origin
+        quadrics = quadric_transform(tq.quadrics, np.linalg.inv(self.frame))
+        keep = may_contain_surface(vertices, tq.tets, quadrics) if cull else np.ones(tq.n_tets, bool)
         tets = tq.tets[keep]
         used, local = np.unique(tets, return_inverse=True)
         local = local.reshape(tets.shape)
         self.n_tets = tq.n_tets
         self.n_drawn = int(len(tets))
         self.n_vertices = int(len(used))
-        self._edges_src = (tq.vertices[used], local)
+        self._edges_src = (vertices[used], local)
         self._local = local
-        self._centroids = tq.vertices[tets].mean(axis=1) if len(tets) else np.zeros((0, 3))
+        self._centroids = vertices[tets].mean(axis=1) if len(tets) else np.zeros((0, 3))
         self._keep_ids = np.flatnonzero(keep)
         self.tet_ids = self._keep_ids
         self._bucket = None
-        #: object-space bounding box of the uploaded vertices
-        self.bounds = (tq.vertices[used].min(axis=0), tq.vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
+        #: bounding box of the uploaded vertices (local frame)
+        self.bounds = (vertices[used].min(axis=0), vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
         self._edges = None
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
@@ -94,17 +108,17 @@ class GPUTetraQuad:
         if self.n_drawn == 0:
             return
         pos = np.zeros((len(used), 4), dtype=np.float32)
-        pos[:, :3] = tq.vertices[used]
+        pos[:, :3] = vertices[used]
         q = np.zeros((len(used), 12), dtype=np.float32)
-        q[:, :10] = tq.packed_quadrics()[used]
+        q[:, :10] = pack(quadrics[used])
         self.positions, b0 = _texture(pos)
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
         #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
         #: drawn tet the cone of ∇C and the bounding sphere (CPU side)
-        self.cull_ok = positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
-        self._cone_axis, self._cone_sin = gradient_cones(tq.vertices, tets, tq.quadrics)
-        self._radii = np.linalg.norm(tq.vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
+        self.cull_ok = positive_on_boundary(vertices, tq.tets, quadrics)
+        self._cone_axis, self._cone_sin = gradient_cones(vertices, tets, quadrics)
+        self._radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
         self.nbytes = b0 + b1 + b2
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:

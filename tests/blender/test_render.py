@@ -66,6 +66,19 @@ def test_sphere_quadric_on_jittered_grid(draw_module):
     assert np.allclose(rgba[depth < 1, 3], 1.0)
 
 
+def test_small_object_far_from_the_origin(draw_module):
+    """Float32 on the GPU: a 0.2-unit sphere 60 units from the origin (scans and CAD
+    parts sit anywhere) must still match the analytic sphere pixel for pixel; the
+    quadric's constant term is ~10⁴ times the field values near the surface."""
+    centre, radius = np.array([50.0, -30.0, 20.0]), 0.1
+    tq = constant_tetraquad(q.sphere(centre, radius), centre - 0.15, centre + 0.15, n=5, jitter=0.2)
+    V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.8)
+    _, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    hit, zd = sphere_depth(V, P, SIZE, SIZE, centre, radius)
+    assert int(((depth < 1) != hit).sum()) <= 2  # at most silhouette rounding
+    assert_matches(depth, hit, zd, "far sphere")
+
+
 def varying_quadrics(rng, vertices):
     """Spatially varying general quadrics: an ellipsoid plus position-dependent terms
     with cross (xy, xz, yz) and linear coefficients."""
