@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from .core import quadric as _q
 from .core.errors import TetraQuadError
+from .core.io import metadata_json
 from .core.tetraquad import TetraQuad
 
 QUADRIC_ATTRIBUTE = "tq_quadric"
@@ -81,21 +82,13 @@ def set_metadata(obj: Any, metadata: dict[str, Any]) -> None:
     mesh = _mesh_of(obj)
     if mesh is None:
         raise TetraQuadError(f"{getattr(obj, 'name', obj)!s} is not a mesh object")
-    mesh[METADATA_KEY] = json.dumps(dict(metadata or {}), default=_json_default)
+    mesh[METADATA_KEY] = metadata_json(metadata)
 
 
 def source_object_name(obj: Any) -> str | None:
     """Name of the object this TetraQuad was built from (metadata ``source_object``), or None."""
     name = get_metadata(obj).get(SOURCE_KEY)
     return name if isinstance(name, str) and name else None
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 # ---------------------------------------------------------------------------------------
@@ -128,7 +121,7 @@ def tetraquad_to_mesh(tq: TetraQuad, name: str = "TetraQuad", mesh: bpy.types.Me
     attr.data.foreach_set("value", tq.quadrics.astype(np.float32).ravel())
     mesh[EXACT_VERTICES_KEY] = vertices.ravel()
     mesh[EXACT_QUADRICS_KEY] = np.ascontiguousarray(tq.packed_quadrics(), dtype=np.float64).ravel()
-    mesh[METADATA_KEY] = json.dumps(tq.metadata, default=_json_default)
+    mesh[METADATA_KEY] = metadata_json(tq.metadata)
     return mesh
 
 

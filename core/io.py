@@ -58,7 +58,7 @@ def save_npz(
     if normals is not None:
         arrays["normals"] = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     if tq.metadata:
-        arrays["metadata"] = np.array(json.dumps(tq.metadata, default=_json_default))
+        arrays["metadata"] = np.array(metadata_json(tq.metadata))
     tmp = path.with_name(path.name + ".part")
     try:
         with open(tmp, "wb") as fh:
@@ -157,6 +157,12 @@ def _optional_points(data: dict, key: str, name: str) -> NDArray[np.float64] | N
 def _first_line(exc: BaseException) -> str:
     s = str(exc).strip().splitlines()
     return s[0] if s else type(exc).__name__
+
+
+def metadata_json(metadata: dict[str, Any]) -> str:
+    """TetraQuad metadata as a JSON object string (numpy scalars and arrays converted);
+    the one serialisation used by the .npz files and the Blender storage."""
+    return json.dumps(dict(metadata or {}), default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
