@@ -68,23 +68,29 @@ def cached_data(obj):
 
 
 def visible_items(context) -> list[tuple]:
-    """(GPUTetraQuad, world matrix, DisplaySettings) for every visible TetraQuad object."""
+    """(GPUTetraQuad, world matrix, DisplaySettings) for every visible TetraQuad: each
+    visible object, and each instance of one (collection instances, geometry-node
+    instances), through the evaluated depsgraph's ``object_instances``."""
     from .. import storage
     from .draw import DisplaySettings
 
     view_layer = context.view_layer
     space = context.space_data if getattr(context, "space_data", None) and context.space_data.type == "VIEW_3D" else None
+    depsgraph = context.evaluated_depsgraph_get()
     items = []
-    for obj in view_layer.objects:
+    for instance in depsgraph.object_instances:
+        evaluated = instance.instance_object if instance.is_instance else instance.object
+        obj = evaluated.original
         if obj.type != "MESH" or not storage.is_tetraquad(obj):
             continue
-        visible = obj.visible_get(view_layer=view_layer, viewport=space) if space else obj.visible_get()
-        if not visible:
-            continue
+        if not instance.is_instance:
+            visible = obj.visible_get(view_layer=view_layer, viewport=space) if space else obj.visible_get()
+            if not visible:
+                continue
         data = cached_data(obj)
         if data is None:
             continue
-        items.append((data, obj.matrix_world.copy(), DisplaySettings.from_object(obj)))
+        items.append((data, instance.matrix_world.copy(), DisplaySettings.from_object(obj)))
     return items
 
 

@@ -52,7 +52,7 @@ def _left_behind() -> dict[str, list[str]]:
     from tetraquads.shaders import viewport
 
     state = []
-    if getattr(viewport, "_draw_handle", None) is not None:
+    if viewport._handle is not None:
         state.append("viewport draw handle")
     return {
         "classes": _our_classes(),

@@ -70,6 +70,33 @@ def test_visible_objects_drawn_with_their_world_matrices(gpu_ready, sphere_tq):
     assert np.median(np.abs(depth[both] - ref[both])) < 1e-5
 
 
+def test_collection_instances_drawn_with_the_instance_matrix(gpu_ready, sphere_tq):
+    parts = bpy.data.collections.new("Parts")  # not linked to the scene: seen only through the instance
+    a = storage.create_tetraquad_object(parts, sphere_tq, "A", Matrix.Translation((0.3, 0.0, 0.0)))
+    empty = bpy.data.objects.new("Instance", None)
+    empty.instance_type = "COLLECTION"
+    empty.instance_collection = parts
+    empty.matrix_world = Matrix.Translation((-0.5, 0.2, 0.1)) @ Matrix.Rotation(0.4, 4, "Z")
+    bpy.context.scene.collection.objects.link(empty)
+    bpy.context.view_layer.update()
+
+    items = viewport.visible_items(bpy.context)
+    assert len(items) == 1
+    model = np.array(empty.matrix_world) @ np.array(a.matrix_world)
+    assert np.allclose(np.array(items[0][1]), model, atol=1e-6)
+    V = camera.look_at((0.0, -4.0, 1.0), (0, 0, 0))
+    P = camera.perspective(np.radians(45), 1.0, 1.0, 8.0)
+    _, depth = render_view(V, P, items)
+    ref = raycast(sphere_tq, V, P, SIZE, SIZE, model_matrix=model)
+    assert np.mean((depth < 1) != ref.hit) < 0.005
+    both = (depth < 1) & ref.hit
+    assert both.sum() > 100 and np.median(np.abs(depth[both] - ref.depth[both])) < 1e-5
+
+    empty.hide_set(True)  # hiding the instancer hides its instances
+    bpy.context.view_layer.update()
+    assert viewport.visible_items(bpy.context) == []
+
+
 def test_cache_rebuilt_on_data_change_and_freed_on_delete(gpu_ready, sphere_tq):
     obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
     bpy.context.view_layer.update()
