@@ -90,3 +90,32 @@ def test_failed_import_leaves_the_scene_as_it_was(tmp_path):
     message = str(err.value).strip()
     assert "broken.npz" in message and len(message.splitlines()) == 1
     assert (_names(), {m.name for m in bpy.data.meshes}) == before
+
+
+def _undo_context():
+    window = bpy.context.window_manager.windows[0]
+    return bpy.context.temp_override(window=window, screen=window.screen)
+
+
+def test_undo_of_import_and_convert(tmp_path):
+    from tetraquads.core import quadric as q
+    from tetraquads.core.io import save_npz
+    from tetraquads.core.tetraquad import constant_tetraquad
+
+    path = tmp_path / "ball.npz"
+    save_npz(path, constant_tetraquad(q.sphere((0, 0, 0), 0.5), n=3))
+    with _undo_context():
+        bpy.ops.ed.undo_push(message="start")  # background mode: start the undo stack
+        assert bpy.ops.tetraquad.import_file("EXEC_DEFAULT", True, filepath=str(path)) == {"FINISHED"}
+        assert "ball" in bpy.data.objects
+        assert bpy.ops.tetraquad.convert_to_mesh("EXEC_DEFAULT", True) == {"FINISHED"}
+        after_convert = _names()
+        assert len(after_convert) == 2
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        assert _names() == {"ball"}
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        assert _names() == set()
+        assert bpy.ops.ed.redo() == {"FINISHED"}
+        assert bpy.ops.ed.redo() == {"FINISHED"}
+        assert _names() == after_convert
+        assert storage.is_tetraquad(bpy.data.objects["ball"])
