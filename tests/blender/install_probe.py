@@ -38,6 +38,14 @@ tq_mod = importlib.import_module(name + ".core.tetraquad")
 quadric = importlib.import_module(name + ".core.quadric")
 tq = tq_mod.constant_tetraquad(quadric.sphere((0, 0, 0), 0.5), n=3)
 result["locate"] = int((tq.locate([[0.0, 0.0, 0.0]]) >= 0).sum())
+# ... and the installed operators build with the bundled pytetwild and scipy
+bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+source = bpy.context.active_object
+source.tetraquad_build.samples = 5000
+source.tetraquad_build.resolution = 0.06
+result["build"] = sorted(bpy.ops.tetraquad.build())
+built = bpy.data.objects.get(source.name + "_TetraQuad")
+result["built_tets"] = len(built.data.polygons) if built else 0
 bpy.ops.preferences.addon_disable(module=name)
 result["after_disable"] = name in bpy.context.preferences.addons.keys()
 print("PROBE " + json.dumps(result))

@@ -74,4 +74,5 @@ def test_install_as_user(extension_zip, tmp_path):
         assert not path.startswith("ERROR"), (mod, path)
         assert Path(path).resolve().is_relative_to(local), (mod, path)
     assert probe["locate"] == 1
+    assert probe["build"] == ["FINISHED"] and probe["built_tets"] > 100
     assert probe["after_disable"] is False
