@@ -130,6 +130,8 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.define("ROOT_PASS", "1" if root else "0")
     info.define("RESOLVE_PASS", "0")
     info.define("CLIP_EPS", "0.0")
+    info.define("WIDEN_CHORD", "1" if root else "0")
+    info.define("T_EPS", repr(float(ROOT_T_EPS)))
     info.define("TO_TARGET", "1" if stage == "SHADE" else "0")
     info.define("WRITE_DEPTH", "1" if write_depth else "0")
     info.define("SLOTS_LOG2", str(SLOTS_LOG2))
@@ -204,6 +206,12 @@ def composite_shader(to_framebuffer: bool = False):
 
 #: Barycentric slack of the resolve pass's ray/tet clipping (see tetra_frag.glsl).
 RESOLVE_CLIP_EPS = 1e-5
+#: Widening of the chord parameter interval [0, 1] to [-ε, 1 + ε] in the root test
+#: (ROOT stage) and in the resolve (larger, so it finds every root the root test found):
+#: roots on a face shared by two tetrahedra are found whatever the float32 rounding of
+#: each one's chord (tetra_frag.glsl ``widen_chord``).
+ROOT_T_EPS = 1e-3
+RESOLVE_T_EPS = 2e-3
 
 
 def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
@@ -234,6 +242,8 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info.define("ROOT_PASS", "0")
         info.define("RESOLVE_PASS", "1")
         info.define("CLIP_EPS", repr(float(RESOLVE_CLIP_EPS)))
+        info.define("WIDEN_CHORD", "1")
+        info.define("T_EPS", repr(float(RESOLVE_T_EPS)))
         info.define("TO_TARGET", "1")
         info.define("WRITE_DEPTH", "0")
         info.define("FULLSCREEN_Z", "0.9999999")

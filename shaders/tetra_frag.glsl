@@ -33,6 +33,20 @@ float cubic_slope(vec4 F, float t)
   return F.y + t * (2.0 * F.z + t * 3.0 * F.w);
 }
 
+#if WIDEN_CHORD
+#  define T_EPS_A (-(T_EPS))
+#  define T_EPS_B (1.0 + 2.0 * (T_EPS))
+/* G(s) = F(T_EPS_A + T_EPS_B s): the cubic's coefficients on the widened interval. */
+vec4 widen_chord(vec4 F)
+{
+  float a = T_EPS_A, b = T_EPS_B;
+  return vec4(F.x + a * (F.y + a * (F.z + a * F.w)),
+              b * (F.y + a * (2.0 * F.z + 3.0 * a * F.w)),
+              b * b * (F.z + 3.0 * a * F.w),
+              b * b * b * F.w);
+}
+#endif
+
 /* The root of F nearest the viewer: the largest t in [0, 1] where F changes sign ("> 0"
  * against "<= 0", as the CPU reference).  Returns false when there is none. */
 bool bracket_first_root(vec4 F, out float lo, out float hi, out bool s_hi)
@@ -221,6 +235,14 @@ void main()
                 2.0 * dot(d, Bb) + dot(b, Db),
                 dot(d, Q_out * d) + 2.0 * dot(d, Db),
                 dot(d, D * d));
+#if WIDEN_CHORD
+  /* the chord widened to t in [-T_EPS, 1 + T_EPS], t = T_EPS_A + T_EPS_B s, s in [0, 1]:
+   * a root on (or by rounding just beyond) a face shared by two tetrahedra is found by
+   * both, whatever each one's float32 chord says about the sign at the face; the
+   * resolve pass widens more than the root pass, so it finds every root the root pass
+   * found (the nearer of the two tets wins the depth test, one hit per pixel) */
+  F = widen_chord(F);
+#endif
   /* Bernstein coefficients of F on [0, 1]: all of one sign -> no root (most fragments).
    * GPUs skip the rest for such pixels.  llvmpipe (Mesa 22.3, measured) runs every
    * instruction for every fragment, discards, ifs and loops included, so on it the
@@ -244,6 +266,9 @@ void main()
 #else
   if (live) {
     float t = refine_root(F, lo, hi, s_hi, params.mode.z, params.mode.w, live);
+#if WIDEN_CHORD
+    t = T_EPS_A + T_EPS_B * t; /* back to the chord parameter */
+#endif
     vec3 p = mix(p_out, p_in, t);
     vec4 clip = mvp * vec4(p, 1.0);
     float depth = 0.5 * clip.z / clip.w + 0.5;

@@ -450,3 +450,45 @@ def test_backface_culling_is_guarded(draw_module):
     both = (forced < 1) & ref.hit
     assert both.sum() > 0.9 * ref.hit.sum()
     assert (forced[both] - ref.depth[both] > 1e-3).mean() > 0.05  # behind the true first hits
+
+
+# ---------------------------------------------------------------------------------------
+# zero sets on the tets' shared faces: an unjittered Kuhn grid with a plane through a
+# grid plane (every root lies on a face shared by two tets, at t = 0 of one chord and
+# t = 1 of the other) and a sphere through grid vertices; oblique cameras, so the float32
+# chords of both neighbours round independently
+
+
+def _face_roots_tqs():
+    lo, hi = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
+    return {
+        "plane": constant_tetraquad(q.plane((0.0, 0.0, 1.0), 0.0), lo, hi, 4, 0.0),
+        "tilted_plane": constant_tetraquad(q.plane((1.0, 1.0, 1.0), 0.0), lo, hi, 4, 0.0),
+        "sphere": constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 1.0), (-1.5, -1.5, -1.5), (1.5, 1.5, 1.5), 6, 0.0),
+    }
+
+
+FACE_CAMERAS = {
+    "above": (2.3, -3.1, 4.2),
+    "below": (-1.7, 2.9, -4.4),
+    "side": (4.2, 1.3, 2.4),
+    "low": (3.6, -3.0, 1.6),
+}
+
+
+@pytest.mark.parametrize("shape", ["plane", "tilted_plane", "sphere"])
+@pytest.mark.parametrize("name", list(FACE_CAMERAS))
+def test_roots_on_shared_faces_leave_no_holes(draw_module, shape, name):
+    tq = _face_roots_tqs()[shape]
+    V = camera.look_at(FACE_CAMERAS[name], (0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0))
+    P = camera.perspective(np.radians(45), 1.0, 0.5, 20.0)
+    size = 96
+    _, depth = draw_module.render_tetraquad(tq, V, P, size, size)
+    ref = raycast(tq, V, P, size, size)
+    hit_gpu = depth < 1.0
+    inside = interior(ref.hit)
+    assert inside.sum() > 0.05 * ref.hit.size
+    missing = int((inside & ~hit_gpu).sum())
+    extra = int((interior(~ref.hit) & hit_gpu).sum())
+    assert missing == 0 and extra == 0, f"{shape}/{name}: {missing} holes, {extra} stray pixels inside"
+    assert_matches(depth, ref.hit, ref.depth, f"{shape}/{name}")
