@@ -427,8 +427,7 @@ def _csr_rows(parts: list[tuple[NDArray, NDArray]], n_cols: int) -> sp.csr_matri
 
 def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                    near: NDArray, params: FitParams):
-    """Weighted rows A (R × 10N), right-hand side b of the global fit (module doc), and the
-    diagonal 10×10 blocks (n,10,10) of AᵀA."""
+    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc)."""
     n = len(v)
     P = len(s.points)
     corners, value, grad = _sample_rows(v, t, h, s)
@@ -445,16 +444,6 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
     parts = [((wv * value).reshape(P, 40), cols4),
              ((wg * grad).reshape(Pg * 3, 40), np.repeat(gcols, 3, axis=0))]
     rhs = [np.zeros(P), (wg * gnormals).ravel()]
-    # exact diagonal blocks of the sample rows' AᵀA (the preconditioner), in chunks
-    diag = np.zeros((n, 10, 10))
-    for lo in range(0, P, 20_000):
-        sl = slice(lo, lo + 20_000)
-        blk = params.value_weight * value[sl, :, :, None] * value[sl, :, None, :]
-        diag += _block_accumulate(corners[sl].ravel(), blk.reshape(-1, 10, 10), n)
-    for lo in range(0, Pg, 20_000):
-        sl = slice(lo, lo + 20_000)
-        blk = (wg * wg) * np.matmul(grad[sl].transpose(0, 2, 3, 1), grad[sl].transpose(0, 2, 1, 3))
-        diag += _block_accumulate(gcorners[sl].ravel(), blk.reshape(-1, 10, 10), n)
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
     if params.smoothness_weight > 0:
         e = tet_edges(t)
@@ -475,36 +464,41 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
         hcols = 10 * e[:, None, :] + np.arange(6)[None, :, None]  # (E,6,2): coefficient a..f
         parts.append((hess.reshape(E * 6, 2), hcols.reshape(E * 6, 2)))
         rhs.append(np.zeros(10 * E))
-        for side in (0, 1):
-            seg = vg[:, :, side]  # (E,4,10)
-            blk = np.matmul(np.swapaxes(seg, 1, 2), seg)
-            blk[:, np.arange(6), np.arange(6)] += hess[:, :, side] ** 2
-            diag += _block_accumulate(e[:, side], blk, n)
     # distance rows at vertices far from the data: C(v_i)/h_i = c_i[j] = d_i / h_i
     if params.distance_weight > 0:
         ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
         wd = np.sqrt(params.distance_weight) * ramp
         parts.append((wd[:, None], (10 * np.arange(n) + 9)[:, None]))
         rhs.append(wd * dist / h)
-        diag[:, 9, 9] += wd**2
-    return _csr_rows(parts, 10 * n), np.concatenate(rhs), diag
+    return _csr_rows(parts, 10 * n), np.concatenate(rhs)
 
 
-def _solve_global(A, b, ridge: float, c0, x0, blocks, params: FitParams, progress: Progress | None = None):
+def _normal_matrix(A: sp.csr_matrix, ridge: float) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
+    """N = AᵀA + ridge I (sparse, formed once: one product with N costs about a fifth of
+    the products with A and Aᵀ) and the inverses (n,10,10) of its diagonal 10×10 blocks."""
+    N = (A.T.tocsr() @ A).tocsr()
+    N = (N + ridge * sp.identity(N.shape[0], format="csr")).tocsr()
+    n = N.shape[0] // 10
+    coo = N.tocoo()
+    on = coo.row // 10 == coo.col // 10
+    blocks = np.zeros((n, 10, 10))
+    blocks[coo.row[on] // 10, coo.row[on] % 10, coo.col[on] % 10] = coo.data[on]
+    return N, np.linalg.inv(blocks)
+
+
+def _solve_global(A, b, ridge: float, c0, x0, params: FitParams, progress: Progress | None = None):
     """min |A c − b|² + ridge |c − c⁰|²: conjugate gradients on the normal equations
-    (AᵀA + ridge I) c = Aᵀb + ridge c⁰ (products with A and Aᵀ, AᵀA is never formed),
-    preconditioned by the inverses of the diagonal 10×10 blocks ``blocks`` (n,10,10) of
-    AᵀA + ridge I (block Jacobi)."""
+    N c = (AᵀA + ridge I) c = Aᵀb + ridge c⁰ (N from :func:`_normal_matrix`),
+    preconditioned by the inverses of N's diagonal 10×10 blocks (block Jacobi)."""
     n = len(c0)
-    At = A.T.tocsr()
-    inv = np.linalg.inv(blocks)
-    rhs = At @ b + ridge * c0.ravel()
+    N, inv = _normal_matrix(A, ridge)
+    rhs = A.T @ b + ridge * c0.ravel()
 
     def prec(r):
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
 
     def op(x):
-        return At @ (A @ x) + ridge * x
+        return N @ x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
@@ -555,10 +549,10 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     if method == "global":
-        A, b, diag = _global_system(v, t, h, s, dist, near, params)
+        A, b = _global_system(v, t, h, s, dist, near, params)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel = _solve_global(A, b, ridge, c0, c, diag + ridge * np.eye(10), params, progress)
+        c, it, rel = _solve_global(A, b, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
     Q = to_quadrics(c, v, h)
     t4 = clock()
