@@ -28,11 +28,6 @@
  * beyond the near plane, ray cast with ray/tet clipping in the fragment stage.
  */
 
-vec4 unit_weight(int i)
-{
-  return vec4(equal(ivec4(0, 1, 2, 3), ivec4(i)));
-}
-
 float cross2(vec2 a, vec2 b)
 {
   return a.x * b.y - a.y * b.x;
@@ -122,11 +117,16 @@ void main()
   }
 
   /* --- combinatorics from the affine dependence λ of the four screen points
-   * (core/projection.affine_dependence): Σ λ_i ŝ_i = 0, |λ_i| / 2 = area of the other
-   * three.  Two positive and two negative: the diagonals (equal signs) cross, four
-   * triangles; otherwise the vertex of largest |λ| lies in (or on) the triangle of the
-   * others, three triangles.  Boundary cases (a vertex on an edge, coincident
-   * projections) need no special case; only a zero hull area is dropped. */
+   * (core/projection.affine_dependence): Σ λ_i ŝ_i = 0, Σ λ_i = 0, |λ_i| / 2 = area of
+   * the other three.  Two positive and two negative: the diagonals (equal signs) cross,
+   * four triangles; otherwise the vertex of the lone sign lies in (or on) the triangle
+   * of the others, three triangles.  Either way the centre corner is the screen point
+   * Σ_{λ>0} λ_i ŝ_i / Σ_{λ>0} λ_i = Σ_{λ<0} λ_i ŝ_i / Σ_{λ<0} λ_i, seen on the positive
+   * and on the negative vertices (the crossing of the diagonals; the inner vertex and
+   * its partner on the opposite face), lifted perspective-correctly (3D weights ∝
+   * screen weights / w).  All in vector arithmetic, without dynamic indexing (slow on
+   * llvmpipe).  Boundary cases (a vertex on an edge, coincident projections) need no
+   * special case; only a zero hull area is dropped. */
   vec2 s[4];
   for (int i = 0; i < 4; i++) {
     s[i] = c[i].xy / c[i].w;
@@ -136,73 +136,23 @@ void main()
                   cross2(s[1] - s[0], s[3] - s[0]),
                   -cross2(s[1] - s[0], s[2] - s[0]));
   float area = 0.25 * dot(abs(lam), vec4(1.0));
-  int n_pos = 0, n_neg = 0, kmax = 0;
-  int o[4];
-  int ip = 0, in_ = 2; /* four: positives at o[0], o[2]; negatives at o[1], o[3] */
-  for (int i = 0; i < 4; i++) {
-    if (lam[i] > 0.0) {
-      n_pos++;
-      o[ip] = i;
-      ip = 2;
-    }
-    if (lam[i] < 0.0) {
-      n_neg++;
-      o[in_ == 2 ? 1 : 3] = i;
-      in_ = 3;
-    }
-    if (abs(lam[i]) > abs(lam[kmax])) {
-      kmax = i;
-    }
-  }
-  bool four = n_pos == 2 && n_neg == 2;
-  if (!four) {
-    /* the ring of the other three at o[0], o[1], o[3]; the inner vertex at o[2] */
-    int n = 0;
-    for (int i = 0; i < 4; i++) {
-      if (i != kmax) {
-        o[n == 2 ? 3 : n] = i;
-        n++;
-      }
-    }
-    o[2] = kmax;
-  }
-  float l1 = lam[o[0]], l2 = lam[o[1]], l3 = lam[o[2]], l4 = lam[o[3]];
-  float w1 = c[o[0]].w, w2 = c[o[1]].w, w3 = c[o[2]].w, w4 = c[o[3]].w;
-  vec4 E1 = unit_weight(o[0]), E2 = unit_weight(o[1]), E3 = unit_weight(o[2]),
-       E4 = unit_weight(o[3]);
-
-  vec4 c_in, c_out; /* weights over the tet's vertices of the centre corner */
-  int tcase;
-  if (four) {
-    /* the diagonals v1v3, v2v4 cross at screen parameters t, u in (0, 1); perspective-
-     * correct lifts of the crossing onto the two edges */
-    float t = l3 / (l1 + l3);
-    float u = l4 / (l2 + l4);
-    float a13 = (t / w3) / ((1.0 - t) / w1 + t / w3);
-    float a24 = (u / w4) / ((1.0 - u) / w2 + u / w4);
-    vec4 W13 = (1.0 - a13) * E1 + a13 * E3;
-    vec4 W24 = (1.0 - a24) * E2 + a24 * E4;
-    vec4 x13 = mat4(c[0], c[1], c[2], c[3]) * W13;
-    vec4 x24 = mat4(c[0], c[1], c[2], c[3]) * W24;
-    bool front13 = x13.z / x13.w <= x24.z / x24.w;
-    c_in = front13 ? W13 : W24;
-    c_out = front13 ? W24 : W13;
-    tcase = CASE_FOUR;
-  }
-  else {
-    /* v3 in triangle v1 v2 v4 (barycentrics -λ_i / λ3, clamped against rounding): its
-     * partner on face v1 v2 v4 */
-    vec3 b = max(-vec3(l1, l2, l4) / ((l3 != 0.0) ? l3 : 1.0), vec3(0.0));
-    vec3 pb = b / vec3(w1, w2, w4);
-    pb /= (pb.x + pb.y + pb.z);
-    vec4 Wf = pb.x * E1 + pb.y * E2 + pb.z * E4;
-    vec4 xf = mat4(c[0], c[1], c[2], c[3]) * Wf;
-    vec4 x3 = c[o[2]];
-    bool v3_front = x3.z / x3.w <= xf.z / xf.w;
-    c_in = v3_front ? E3 : Wf;
-    c_out = v3_front ? Wf : E3;
-    tcase = v3_front ? CASE_THREE_FRONT : CASE_THREE_BACK;
-  }
+  vec4 pos = vec4(greaterThan(lam, vec4(0.0)));
+  vec4 neg = vec4(lessThan(lam, vec4(0.0)));
+  float n_pos = dot(pos, vec4(1.0)), n_neg = dot(neg, vec4(1.0));
+  bool four = n_pos == 2.0 && n_neg == 2.0;
+  mat4 C = mat4(c[0], c[1], c[2], c[3]);
+  vec4 inv_w = 1.0 / vec4(c[0].w, c[1].w, c[2].w, c[3].w);
+  vec4 W_pos = max(lam, 0.0) * inv_w;
+  vec4 W_neg = max(-lam, 0.0) * inv_w;
+  W_pos /= max(dot(W_pos, vec4(1.0)), 1e-30);
+  W_neg /= max(dot(W_neg, vec4(1.0)), 1e-30);
+  vec4 x_pos = C * W_pos, x_neg = C * W_neg;
+  bool front_pos = x_pos.z / x_pos.w <= x_neg.z / x_neg.w;
+  vec4 c_in = front_pos ? W_pos : W_neg; /* weights over the tet's vertices of the centre corner */
+  vec4 c_out = front_pos ? W_neg : W_pos;
+  /* three triangles: the inner vertex is the lone sign */
+  bool inner_pos = n_pos <= n_neg;
+  int tcase = four ? CASE_FOUR : (inner_pos == front_pos) ? CASE_THREE_FRONT : CASE_THREE_BACK;
   v_case = tcase;
   if (!(area > AREA_EPSILON)) {
     emit_nothing();
@@ -211,20 +161,25 @@ void main()
   }
 
   /* --- this invocation's corner: the centre (slot 0, in/out) or a silhouette vertex
-   * (slots 1..4 = ring v1 v2 v3 v4; three triangles: v1 v2 v4 v1, the fourth triangle
-   * (c, v1, v1) has no area) */
+   * (slots 1..4 = the ring's positions 0..3: four triangles, the signs alternate
+   * (+ - + -), in index order within a sign; three triangles, the three outer vertices
+   * in index order, then the first again, so the fourth triangle has no area) */
   vec4 w_in, w_out;
   if (slot == 0) {
     w_in = c_in;
     w_out = c_out;
   }
   else {
-    vec4 ring = (slot == 1 || slot == 4 && !four) ? E1 : (slot == 2) ? E2 : (slot == 3) ? (four ? E3 : E4) : E4;
-    w_in = ring;
-    w_out = ring;
+    vec4 before_pos = vec4(0.0, pos.x, pos.x + pos.y, pos.x + pos.y + pos.z);
+    vec4 before_neg = vec4(0.0, neg.x, neg.x + neg.y, neg.x + neg.y + neg.z);
+    vec4 outer = vec4(1.0) - (inner_pos ? pos : neg);
+    vec4 before_outer = vec4(0.0, outer.x, outer.x + outer.y, outer.x + outer.y + outer.z);
+    vec4 rank = four ? pos * 2.0 * before_pos + neg * (2.0 * before_neg + 1.0) :
+                       outer * before_outer + (vec4(1.0) - outer) * 9.0;
+    float q = (!four && slot == 4) ? 0.0 : float(slot - 1);
+    w_in = vec4(equal(rank, vec4(q)));
+    w_out = w_in;
   }
-
-  mat4 C = mat4(c[0], c[1], c[2], c[3]);
   mat4x3 P = mat4x3(V[0], V[1], V[2], V[3]);
 #if EXACT_NORMAL
   /* ∇λ_i: rows of the inverse edge matrix (∇λ_0 = -Σ), for R_d = Σ_i (∂λ_i/∂x_d) Q_i */
