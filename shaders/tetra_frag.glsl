@@ -101,18 +101,31 @@ float refine_root(vec4 F, float lo, float hi, bool s_hi, int bisections, int new
   return t;
 }
 
-/* Vertices, quadrics and inverse edge matrix of tetrahedron m. */
-void fetch_tet_data(int m, out vec3 V[4], out mat4 Q[4], out mat3 Einv)
+/* Vertices, packed quadrics (tetra_common.glsl fetch_quadric) and inverse edge matrix of
+ * tetrahedron m. */
+void fetch_tet_data(int m, out vec3 V[4], out vec4 K0[4], out vec4 K1[4], out vec2 K2[4], out mat3 Einv)
 {
   ivec4 vid = fetch_tet(m);
   for (int i = 0; i < 4; i++) {
     V[i] = fetch_position(vid[i]);
-    vec4 k0, k1;
-    vec2 k2;
-    fetch_quadric(vid[i], k0, k1, k2);
-    Q[i] = unpack_quadric(k0, k1, k2);
+    fetch_quadric(vid[i], K0[i], K1[i], K2[i]);
   }
   Einv = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]));
+}
+
+/* The quadric of barycentric weights w, blended in packed form (10 coefficients, not 16). */
+mat4 blend_quadric(vec4 w, vec4 K0[4], vec4 K1[4], vec2 K2[4])
+{
+  return unpack_quadric(w[0] * K0[0] + w[1] * K0[1] + w[2] * K0[2] + w[3] * K0[3],
+                        w[0] * K1[0] + w[1] * K1[1] + w[2] * K1[2] + w[3] * K1[3],
+                        w[0] * K2[0] + w[1] * K2[1] + w[2] * K2[2] + w[3] * K2[3]);
+}
+
+/* p̂ Q p̂ᵀ from the packed coefficients: a x² + b y² + c z² + 2 (d xy + e xz + f yz)
+ * + 2 (g x + h y + i z) + j. */
+float packed_form(vec4 k0, vec4 k1, vec2 k2, vec3 p)
+{
+  return dot(k0.xyz, p * p) + 2.0 * (dot(vec3(k0.w, k1.x, k1.y), p.xxy * p.yzz) + dot(vec3(k1.zw, k2.x), p)) + k2.y;
 }
 
 vec4 barycentric(vec3 p, vec3 V0, mat3 Einv)
@@ -185,13 +198,14 @@ void main()
   int m = v_tet;
 #  endif
   vec3 V[4];
-  mat4 Qv[4];
+  vec4 K0[4], K1[4];
+  vec2 K2[4];
   mat3 Einv;
   vec2 ndc = (gl_FragCoord.xy - params.viewport.xy) / params.viewport.zw * 2.0 - 1.0;
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
   vec4 h1 = params.inv_mvp * vec4(ndc, 1.0, 1.0);
   vec3 r0 = h0.xyz / h0.w, r1 = h1.xyz / h1.w;
-  fetch_tet_data(m, V, Qv, Einv);
+  fetch_tet_data(m, V, K0, K1, K2, Einv);
   vec4 l0 = barycentric(r0, V[0], Einv);
   vec4 l1 = barycentric(r1, V[0], Einv);
   float s_enter = 0.0, s_exit = 1.0;
@@ -216,8 +230,8 @@ void main()
   w_out /= dot(w_out, vec4(1.0));
   p_in = mix(r0, r1, s_enter);
   p_out = mix(r0, r1, s_exit);
-  Q_in = w_in[0] * Qv[0] + w_in[1] * Qv[1] + w_in[2] * Qv[2] + w_in[3] * Qv[3];
-  Q_out = w_out[0] * Qv[0] + w_out[1] * Qv[1] + w_out[2] * Qv[2] + w_out[3] * Qv[3];
+  Q_in = blend_quadric(w_in, K0, K1, K2);
+  Q_out = blend_quadric(w_out, K0, K1, K2);
 #else
   p_in = v_p_in;
   Q_in = unpack_quadric(v_q_in_0, v_q_in_1, v_q_in_2);
@@ -288,7 +302,8 @@ void main()
 #  if EXACT_NORMAL
 #    if defined(NEAR_PASS) || RESOLVE_PASS
     /* per vertex (∇λ_1..3 = the rows of Einv, ∇λ_0 = -their sum): no R_x, R_y, R_z */
-    vec4 c4 = vec4(dot(ph, Qv[0] * ph), dot(ph, Qv[1] * ph), dot(ph, Qv[2] * ph), dot(ph, Qv[3] * ph));
+    vec4 c4 = vec4(packed_form(K0[0], K1[0], K2[0], p), packed_form(K0[1], K1[1], K2[1], p),
+                   packed_form(K0[2], K1[2], K2[2], p), packed_form(K0[3], K1[3], K2[3], p));
     grad += (c4.yzw - c4.x) * Einv;
 #    else
     mat4 Rx = unpack_quadric(v_rx_0, v_rx_1, v_rx_2);
