@@ -425,6 +425,26 @@ def _csr_rows(parts: list[tuple[NDArray, NDArray]], n_cols: int) -> sp.csr_matri
     return sp.csr_matrix((data, cols, indptr), shape=(len(indptr) - 1, n_cols))
 
 
+def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams):
+    """Per edge (i, j) (E,2) at its midpoint m: the value and gradient rows (E,4,2,10) of
+    C_i − C_j (side 0 = +c_i, side 1 = −c_j) and the Hessian rows (E,6,2) on the
+    coefficients a..f of each side, weighted by √smoothness_weight."""
+    e = tet_edges(t)
+    E = len(e)
+    m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
+    he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    ws = np.sqrt(params.smoothness_weight)
+    vg = np.empty((E, 4, 2, 10))
+    hess = np.empty((E, 6, 2))
+    for side, sign in ((0, ws), (1, -ws)):
+        hi = h[e[:, side]]
+        u = (m - v[e[:, side]]) / hi[:, None]
+        vg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
+        vg[:, 1:4, side] = sign * basis_gradient(u)
+        hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
+    return e, vg, hess
+
+
 def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                    near: NDArray, params: FitParams):
     """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc)."""
@@ -446,19 +466,8 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
     rhs = [np.zeros(P), (wg * gnormals).ravel()]
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
     if params.smoothness_weight > 0:
-        e = tet_edges(t)
+        e, vg, hess = _smoothness_rows(v, t, h, params)
         E = len(e)
-        m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
-        he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-        ws = np.sqrt(params.smoothness_weight)
-        vg = np.empty((E, 4, 2, 10))
-        hess = np.empty((E, 6, 2))
-        for side, sign in ((0, ws), (1, -ws)):
-            hi = h[e[:, side]]
-            u = (m - v[e[:, side]]) / hi[:, None]
-            vg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
-            vg[:, 1:4, side] = sign * basis_gradient(u)
-            hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
         ecols = 10 * e[:, None, :, None] + np.arange(10)  # (E,1,2,10)
         parts.append((vg.reshape(E * 4, 20), np.broadcast_to(ecols, (E, 4, 2, 10)).reshape(E * 4, 20)))
         hcols = 10 * e[:, None, :] + np.arange(6)[None, :, None]  # (E,6,2): coefficient a..f
@@ -473,26 +482,117 @@ def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArra
     return _csr_rows(parts, 10 * n), np.concatenate(rhs)
 
 
-def _normal_matrix(A: sp.csr_matrix, ridge: float) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
-    """N = AᵀA + ridge I (sparse, formed once: one product with N costs about a fifth of
-    the products with A and Aᵀ) and the inverses (n,10,10) of its diagonal 10×10 blocks."""
-    N = (A.T.tocsr() @ A).tocsr()
-    N = (N + ridge * sp.identity(N.shape[0], format="csr")).tocsr()
+def _vertex_pairs(t: NDArray, tet_ids: NDArray, edges: NDArray, n: int) -> tuple[NDArray, NDArray, NDArray]:
+    """Sorted unique keys i·n + j of the ordered vertex pairs (i, j) that share one of the
+    tets ``tet_ids`` or an edge of ``edges`` (E,2), plus every (i, i); the index (T,16) of
+    each of those tets' corner pairs (a, b) among the keys, and that of the edge pairs
+    (E,4) in the order (0,0), (0,1), (1,0), (1,1)."""
+    corners = t[tet_ids]
+    keys = (corners[:, :, None] * np.int64(n) + corners[:, None, :]).reshape(-1, 16)
+    ekeys = (edges[:, :, None] * np.int64(n) + edges[:, None, :]).reshape(-1, 4)
+    unique = np.unique(np.concatenate([keys.ravel(), ekeys.ravel(), np.arange(n, dtype=np.int64) * (n + 1)]))
+    return unique, np.searchsorted(unique, keys), np.searchsorted(unique, ekeys)
+
+
+def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, n_pairs: int,
+                 chunk: int = 8192) -> NDArray[np.float64]:
+    """Σ_g of the 10×10 blocks (a, b) of R_gᵀR_g, summed per pair id.
+
+    rows (G, r, K, 10): r rows of each group g on the unknowns of its K corners; group (G,):
+    a sorted id of the set of corners g's rows live on (the sample's tet) — groups with the
+    same id are summed first; pair (ids, K·K): pair id of corner pair (a, b) at a·K + b per
+    group id.  Returns (n_pairs, 10, 10)."""
+    G, r, K, _ = rows.shape
+    out = np.zeros((n_pairs, 100))
+    for lo in range(0, G, chunk):
+        R = rows[lo : lo + chunk].reshape(-1, r, K * 10)
+        m = len(R)
+        gram = np.matmul(np.ascontiguousarray(np.swapaxes(R, 1, 2)), R).reshape(m, -1)  # (m, 100K²)
+        g = group[lo : lo + chunk]
+        start = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+        u = len(start)
+        seg = sp.csr_matrix((np.ones(m), np.arange(m), np.r_[start, m]), shape=(u, m))
+        gram = seg @ gram  # one Gram per group id
+        gram = gram.reshape(u, K, 10, K, 10).transpose(0, 1, 3, 2, 4).reshape(u * K * K, 100)
+        ids, inverse = np.unique(pair[g[start]].ravel(), return_inverse=True)
+        S = sp.csr_matrix((np.ones(u * K * K), (inverse, np.arange(u * K * K))), shape=(len(ids), u * K * K))
+        out[ids] += S @ gram
+    return out.reshape(n_pairs, 10, 10)
+
+
+def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
+                      near: NDArray, params: FitParams) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
+    """N = AᵀA and r = Aᵀb of the rows of :func:`_global_system`, assembled without A.
+
+    Each sample's rows R_s (its value row and, for every k-th sample, its 3 gradient rows,
+    on the 40 unknowns of its tet's corners) add the blocks (a, b) of R_sᵀR_s to the pair
+    (corner a, corner b); each edge's smoothness rows likewise on its 2 vertices; the
+    distance rows only touch the diagonal entry (9, 9).  N is block sparse (10×10 blocks,
+    every diagonal block present, indices sorted), one block per ordered vertex pair."""
+    n = len(v)
+    P = len(s.points)
+    corners, value, grad = _sample_rows(v, t, h, s)
+    wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
+    k = max(1, int(round(1.0 / params.gradient_fraction)))
+    if k > 1:
+        wg = wg * np.sqrt(k)
+    # samples in tet order: rows of one tet are summed before they are spread over pairs
+    order = np.argsort(s.tet, kind="stable")
+    tet_ids, sample_tet = np.unique(s.tet[order], return_inverse=True)
+    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight > 0 else None
+    edges = smooth[0] if smooth is not None else np.zeros((0, 2), dtype=np.int64)
+    keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
+    if k > 1:
+        blocks = _gram_blocks(wv * value[order][:, None], sample_tet, pair, len(keys))
+        sub = np.arange(0, P, k)
+        sub_order = np.argsort(s.tet[sub], kind="stable")
+        sub_tet = np.searchsorted(tet_ids, s.tet[sub][sub_order])
+        blocks += _gram_blocks(wg * grad[sub][sub_order], sub_tet, pair, len(keys))
+    else:
+        rows = np.empty((P, 4, 4, 10))
+        rows[:, 0] = wv * value[order]
+        rows[:, 1:] = wg * grad[order]
+        blocks = _gram_blocks(rows, sample_tet, pair, len(keys))
+    # r = Aᵀb: the gradient rows ∇C(p_s) = n_s
+    gsum = np.einsum("sdkc,sd->skc", grad[::k], (wg * wg) * s.normals[::k])  # (Pg,4,10)
+    r = _block_accumulate(corners[::k].ravel(), gsum.reshape(-1, 10), n).ravel()
+    if smooth is not None:
+        e, vg, hess = smooth
+        E = len(e)
+        rows = np.zeros((E, 10, 2, 10))
+        rows[:, :4] = vg
+        i6 = np.arange(6)
+        rows[:, 4 + i6, 0, i6] = hess[:, :, 0]
+        rows[:, 4 + i6, 1, i6] = hess[:, :, 1]
+        blocks += _gram_blocks(rows, np.arange(E), epair, len(keys))
+    on = np.flatnonzero(keys // n == keys % n)  # the diagonal blocks, in vertex order
+    if params.distance_weight > 0:
+        ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
+        wd = np.sqrt(params.distance_weight) * ramp
+        blocks[on, 9, 9] += wd**2
+        r[9::10] += wd * wd * dist / h
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(keys // n, minlength=n))])
+    N = sp.bsr_matrix((blocks, (keys % n).astype(np.int32), indptr), shape=(10 * n, 10 * n))
+    return N, r
+
+
+def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
+    """Indices into ``N.data`` of the diagonal 10×10 blocks, in vertex order (N from
+    :func:`_normal_equations`: every block row holds its diagonal block)."""
     n = N.shape[0] // 10
-    coo = N.tocoo()
-    on = coo.row // 10 == coo.col // 10
-    blocks = np.zeros((n, 10, 10))
-    blocks[coo.row[on] // 10, coo.row[on] % 10, coo.col[on] % 10] = coo.data[on]
-    return N, np.linalg.inv(blocks)
+    return np.flatnonzero(N.indices == np.repeat(np.arange(n), np.diff(N.indptr)))
 
 
-def _solve_global(A, b, ridge: float, c0, x0, params: FitParams, progress: Progress | None = None):
-    """min |A c − b|² + ridge |c − c⁰|²: conjugate gradients on the normal equations
-    N c = (AᵀA + ridge I) c = Aᵀb + ridge c⁰ (N from :func:`_normal_matrix`),
-    preconditioned by the inverses of N's diagonal 10×10 blocks (block Jacobi)."""
+def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: FitParams,
+                  progress: Progress | None = None):
+    """min |A c − b|² + ridge |c − c⁰|² from N = AᵀA, r = Aᵀb (:func:`_normal_equations`):
+    conjugate gradients on (N + ridge I) c = r + ridge c⁰, preconditioned by the inverses
+    of the diagonal 10×10 blocks of N + ridge I (block Jacobi).  N is modified (ridge)."""
     n = len(c0)
-    N, inv = _normal_matrix(A, ridge)
-    rhs = A.T @ b + ridge * c0.ravel()
+    on = _diagonal_positions(N)
+    N.data[on] += ridge * np.eye(10)
+    inv = np.linalg.inv(N.data[on])
+    rhs = r + ridge * c0.ravel()
 
     def prec(r):
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
@@ -549,10 +649,10 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     if method == "global":
-        A, b = _global_system(v, t, h, s, dist, near, params)
+        N, r = _normal_equations(v, t, h, s, dist, near, params)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel = _solve_global(A, b, ridge, c0, c, params, progress)
+        c, it, rel = _solve_global(N, r, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
     Q = to_quadrics(c, v, h)
     t4 = clock()

@@ -98,6 +98,30 @@ def test_moment_kernels_reproduce_the_direct_normal_matrix(rng):
     np.testing.assert_allclose(np.einsum("kb,kd,bdi->i", m1, nrm, F._K_RHS), direct_r, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("extra", [{}, {"gradient_fraction": 0.34, "smoothness_weight": 0.05}])
+def test_normal_equations_equal_those_of_the_stacked_rows(extra):
+    """N and r assembled per vertex pair equal AᵀA and Aᵀb of the explicit rows."""
+    import dataclasses
+
+    p, nrm = sphere_samples(3000, radius=0.5, seed=3)
+    v, t = band(p, n=8)
+    params = dataclasses.replace(F.FitParams(), distance_weight=0.3, **extra)
+    v, t, p, nrm = F._check_inputs(v, t, p, nrm)
+    h = F.vertex_scales(v, F.tet_edges(t), len(v))
+    s = F._locate(v, t, p, nrm)
+    _, dist, near = F._plane_prior(v, h, p, nrm, params.distance_neighbours)
+    A, b = F._global_system(v, t, h, s, dist, near, params)
+    N, r = F._normal_equations(v, t, h, s, dist, near, params)
+    AtA = (A.T @ A).toarray()
+    scale = np.abs(AtA).max()
+    np.testing.assert_allclose(N.toarray(), AtA, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(r, A.T @ b, rtol=0, atol=1e-12 * np.abs(A.T @ b).max())
+    on = F._diagonal_positions(N)
+    assert len(on) == len(v)
+    blocks = np.stack([AtA[10 * i : 10 * i + 10, 10 * i : 10 * i + 10] for i in range(len(v))])
+    np.testing.assert_allclose(N.data[on], blocks, rtol=0, atol=1e-12 * scale)
+
+
 # ---------------------------------------------------------------------------------------
 # exact recovery
 
