@@ -1,6 +1,6 @@
 """Benchmark of the GPU ray caster (not a test): milliseconds per frame.
 
-    .venv/bin/python bench/render.py [--big] [--frames 7] [--sizes 512 1024]
+    .venv/bin/python bench/render.py [--big] [--frames 7] [--sizes 512 1024] [--passes]
 
 For TetraQuads of about 10k, 100k (and with --big 1M) tets (a sphere quadric on a
 jittered Kuhn grid) and a bunny-like surface (plane quadrics fitted to the Stanford
@@ -102,12 +102,64 @@ def time_frames(fb, size, frames, draw_once):
     return 1000.0 * statistics.median(times)
 
 
+def pass_times(fb, size, frames, draw_once):
+    """Milliseconds of each pass of the early-depth scheme (medians over frames): the
+    GPU is drained (one-pixel read back) before and after every pass, so the passes
+    do not overlap; ``rest`` = frame time minus the passes (clears, Python, read back)."""
+    import gpu
+
+    from tetraquads.shaders import draw as D
+    from tetraquads.shaders import program
+
+    def sync():
+        gpu.state.active_framebuffer_get().read_color(0, 0, 1, 1, 4, 0, "FLOAT")
+
+    acc: dict[str, list[float]] = {}
+    names = tet_passes = iter(())
+
+    def timed(name, fn, *a, **k):
+        sync()
+        t0 = time.perf_counter()
+        out = fn(*a, **k)
+        sync()
+        acc.setdefault(name, []).append(1000.0 * (time.perf_counter() - t0))
+        return out
+
+    fullscreen = program.fullscreen_batch()
+
+    class Timed:
+        def draw(self, shader):
+            return timed(next(names), fullscreen.draw, shader)
+
+    orig_tets, orig_fs = D._draw_tets, program.fullscreen_batch
+    D._draw_tets = lambda *a, **k: timed(next(tet_passes), orig_tets, *a, **k)
+    program.fullscreen_batch = lambda: Timed()
+    try:
+        for i in range(frames + 2):
+            names = iter(("resolve", "composite"))
+            tet_passes = iter(("root", "near"))
+            t0 = time.perf_counter()
+            with fb.bind():
+                gpu.state.viewport_set(0, 0, size, size)
+                fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+                draw_once()
+                sync()
+            acc.setdefault("frame", []).append(1000.0 * (time.perf_counter() - t0))
+    finally:
+        D._draw_tets, program.fullscreen_batch = orig_tets, orig_fs
+    med = {k: statistics.median(v[2:]) for k, v in acc.items()}
+    med["rest"] = med["frame"] - sum(v for k, v in med.items() if k != "frame")
+    return med
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--big", action="store_true", help="include the ~1M-tet case (slow on llvmpipe)")
     ap.add_argument("--frames", type=int, default=7)
     ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
     ap.add_argument("--no-cull", action="store_true", help="also time uploading every tet (no surface culling)")
+    ap.add_argument("--passes", action="store_true",
+                    help="also print the time of each pass (root, resolve, composite; GPU drained between passes)")
     ap.add_argument("--single-pass", action="store_true",
                     help="also time the single-pass ray caster (gl_FragDepth, no early depth, no back-facing culling)")
     args = ap.parse_args(argv)
@@ -180,6 +232,12 @@ def main(argv=None) -> None:
                         D.EARLY_DEPTH = True
                     row += f"{ms_1:>11.1f}{ms_1 / ms_mesh:>7.2f}"
             print(row, flush=True)
+            if args.passes:
+                for size in args.sizes:
+                    target = D.OffscreenTarget(size, size)
+                    med = pass_times(target.framebuffer, size, args.frames,
+                                     lambda: D.draw([(data, np.eye(4), settings)], V, P, (size, size), to_framebuffer_space=False))
+                    print(f"#   {name} {size}² passes ms: " + "  ".join(f"{k} {v:.1f}" for k, v in med.items()), flush=True)
             data.free()
 
 
