@@ -17,7 +17,9 @@
  * the early-depth scheme of shaders/draw.py: ROOT_PASS (root test only, writes the
  * tetrahedron id), RESOLVE_PASS (full-screen: the pixel's ray clipped by the tet of the
  * `ids` target, like NEAR_PASS), TO_TARGET (colour target = (rgb, hit depth)),
- * WRITE_DEPTH (gl_FragDepth = hit depth).
+ * WRITE_DEPTH (gl_FragDepth = hit depth), WIDEN_CHORD (ROOT and RESOLVE: the root is
+ * searched on t in [-T_EPS, 1 + T_EPS], so a root on a face shared by two tetrahedra
+ * is found whichever way float32 rounds each one's chord).
  * Emits: frag_color (Phong with a headlight / normal / field heat map; through
  * srgb_to_framebuffer_space when compiled with TO_FRAMEBUFFER), gl_FragDepth of the hit
  * point (WRITE_DEPTH); discards where F has no root.
