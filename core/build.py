@@ -58,7 +58,7 @@ class BuildParams:
     """
 
     samples: int = 100_000
-    resolution: float = 0.018
+    resolution: float = 0.017
     band: float = 0.7
     method: str = "global"
     seed: int = 0
