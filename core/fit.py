@@ -295,7 +295,7 @@ def _plane_prior(
     """
     tree = cKDTree(points)
     k = max(1, min(int(k), len(points)))
-    r, idx = tree.query(vertices, k=k)
+    r, idx = tree.query(vertices, k=k, workers=-1)
     r = r.reshape(len(vertices), k)
     idx = idx.reshape(len(vertices), k)
     w = 1.0 / (r * r + (h[:, None] ** 2))

@@ -504,12 +504,12 @@ class _NearestSamples:
         if len(x) == 0:
             return np.zeros(0, dtype=bool)
         bound = float(rad.max()) + self.delta
-        d_coarse, _ = self.coarse.query(x, distance_upper_bound=bound * (1 + 1e-9) + 1e-12)
+        d_coarse, _ = self.coarse.query(x, distance_upper_bound=bound * (1 + 1e-9) + 1e-12, workers=-1)
         yes = d_coarse < rad
         maybe = ~yes & (d_coarse - self.delta < rad)
         if maybe.any():
             ids = np.flatnonzero(maybe)
-            d, _ = self.exact.query(x[ids], distance_upper_bound=float(rad[ids].max()) * (1 + 1e-9) + 1e-12)
+            d, _ = self.exact.query(x[ids], distance_upper_bound=float(rad[ids].max()) * (1 + 1e-9) + 1e-12, workers=-1)
             yes[ids] = d < rad[ids]
         return yes
 
@@ -518,8 +518,8 @@ class _NearestSamples:
         ``exact=False`` a sample within δ of being the nearest (decimated tree)."""
         x = np.asarray(x, dtype=np.float64)
         if exact:
-            return np.asarray(self.exact.query(x)[1], dtype=np.int64)
-        return self.representatives[np.asarray(self.coarse.query(x)[1], dtype=np.int64)]
+            return np.asarray(self.exact.query(x, workers=-1)[1], dtype=np.int64)
+        return self.representatives[np.asarray(self.coarse.query(x, workers=-1)[1], dtype=np.int64)]
 
 
 def _budget_error(estimate: int, max_tets: int) -> BuildError:
