@@ -27,7 +27,8 @@ Rows (each with its weight from :class:`FitParams`):
 ``fit_local`` solves one 10×10 system per vertex (samples of the vertex star weighted by
 λ_i, batched); ``fit_global`` solves the coupled sparse system of the blended field by
 block-Jacobi preconditioned conjugate gradients on the normal equations, started from
-the local fit.  ``fit`` adds adaptive refinement: tetrahedra whose residual stays high
+the local fit; the normal matrix is assembled block by block (one 10×10 block per pair of
+vertices sharing a tet) from per-tet Gram matrices of the rows, never from the rows.  ``fit`` adds adaptive refinement: tetrahedra whose residual stays high
 are split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
 """
 
@@ -447,7 +448,10 @@ def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams):
 
 def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                    near: NDArray, params: FitParams):
-    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc)."""
+    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc).
+
+    The fit itself never forms A: :func:`_normal_equations` assembles AᵀA and Aᵀb of these
+    rows directly; this is their explicit definition (and the reference it is tested on)."""
     n = len(v)
     P = len(s.points)
     corners, value, grad = _sample_rows(v, t, h, s)
