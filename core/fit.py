@@ -525,17 +525,19 @@ def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, n_pairs: int,
 
 
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
-                      near: NDArray, params: FitParams) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
+                      near: NDArray, params: FitParams, rows: tuple | None = None
+                      ) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
     """N = AᵀA and r = Aᵀb of the rows of :func:`_global_system`, assembled without A.
 
     Each sample's rows R_s (its value row and, for every k-th sample, its 3 gradient rows,
     on the 40 unknowns of its tet's corners) add the blocks (a, b) of R_sᵀR_s to the pair
     (corner a, corner b); each edge's smoothness rows likewise on its 2 vertices; the
     distance rows only touch the diagonal entry (9, 9).  N is block sparse (10×10 blocks,
-    every diagonal block present, indices sorted), one block per ordered vertex pair."""
+    every diagonal block present, indices sorted), one block per ordered vertex pair.
+    ``rows``: :func:`_sample_rows` of these samples when already computed."""
     n = len(v)
     P = len(s.points)
-    corners, value, grad = _sample_rows(v, t, h, s)
+    corners, value, grad = rows if rows is not None else _sample_rows(v, t, h, s)
     wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
     k = max(1, int(round(1.0 / params.gradient_fraction)))
     if k > 1:
@@ -647,37 +649,40 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     if len(s.points) == 0:
         raise BuildError("no surface sample lies inside the band of tetrahedra")
     c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours)
+    rows = _sample_rows(v, t, h, s)
     t1 = clock()
     N_local, r_local = _local_system(v, t, h, s, c0, params)
     c = np.linalg.solve(N_local, r_local[..., None])[..., 0]
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     if method == "global":
-        N, r = _normal_equations(v, t, h, s, dist, near, params)
+        N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
         c, it, rel = _solve_global(N, r, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
     Q = to_quadrics(c, v, h)
     t4 = clock()
-    tq = TetraQuad(v, t, Q)
-    val = tq.field(s.points, s.tet)
-    g = tq.gradient(s.points, s.tet)
+    # C and ∇C at the samples from their rows: value rows give C/h_s, gradient rows ∇C
+    corners, value, grad = rows
+    cs = c[corners]  # (P,4,10)
+    hv = h[corners].mean(axis=1)
+    val = hv * np.einsum("skc,skc->s", value, cs)
+    g = np.einsum("sdkc,skc->sd", grad, cs)
     gn = np.linalg.norm(g, axis=1)
     nerr = np.linalg.norm(g / np.maximum(gn[:, None], 1e-300) - s.normals, axis=1)
     cnt = np.maximum(np.bincount(s.tet, minlength=len(t)), 1)
-    hv = h[t[s.tet]].mean(axis=1)
     per_tet = np.sqrt(np.bincount(s.tet, (val / hv) ** 2, minlength=len(t)) / cnt) + np.sqrt(
         np.bincount(s.tet, nerr**2, minlength=len(t)) / cnt
     )
-    info.update(_residual_stats(val, nerr, gn, tq, s.outside))
+    info.update(_residual_stats(val, nerr, gn, float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))), s.outside))
     info["seconds_residual"] = clock() - t4
     return Q, info, per_tet
 
 
-def _residual_stats(val, nerr, gn, tq: TetraQuad, outside: int) -> dict[str, float]:
-    lo, hi = tq.bounds()
-    diag = float(np.linalg.norm(hi - lo))
+def _residual_stats(val, nerr, gn, diag: float, outside: int) -> dict[str, float]:
+    """Residual statistics of values ``val`` (÷ ``diag``, the mesh's bounding-box diagonal),
+    normal errors ``nerr`` and gradient norms ``gn``."""
     if len(val) == 0:
         nan = float("nan")
         return {"rms_value": nan, "max_value": nan, "rms_value_rel": nan, "rms_normal_error": nan,
@@ -709,7 +714,8 @@ def fit_residual(tq: TetraQuad, points: ArrayLike, normals: ArrayLike) -> dict[s
     g = tq.gradient(p[ok], ids[ok])
     gn = np.linalg.norm(g, axis=1)
     nerr = np.linalg.norm(g / np.maximum(gn[:, None], 1e-300) - n[ok], axis=1)
-    return _residual_stats(val, nerr, gn, tq, int((~ok).sum()))
+    lo, hi = tq.bounds()
+    return _residual_stats(val, nerr, gn, float(np.linalg.norm(hi - lo)), int((~ok).sum()))
 
 
 def fit(

@@ -256,6 +256,18 @@ def test_refinement_reduces_the_residual():
     assert np.isclose(tq.volumes().sum(), TetraQuad(v, t, np.zeros((len(v), 4, 4))).volumes().sum())
 
 
+@pytest.mark.parametrize("method", ["local", "global"])
+def test_reported_residual_matches_the_fitted_tetraquad(method):
+    """The residual the fit reports (from its rows) equals fit_residual on the result."""
+    p, n = torus_samples(4000, seed=2)
+    v, t = band(p, n=10)
+    res = F.fit(v, t, p, n, F.FitParams(method=method))
+    direct = F.fit_residual(TetraQuad(res.vertices, res.tets, res.quadrics), p, n)
+    assert direct["outside_samples"] == res.residual["outside_samples"] == 0
+    for key in ("rms_value", "max_value", "rms_value_rel", "rms_normal_error", "mean_gradient_norm"):
+        assert np.isclose(res.residual[key], direct[key], rtol=1e-6, atol=1e-12), key
+
+
 def test_fit_residual_measures_independently():
     p, n = sphere_samples(500)
     v, t = band(p)
