@@ -18,7 +18,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, CollectionProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper, poll_file_object_drop
 
 from .. import storage
@@ -98,6 +98,16 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
         min=3,
         max=256,
     )
+    up_axis: EnumProperty(
+        name="Up Axis",
+        description="Which axis of the file points up; the object's transform turns it to Blender's Z-up, "
+        "the data stays in the file's coordinates",
+        items=(
+            ("Z", "Z Up", "Blender's convention: use the file as it is"),
+            ("Y", "Y Up", "Most OBJ and glTF files: rotate the object +90° about X so it stands up"),
+        ),
+        default="Z",
+    )
 
     files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
     directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
@@ -140,6 +150,12 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
             created.append(obj)
             if warning:
                 warnings.append(warning)
+        if self.up_axis == "Y":
+            from mathutils import Matrix
+
+            y_up_to_z_up = Matrix.Rotation(np.pi / 2, 4, "X")
+            for obj in created:
+                obj.matrix_world = y_up_to_z_up @ obj.matrix_world
         for obj in created:
             obj.select_set(True)
         if warnings:

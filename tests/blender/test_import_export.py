@@ -100,6 +100,18 @@ def test_import_mesh_formats(tmp_path, ext):
     assert NORMAL_ATTRIBUTE not in obj.data.attributes
 
 
+def test_import_y_up_file_stands_up(tmp_path):
+    tall = trimesh.creation.box(extents=(0.2, 2.0, 0.4))  # tall along the file's Y
+    path = tmp_path / "tall.obj"
+    tall.export(str(path))
+    assert bpy.ops.tetraquad.import_file(filepath=str(path), up_axis="Y") == {"FINISHED"}
+    obj = bpy.context.active_object
+    verts, _ = mesh_arrays(obj)
+    assert np.ptp(verts[:, 1]) == pytest.approx(2.0)  # the data keeps the file's coordinates
+    world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+    assert np.ptp(world, axis=0) == pytest.approx([0.2, 0.4, 2.0], abs=1e-5)  # tall along Blender's Z
+
+
 def test_import_ply_mesh_with_normals(tmp_path):
     sphere = trimesh.creation.icosphere(subdivisions=2)
     path = tmp_path / "ball.ply"
