@@ -110,6 +110,14 @@ class _Sidebar:
     bl_category = "TetraQuad"
 
 
+class _ForTetraQuad:
+    """Sub-panels shown only while the active object is a TetraQuad."""
+
+    @classmethod
+    def poll(cls, context):
+        return storage.is_tetraquad(context.active_object)
+
+
 class TETRAQUAD_PT_main(_Sidebar, bpy.types.Panel):
     bl_idname = "TETRAQUAD_PT_main"
     bl_label = "TetraQuad"
@@ -150,14 +158,10 @@ class TETRAQUAD_PT_build(_Sidebar, bpy.types.Panel):
         layout.operator("tetraquad.reset_build_settings", icon="LOOP_BACK")
 
 
-class TETRAQUAD_PT_display(_Sidebar, bpy.types.Panel):
+class TETRAQUAD_PT_display(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_idname = "TETRAQUAD_PT_display"
     bl_label = "Display"
     bl_parent_id = "TETRAQUAD_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return storage.is_tetraquad(context.active_object)
 
     def draw(self, context):
         layout = self.layout
@@ -171,14 +175,10 @@ class TETRAQUAD_PT_display(_Sidebar, bpy.types.Panel):
                 row.enabled = settings.show_wireframe
 
 
-class TETRAQUAD_PT_statistics(_Sidebar, bpy.types.Panel):
+class TETRAQUAD_PT_statistics(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_idname = "TETRAQUAD_PT_statistics"
     bl_label = "Statistics"
     bl_parent_id = "TETRAQUAD_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return storage.is_tetraquad(context.active_object)
 
     def draw(self, context):
         grid = self.layout.grid_flow(columns=2, even_columns=True, align=True)
