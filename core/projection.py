@@ -48,6 +48,7 @@ tetrahedra whose cubic C cannot vanish (drawn or not, the image is the same).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import factorial
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -263,6 +264,37 @@ def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: Array
     Q = np.asarray(quadrics, dtype=np.float64)[np.asarray(tets)]  # (M,4,4,4) [i, a, b]
     T = vh[:, None] @ (Q @ np.swapaxes(vh, 1, 2)[:, None])  # (M,4,4,4) [i, j, k]
     return (T + T.transpose(0, 2, 1, 3) + T.transpose(0, 3, 2, 1)) / 3.0
+
+
+#: The 20 multi-indices (i ≤ j ≤ k) of a cubic's Bernstein–Bézier coefficients over a
+#: tetrahedron, in the order of :func:`packed_bernstein` (and of the ``bernstein``
+#: texture, shaders/tetra_bernstein.glsl).
+BERNSTEIN_INDICES = tuple((i, j, k) for i in range(4) for j in range(i, 4) for k in range(j, 4))
+
+
+def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536) -> NDArray[np.float64]:
+    """(M, 20) the distinct entries S_ijk, i ≤ j ≤ k (:data:`BERNSTEIN_INDICES`), of
+    :func:`bernstein_coefficients`: C restricted to each tet as a cubic in its own
+    barycentric coordinates, C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k, ready for the GPU."""
+    t = np.asarray(tets)
+    idx = np.array(BERNSTEIN_INDICES).T
+    out = np.empty((len(t), len(BERNSTEIN_INDICES)))
+    for s in range(0, len(t), chunk):
+        S = bernstein_coefficients(vertices, t[s : s + chunk], quadrics)
+        out[s : s + chunk] = S[:, idx[0], idx[1], idx[2]]
+    return out
+
+
+def bernstein_field(packed: ArrayLike, lam: ArrayLike) -> NDArray[np.float64]:
+    """C at barycentric coordinates ``lam`` (..., 4) of cubics ``packed`` (..., 20)
+    (:func:`packed_bernstein`): Σ_{i≤j≤k} (3! / α!) S_ijk λ_i λ_j λ_k."""
+    S = np.asarray(packed, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    out = 0.0
+    for n, (i, j, k) in enumerate(BERNSTEIN_INDICES):
+        mult = 6.0 / np.prod([factorial(int(c)) for c in np.bincount([i, j, k], minlength=4)])
+        out = out + mult * S[..., n] * lam[..., i] * lam[..., j] * lam[..., k]
+    return out
 
 
 def may_contain_surface(

@@ -40,6 +40,9 @@ EARLY_DEPTH = True
 #: are exits, never first hits), when C > 0 on the mesh boundary and the near plane
 #: misses the box (every ray then enters the domain with C > 0).
 BACKFACE_CULLING = True
+#: Root pass over the tetrahedra's own faces with the Bernstein form
+#: (program.root_shader); False: over the seed's projected triangles.
+FACE_ROOT = True
 NORMAL_MODES = ("GRADIENT", "BLENDED")
 
 
@@ -91,7 +94,8 @@ def _pack_params(
     model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
     perspective: bool, debug: bool = False,
 ) -> NDArray[np.float32]:
-    """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major)."""
+    """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major);
+    ``eye`` = :func:`eye_point`."""
     normal = np.eye(4)
     normal[:3, :3] = np.linalg.inv(model_view[:3, :3]).T
     shading = program.SHADING_IDS["DEBUG" if debug else settings.shading if settings.shading in SHADINGS else "PHONG"]
@@ -105,7 +109,8 @@ def _pack_params(
         model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
-    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32)])
+    eye = eye_point(model_view, perspective).astype(np.float32)
+    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye])
     assert out.size == program.PARAMS_FLOATS
     return out
 
@@ -114,6 +119,26 @@ def object_eye(model_view: NDArray, perspective: bool) -> NDArray[np.float64]:
     """Object-space eye (x, y, z, 1), or for orthographic views the ray direction (d, 0)."""
     inv_mv = np.linalg.inv(model_view)
     return inv_mv[:, 3].copy() if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
+
+
+def eye_point(model_view: NDArray, perspective: bool) -> NDArray[np.float64]:
+    """The eye as a homogeneous object-space point: (x, y, z, 1), or for orthographic
+    views the point at infinity behind the viewer, (−d, 0) (d the ray direction)."""
+    e = object_eye(model_view, perspective)
+    return e if perspective else np.append(-e[:3], 0.0)
+
+
+def mirrored(mvp: NDArray, model_view: NDArray, perspective: bool) -> bool:
+    """True when a face wound counter-clockwise seen from the eye's side projects
+    clockwise on the screen (a mirroring model matrix or projection): the root pass's
+    back-face culling then flips its front-face rule.  Decided on a small triangle
+    unprojected from a counter-clockwise window triangle."""
+    inv = np.linalg.inv(mvp)
+    pts = np.array([[0.0, 0.0, 0.0, 1.0], [0.1, 0.0, 0.0, 1.0], [0.0, 0.1, 0.0, 1.0]]) @ inv.T
+    a, b, c = pts[:, :3] / pts[:, 3:]
+    e = eye_point(model_view, perspective)
+    toward_eye = e[:3] - e[3] * a
+    return bool(np.dot(np.cross(b - a, c - a), toward_eye) < 0.0)
 
 
 def crosses_near_plane(bounds: tuple[NDArray, NDArray], mvp: NDArray) -> bool:
@@ -167,17 +192,17 @@ def draw(
             M = _as_np(model) @ data.frame  # the data's local frame → world
             MV = V @ M
             MVP = P @ MV
-            ubo = gpu.types.GPUUniformBuf(
-                gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
-                                 _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
-            )
-            data._ubo = ubo  # keep alive until the draw is flushed
             if FRONT_TO_BACK:
                 data.sort_for_view(np.linalg.inv(MV[:3, :3]) @ np.array([0.0, 0.0, -1.0]))
             near = crosses_near_plane(data.bounds, MVP)
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
             if _debug or not EARLY_DEPTH:
+                ubo = gpu.types.GPUUniformBuf(
+                    gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS,
+                                     _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
+                )
+                data._ubo = ubo  # keep alive until the draw is flushed
                 passes = [(False, "DIRECT")] + ([(True, "DIRECT")] if near else [])
                 for near_pass, stage in passes:
                     _draw_tets(data, MVP, ubo, program.tetra_shader(near_pass, shading, exact, to_framebuffer_space, stage), batch)
@@ -193,9 +218,11 @@ def draw(
         gpu.state.blend_set(blend)
 
 
-def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None) -> None:
+def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None, per_tet: int = 12) -> None:
+    if (data.n_drawn if count is None else count) <= 0:
+        return  # (an element count of 0 would draw the whole batch)
     _bind_tet_shader(shader, data, MVP, ubo)
-    batch.draw_range(shader, elem_start=0, elem_count=12 * (data.n_drawn if count is None else count))
+    batch.draw_range(shader, elem_start=0, elem_count=per_tet * (data.n_drawn if count is None else count))
 
 
 _hit_targets: dict[tuple[int, int], "HitTarget"] = {}
@@ -235,6 +262,8 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("positions", data.positions)
     shader.uniform_sampler("quadrics", data.quadrics)
     shader.uniform_sampler("tets", data.tets)
+    shader.uniform_sampler("order", data.order)
+    shader.uniform_sampler("bernstein", data.bernstein)
 
 
 def screen_rect(bounds: tuple[NDArray, NDArray], mvp: NDArray, width: int, height: int) -> tuple[float, ...]:
@@ -288,10 +317,20 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
         target.ids_framebuffer.clear(color=(-1.0, 0.0, 0.0, 0.0), depth=1.0)
         gpu.state.depth_test_set("LESS_EQUAL")
         gpu.state.depth_mask_set(True)
-        _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch, n_root)
+        if FACE_ROOT:
+            gpu.state.face_culling_set("BACK")
+            gpu.state.front_facing_set(mirrored(MVP, MV, perspective))
+            try:
+                _draw_tets(data, MVP, ubo, program.root_shader(), program.face_batch(data.n_drawn), n_root, per_tet=12)
+            finally:
+                gpu.state.face_culling_set("NONE")
+                gpu.state.front_facing_set(False)
+        else:
+            _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch, n_root)
     with target.framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)
-        target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
+        if near:  # the near pass writes pixels the root pass left empty
+            target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
         gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
         rect = screen_rect(data.bounds, MVP, w, h)
@@ -313,6 +352,8 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     shader.uniform_float("offset", (float(viewport[0]), float(viewport[1])))
     shader.uniform_float("alpha", float(np.asarray(settings.color, dtype=np.float64).ravel()[3]))
     shader.uniform_sampler("hits", target.color)
+    shader.uniform_sampler("ids", target.ids)
+    shader.uniform_int("check_ids", 0 if near else 1)
     program.fullscreen_batch().draw(shader)
 
 

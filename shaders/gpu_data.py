@@ -6,7 +6,12 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
 - ``positions``: one texel per vertex (x, y, z, 0)            16 bytes / vertex
 - ``quadrics``: three texels per vertex, the packed (a..j, 0, 0) 48 bytes / vertex
 - ``tets``: one texel per drawn tetrahedron, its 4 vertex indices as floats (exact
-  below 2²⁴ vertices)                                           16 bytes / tet
+  below 2²⁴ vertices), in upload order                          16 bytes / tet
+- ``bernstein``: five texels per drawn tetrahedron, the 20 entries of C's Bernstein
+  form over it (core.projection.packed_bernstein), upload order 80 bytes / tet
+- ``order`` (R32F): the current draw order, upload ids           4 bytes / tet
+
+Re-sorting for a new view re-uploads ``order`` only.
 
 Everything is stored in a local frame centred on the object's bounding box
 (``frame`` maps it to object space; the quadrics are translated exactly in float64,
@@ -28,7 +33,7 @@ from numpy.typing import NDArray
 from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
-from ..core.projection import facing_away, gradient_cones, may_contain_surface, positive_on_boundary
+from ..core.projection import facing_away, gradient_cones, may_contain_surface, packed_bernstein, positive_on_boundary
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
@@ -45,17 +50,20 @@ def texture_layout(n: int, width: int = TEXTURE_WIDTH) -> tuple[int, int]:
 
 
 def _texture(texels: NDArray[np.float32]):
+    """An RGBA32F texture of (n, 4) texels, or R32F of (n,) values; and its bytes."""
     import gpu
 
+    texels = np.asarray(texels, dtype=np.float32)
     n = len(texels)
     w, h = texture_layout(n)
     limit = gpu.capabilities.max_texture_size_get()
     if h > limit:
         raise TetraQuadError(f"TetraQuad too large for the GPU ray caster: {n} texels need {h} texture rows (at most {limit})")
-    data = np.zeros((h * w, 4), dtype=np.float32)
+    data = np.zeros((h * w,) + texels.shape[1:], dtype=np.float32)
     data[:n] = texels
     buf = gpu.types.Buffer("FLOAT", data.size, data.ravel())
-    return gpu.types.GPUTexture((w, h), format="RGBA32F", data=buf), data.nbytes
+    fmt = "RGBA32F" if texels.ndim == 2 else "R32F"
+    return gpu.types.GPUTexture((w, h), format=fmt, data=buf), data.nbytes
 
 
 class GPUTetraQuad:
@@ -63,9 +71,10 @@ class GPUTetraQuad:
 
     Attributes: ``n_tets`` (all), ``n_drawn`` (uploaded), ``n_vertices`` (uploaded),
     ``nbytes`` (bytes of GPU memory held), ``bytes_per_tet`` (over all tets),
-    ``tet_ids`` (original index of each uploaded tet, in the current draw order).
+    ``uploaded_ids`` (original index of each uploaded tet: the shaders' tet ids index
+    it), ``tet_ids`` (original index of each uploaded tet, in the current draw order).
 
-    The ``tets`` texture is kept sorted roughly front to back for the latest view
+    The ``order`` texture is kept sorted roughly front to back for the latest view
     direction (:meth:`sort_for_view`, re-sorted when the direction leaves its bucket),
     for early depth rejection in the root pass; :meth:`cull_for_eye` then moves the
     tets facing away from the eye behind the others (``n_front`` come first).
@@ -93,6 +102,7 @@ class GPUTetraQuad:
         self._local = local
         self._centroids = vertices[tets].mean(axis=1) if len(tets) else np.zeros((0, 3))
         self._keep_ids = np.flatnonzero(keep)
+        self.uploaded_ids = self._keep_ids
         self.tet_ids = self._keep_ids
         self._bucket = None
         #: bounding box of the uploaded vertices (local frame)
@@ -100,7 +110,7 @@ class GPUTetraQuad:
         self._edges = None
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
-        self.positions = self.quadrics = self.tets = None
+        self.positions = self.quadrics = self.tets = self.bernstein = self.order = None
         self.cull_ok = False
         self._order = np.arange(self.n_drawn)
         self._view_key = None
@@ -114,12 +124,14 @@ class GPUTetraQuad:
         self.positions, b0 = _texture(pos)
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
+        self.bernstein, b3 = _texture(packed_bernstein(vertices, tets, quadrics).reshape(-1, 4))
+        self.order, b4 = _texture(np.arange(self.n_drawn, dtype=np.float32))
         #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
         #: drawn tet the cone of ∇C and the bounding sphere (CPU side)
         self.cull_ok = positive_on_boundary(vertices, tq.tets, quadrics)
         self._cone_axis, self._cone_sin = gradient_cones(vertices, tets, quadrics)
         self._radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
-        self.nbytes = b0 + b1 + b2
+        self.nbytes = b0 + b1 + b2 + b3 + b4
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
         """Order the drawn tets front to back along ``forward`` (object-space viewing
@@ -139,8 +151,8 @@ class GPUTetraQuad:
         self.n_front = self.n_drawn
 
     def _upload_order(self, order: NDArray[np.int64]) -> None:
-        texture, _ = _texture(self._local[order].astype(np.float32))
-        self.tets = texture
+        texture, _ = _texture(order.astype(np.float32))
+        self.order = texture
         self.tet_ids = self._keep_ids[order]
 
     def cull_for_eye(self, eye: NDArray[np.float64] | None) -> int:
@@ -188,7 +200,7 @@ class GPUTetraQuad:
 
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
-        self.positions = self.quadrics = self.tets = None
+        self.positions = self.quadrics = self.tets = self.bernstein = self.order = None
         self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0

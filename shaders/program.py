@@ -44,10 +44,11 @@ struct TetraParams {
   vec4 viewport;
   ivec4 mode;
   ivec4 flags;
+  vec4 eye;
 };
 """
-#: floats in the packed TetraParams (3 mat4 + 4 vec4)
-PARAMS_FLOATS = 3 * 16 + 4 * 4
+#: floats in the packed TetraParams (3 mat4 + 5 vec4)
+PARAMS_FLOATS = 3 * 16 + 5 * 4
 
 #: Shading ids of params.mode.x (tetra_common.glsl).
 SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2, "DEBUG": 3}
@@ -58,6 +59,31 @@ _cache: dict[str, object] = {}
 
 def glsl_source(name: str) -> str:
     return (_HERE / name).read_text(encoding="utf-8")
+
+
+#: The data textures every tetrahedron program declares (shaders/gpu_data.py).
+DATA_SAMPLERS = ("positions", "quadrics", "tets", "order", "bernstein")
+
+
+def _declare_data(info) -> None:
+    """The TetraParams buffer, ``mvp`` and the data samplers (slots 0..4)."""
+    from .gpu_data import TEXTURE_WIDTH_LOG2
+
+    info.typedef_source(PARAMS_STRUCT)
+    info.push_constant("MAT4", "mvp")
+    info.push_constant("BOOL", "srgbTarget")  # set by Blender on bind (sRGB targets)
+    info.uniform_buf(0, "TetraParams", "params")
+    for slot, name in enumerate(DATA_SAMPLERS):
+        info.sampler(slot, "FLOAT_2D", name)
+    info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
+
+
+def _sources(*names: str) -> str:
+    return "".join(glsl_source(n) for n in names)
+
+
+#: Sources prepended to every ray-casting fragment stage.
+FRAGMENT_LIBRARY = ("tetra_common.glsl", "tetra_srgb.glsl", "tetra_roots.glsl", "tetra_bernstein.glsl")
 
 
 STAGES = ("DIRECT", "ROOT", "SHADE")
@@ -90,7 +116,6 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     import gpu
 
     from ..core.projection import AREA_EPSILON
-    from .gpu_data import TEXTURE_WIDTH_LOG2
 
     iface = gpu.types.GPUStageInterfaceInfo("tetraquad_interface")
     iface.smooth("VEC3", "v_p_in")
@@ -111,15 +136,8 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     iface.flat("INT", "v_case")
 
     info = gpu.types.GPUShaderCreateInfo()
-    info.typedef_source(PARAMS_STRUCT)
-    info.push_constant("MAT4", "mvp")
-    info.push_constant("BOOL", "srgbTarget")  # set by Blender on bind (sRGB targets)
-    info.uniform_buf(0, "TetraParams", "params")
-    info.sampler(0, "FLOAT_2D", "positions")
-    info.sampler(1, "FLOAT_2D", "quadrics")
-    info.sampler(2, "FLOAT_2D", "tets")
+    _declare_data(info)
     info.define("AREA_EPSILON", repr(float(AREA_EPSILON)))
-    info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
     info.define("SHADING", str(shading))
     info.define("EXACT_NORMAL", "1" if exact_normal else "0")
     info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
@@ -140,10 +158,36 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.fragment_out(0, "VEC4", "frag_color")
     if write_depth:
         info.depth_write("GREATER")
-    common = glsl_source("tetra_common.glsl") + glsl_source("tetra_srgb.glsl")
-    info.vertex_source(common + glsl_source("tetra_vert.glsl"))
-    info.fragment_source(common + glsl_source("tetra_frag.glsl"))
+    info.vertex_source(_sources("tetra_common.glsl", "tetra_vert.glsl"))
+    info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"))
     return gpu.shader.create_from_info(info)
+
+
+def root_shader():
+    """The cached program of the ROOT pass (shaders/draw.py): the tetrahedra's faces
+    (tetra_root_vert.glsl, back faces culled by the rasteriser) and the root test on
+    the tetrahedron's Bernstein form (tetra_root_frag.glsl), writing the upload id."""
+    shader = _cache.get("root")
+    if shader is None:
+        import gpu
+
+        iface = gpu.types.GPUStageInterfaceInfo("tetraquad_root_interface")
+        iface.smooth("VEC4", "v_lambda")
+        iface.flat("VEC4", "v_lambda_eye")
+        for n in range(5):
+            iface.flat("VEC4", f"v_s{n}")
+        iface.flat("INT", "v_tet")
+        info = gpu.types.GPUShaderCreateInfo()
+        _declare_data(info)
+        info.define("T_EPS", repr(float(ROOT_T_EPS)))
+        info.define("T_ABS", repr(float(ROOT_T_ABS)))
+        info.vertex_in(0, "INT", "corner_id")
+        info.vertex_out(iface)
+        info.fragment_out(0, "VEC4", "frag_color")
+        info.vertex_source(_sources("tetra_common.glsl", "tetra_bernstein.glsl", "tetra_root_vert.glsl"))
+        info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_root_frag.glsl"))
+        shader = _cache["root"] = gpu.shader.create_from_info(info)
+    return shader
 
 
 #: The four triangles of a projected tetrahedron over its 5 corner slots (0 = centre,
@@ -176,6 +220,32 @@ def corner_batch(n_tets: int):
     return batch
 
 
+#: The four faces of a tetrahedron over its corners 0..3, wound outward for a
+#: positively oriented tetrahedron (counter-clockwise seen from outside).
+TET_FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))
+
+
+def face_batch(n_tets: int):
+    """Indexed batch of at least ``n_tets`` tetrahedra for the ROOT pass: attribute
+    ``corner_id`` = 4 m + c, the faces :data:`TET_FACES` of each m (4 vertex
+    invocations per tetrahedron).  Grown by powers of two."""
+    batch, capacity = _cache.get("faces", (None, 0))
+    if batch is None or capacity < n_tets:
+        import numpy as np
+        import gpu
+
+        capacity = max(1024, 1 << int(np.ceil(np.log2(max(n_tets, 1)))))
+        fmt = gpu.types.GPUVertFormat()
+        fmt.attr_add(id="corner_id", comp_type="I32", len=1, fetch_mode="INT")
+        vbo = gpu.types.GPUVertBuf(fmt, 4 * capacity)
+        vbo.attr_fill("corner_id", np.arange(4 * capacity, dtype=np.int32))
+        tris = 4 * np.arange(capacity, dtype=np.int32)[:, None, None] + np.array(TET_FACES, dtype=np.int32)
+        ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=tris.reshape(-1, 3))
+        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
+        _cache["faces"] = (batch, capacity)
+    return batch
+
+
 def composite_shader(to_framebuffer: bool = False):
     """The cached program writing a hit target (rgb, window depth) into the bound
     framebuffer: colour, gl_FragDepth (tetra_composite.glsl)."""
@@ -189,7 +259,9 @@ def composite_shader(to_framebuffer: bool = False):
         info.push_constant("VEC2", "offset")
         info.push_constant("FLOAT", "alpha")
         info.push_constant("BOOL", "srgbTarget")
+        info.push_constant("INT", "check_ids")
         info.sampler(0, "FLOAT_2D", "hits")
+        info.sampler(1, "FLOAT_2D", "ids")
         info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
         info.define("RESOLVE_PASS", "0")
         info.define("FULLSCREEN_Z", "0.0")
@@ -212,6 +284,10 @@ RESOLVE_CLIP_EPS = 1e-5
 #: each one's chord (tetra_frag.glsl ``widen_chord``).
 ROOT_T_EPS = 1e-3
 RESOLVE_T_EPS = 2e-3
+#: The least widening of a chord in barycentric units (tetra_bernstein.glsl
+#: ``widen_lambda_chord``), for chords too short for the relative one.
+ROOT_T_ABS = 1e-5
+RESOLVE_T_ABS = 2e-5
 
 
 def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
@@ -223,19 +299,10 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
     if shader is None:
         import gpu
 
-        from .gpu_data import TEXTURE_WIDTH_LOG2
-
         info = gpu.types.GPUShaderCreateInfo()
-        info.typedef_source(PARAMS_STRUCT)
-        info.push_constant("MAT4", "mvp")
+        _declare_data(info)
         info.push_constant("VEC4", "rect")
-        info.push_constant("BOOL", "srgbTarget")
-        info.uniform_buf(0, "TetraParams", "params")
-        info.sampler(0, "FLOAT_2D", "positions")
-        info.sampler(1, "FLOAT_2D", "quadrics")
-        info.sampler(2, "FLOAT_2D", "tets")
-        info.sampler(3, "FLOAT_2D", "ids")
-        info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
+        info.sampler(len(DATA_SAMPLERS), "FLOAT_2D", "ids")
         info.define("SHADING", str(SHADING_IDS[shading]))
         info.define("EXACT_NORMAL", "1" if exact_normal else "0")
         info.define("TO_FRAMEBUFFER", "0")
@@ -244,14 +311,14 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info.define("CLIP_EPS", repr(float(RESOLVE_CLIP_EPS)))
         info.define("WIDEN_CHORD", "1")
         info.define("T_EPS", repr(float(RESOLVE_T_EPS)))
+        info.define("T_ABS", repr(float(RESOLVE_T_ABS)))
         info.define("TO_TARGET", "1")
         info.define("WRITE_DEPTH", "0")
         info.define("FULLSCREEN_Z", "0.9999999")
         info.vertex_in(0, "VEC2", "pos")
         info.fragment_out(0, "VEC4", "frag_color")
-        common = glsl_source("tetra_common.glsl") + glsl_source("tetra_srgb.glsl")
         info.vertex_source("#define COMPOSITE_VERTEX\n" + glsl_source("tetra_composite.glsl"))
-        info.fragment_source(common + glsl_source("tetra_frag.glsl"))
+        info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"))
         shader = gpu.shader.create_from_info(info)
         _cache[key] = shader
     return shader

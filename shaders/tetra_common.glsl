@@ -3,7 +3,9 @@
  * Receives (declared in shaders/program.py): samplers `positions` (one RGBA32F texel per
  * vertex: x, y, z, 0), `quadrics` (three texels per vertex: the packed coefficients
  * a..j of core/quadric.py, then two zeros), `tets` (one texel per tetrahedron: its four
- * vertex indices stored as floats); push constants `mvp` (object -> clip) and Blender's
+ * vertex indices stored as floats, in upload order), `order` (R32F: the upload id of
+ * the m-th tetrahedron of the current draw order), `bernstein`
+ * (tetra_bernstein.glsl); push constants `mvp` (object -> clip) and Blender's
  * `srgbTarget`; uniform buffer `params` (struct TetraParams).
  * Emits nothing: helper functions only.
  */
@@ -31,9 +33,16 @@ vec3 fetch_position(int v)
   return texelFetch(positions, texel_of(v), 0).xyz;
 }
 
-ivec4 fetch_tet(int m)
+/* The four vertex indices of tetrahedron `id` (upload order). */
+ivec4 fetch_tet(int id)
 {
-  return ivec4(texelFetch(tets, texel_of(m), 0) + 0.5);
+  return ivec4(texelFetch(tets, texel_of(id), 0) + 0.5);
+}
+
+/* The upload id of the m-th tetrahedron of the current draw order. */
+int fetch_draw_id(int m)
+{
+  return int(texelFetch(order, texel_of(m), 0).r + 0.5);
 }
 
 /* The 10 packed coefficients of vertex v's quadric as (a b c d), (e f g h), (i j). */

@@ -1,7 +1,10 @@
 /* Composite of the early-depth scheme (shaders/draw.py): one full-screen triangle.
  *
  * Receives: sampler `hits` (RGBA32F, the size of the viewport: rgb = shaded colour of
- * the first hit, a = its window depth, 1 where nothing was hit), push constants `rect`
+ * the first hit, a = its window depth, 1 where nothing was hit; written only where the
+ * root pass left a tetrahedron, unless cleared first, see `check_ids`), sampler `ids`
+ * (the root pass's tetrahedron per pixel, -1 for none), push constants `check_ids`
+ * (1: `hits` is valid only where ids >= 0; 0: it was cleared), `rect`
  * (the NDC rectangle covered: x0 y0 x1 y1, the unit square `pos` is mapped onto it),
  * `offset` (the viewport's lower-left corner in the bound framebuffer), `alpha` (the
  * display colour's alpha) and Blender's `srgbTarget`.
@@ -20,8 +23,9 @@ void main()
 #elif !RESOLVE_PASS
 void main()
 {
-  vec4 h = texelFetch(hits, ivec2(gl_FragCoord.xy - offset), 0);
-  if (!(h.a < 1.0)) {
+  ivec2 texel = ivec2(gl_FragCoord.xy - offset);
+  vec4 h = texelFetch(hits, texel, 0);
+  if (!(h.a < 1.0) || (check_ids != 0 && texelFetch(ids, texel, 0).r < 0.0)) {
     discard;
   }
   gl_FragDepth = h.a;

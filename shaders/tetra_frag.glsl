@@ -25,16 +25,6 @@
  * point (WRITE_DEPTH); discards where F has no root.
  */
 
-float cubic(vec4 F, float t)
-{
-  return F.x + t * (F.y + t * (F.z + t * F.w));
-}
-
-float cubic_slope(vec4 F, float t)
-{
-  return F.y + t * (2.0 * F.z + t * 3.0 * F.w);
-}
-
 #if WIDEN_CHORD
 #  define T_EPS_A (-(T_EPS))
 #  define T_EPS_B (1.0 + 2.0 * (T_EPS))
@@ -49,70 +39,23 @@ vec4 widen_chord(vec4 F)
 }
 #endif
 
-/* The root of F nearest the viewer: the largest t in [0, 1] where F changes sign ("> 0"
- * against "<= 0", as the CPU reference).  Returns false when there is none. */
-bool bracket_first_root(vec4 F, out float lo, out float hi, out bool s_hi)
+/* Vertices and inverse edge matrix (rows: ∇λ_1..3) of tetrahedron `id`. */
+void fetch_tet_geometry(int id, out vec3 V[4], out mat3 Einv)
 {
-  /* critical points r_lo <= r_hi of F'(t) = F1 + 2 F2 t + 3 F3 t^2, clamped to [0, 1]:
-   * the knots 1 >= b >= c >= 0 split [0, 1] into monotone pieces, searched from t = 1 */
-  float qa = 3.0 * F.w, qb = 2.0 * F.z, qc = F.y;
-  float r_hi = 0.0, r_lo = 0.0;
-  float scale = max(max(abs(qa), abs(qb)), abs(qc));
-  if (abs(qa) > 1e-7 * scale) {
-    float disc = qb * qb - 4.0 * qa * qc;
-    if (disc > 0.0) {
-      float sq = sqrt(disc);
-      float q = -0.5 * (qb + (qb >= 0.0 ? sq : -sq));
-      float x1 = q / qa;
-      float x2 = (q != 0.0) ? qc / q : x1;
-      r_hi = max(x1, x2);
-      r_lo = min(x1, x2);
-    }
-  }
-  else if (qb != 0.0) {
-    r_hi = -qc / qb;
-  }
-  float b = clamp(r_hi, 0.0, 1.0);
-  float c = clamp(r_lo, 0.0, b);
-  bool s1 = cubic(F, 1.0) > 0.0, sb = cubic(F, b) > 0.0, sc = cubic(F, c) > 0.0,
-       s0 = F.x > 0.0;
-  lo = (s1 != sb) ? b : (sb != sc) ? c : 0.0;
-  hi = (s1 != sb) ? 1.0 : (sb != sc) ? b : c;
-  s_hi = (s1 != sb) ? s1 : (sb != sc) ? sb : sc;
-  return (s1 != sb) || (sb != sc) || (sc != s0);
-}
-
-/* Bisection of the bracket, then Newton from its secant point, kept in the bracket
- * (trip counts 0 for dead pixels, so GPUs with real branching skip the loops). */
-float refine_root(vec4 F, float lo, float hi, bool s_hi, int bisections, int newtons, bool live)
-{
-  int n_bisect = live ? bisections : 0;
-  for (int i = 0; i < n_bisect; i++) {
-    float mid = 0.5 * (lo + hi);
-    bool upper = (cubic(F, mid) > 0.0) == s_hi;
-    hi = upper ? mid : hi;
-    lo = upper ? lo : mid;
-  }
-  float f_lo = cubic(F, lo), f_hi = cubic(F, hi);
-  float t = (f_lo != f_hi) ? clamp(lo + (hi - lo) * f_lo / (f_lo - f_hi), lo, hi) : 0.5 * (lo + hi);
-  int n_newton = live ? newtons : 0;
-  for (int i = 0; i < n_newton; i++) {
-    float slope = cubic_slope(F, t);
-    t = (slope != 0.0) ? clamp(t - cubic(F, t) / slope, lo, hi) : t;
-  }
-  return t;
-}
-
-/* Vertices, packed quadrics (tetra_common.glsl fetch_quadric) and inverse edge matrix of
- * tetrahedron m. */
-void fetch_tet_data(int m, out vec3 V[4], out vec4 K0[4], out vec4 K1[4], out vec2 K2[4], out mat3 Einv)
-{
-  ivec4 vid = fetch_tet(m);
+  ivec4 vid = fetch_tet(id);
   for (int i = 0; i < 4; i++) {
     V[i] = fetch_position(vid[i]);
-    fetch_quadric(vid[i], K0[i], K1[i], K2[i]);
   }
   Einv = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]));
+}
+
+/* The packed quadrics (tetra_common.glsl fetch_quadric) of tetrahedron `id`'s vertices. */
+void fetch_tet_quadrics(int id, out vec4 K0[4], out vec4 K1[4], out vec2 K2[4])
+{
+  ivec4 vid = fetch_tet(id);
+  for (int i = 0; i < 4; i++) {
+    fetch_quadric(vid[i], K0[i], K1[i], K2[i]);
+  }
 }
 
 /* The quadric of barycentric weights w, blended in packed form (10 coefficients, not 16). */
@@ -178,6 +121,23 @@ vec4 shade(vec3 p, vec3 grad)
   return color;
 }
 
+#if defined(NEAR_PASS) || RESOLVE_PASS
+#  define CLIPPED_RAY 1
+#else
+#  define CLIPPED_RAY 0
+#endif
+/* No surface at this fragment.  The resolve writes "no hit" (a = window depth 1)
+ * instead of discarding: the composite then needs no cleared target. */
+#if RESOLVE_PASS
+#  define NO_HIT \
+    { \
+      frag_color = vec4(0.0, 0.0, 0.0, 1.0); \
+      return; \
+    }
+#else
+#  define NO_HIT discard
+#endif
+
 void main()
 {
 #if SHADING == SHADING_DEBUG
@@ -186,11 +146,12 @@ void main()
 #else
 
   vec3 p_in, p_out;
-  mat4 Q_in, Q_out;
-#if defined(NEAR_PASS) || RESOLVE_PASS
+  vec4 F;
+#if CLIPPED_RAY
   /* the pixel's ray from the near plane to the far plane, clipped by the tet (RESOLVE:
    * the tet the root pass kept for this pixel, clipped at λ >= -CLIP_EPS so rounding
-   * cannot lose a pixel at the tet's rim) */
+   * cannot lose a pixel at the tet's rim); the chord's cubic from the tet's Bernstein
+   * form (tetra_bernstein.glsl), as in the root pass */
 #  if RESOLVE_PASS
   int m = int(texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r + 0.5);
   if (m < 0) {
@@ -200,31 +161,38 @@ void main()
   int m = v_tet;
 #  endif
   vec3 V[4];
-  vec4 K0[4], K1[4];
-  vec2 K2[4];
   mat3 Einv;
   vec2 ndc = (gl_FragCoord.xy - params.viewport.xy) / params.viewport.zw * 2.0 - 1.0;
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
   vec4 h1 = params.inv_mvp * vec4(ndc, 1.0, 1.0);
   vec3 r0 = h0.xyz / h0.w, r1 = h1.xyz / h1.w;
-  fetch_tet_data(m, V, K0, K1, K2, Einv);
+  fetch_tet_geometry(m, V, Einv);
   vec4 l0 = barycentric(r0, V[0], Einv);
   vec4 l1 = barycentric(r1, V[0], Einv);
-  float s_enter = 0.0, s_exit = 1.0;
+  /* the chord between the exact crossings of the faces (λ_i = 0); the slack only decides
+   * whether the ray meets the tet at all (a ray grazing the rim, outside by rounding,
+   * takes the slack chord) */
+  float s_enter = 0.0, s_exit = 1.0, e_enter = 0.0, e_exit = 1.0;
   for (int i = 0; i < 4; i++) {
     float dl = l1[i] - l0[i];
     if (dl > 0.0) {
-      s_enter = max(s_enter, (-CLIP_EPS - l0[i]) / dl);
+      s_enter = max(s_enter, -l0[i] / dl);
+      e_enter = max(e_enter, (-CLIP_EPS - l0[i]) / dl);
     }
     else if (dl < 0.0) {
-      s_exit = min(s_exit, (-CLIP_EPS - l0[i]) / dl);
+      s_exit = min(s_exit, -l0[i] / dl);
+      e_exit = min(e_exit, (-CLIP_EPS - l0[i]) / dl);
     }
     else if (l0[i] < -CLIP_EPS) {
-      discard;
+      NO_HIT;
     }
   }
+  if (!(e_enter < e_exit)) {
+    NO_HIT;
+  }
   if (!(s_enter < s_exit)) {
-    discard;
+    s_enter = e_enter;
+    s_exit = e_exit;
   }
   vec4 w_in = clamp(mix(l0, l1, s_enter), 0.0, 1.0);
   vec4 w_out = clamp(mix(l0, l1, s_exit), 0.0, 1.0);
@@ -232,32 +200,35 @@ void main()
   w_out /= dot(w_out, vec4(1.0));
   p_in = mix(r0, r1, s_enter);
   p_out = mix(r0, r1, s_exit);
-  Q_in = blend_quadric(w_in, K0, K1, K2);
-  Q_out = blend_quadric(w_out, K0, K1, K2);
+  vec4 S0, S1, S2, S3, S4;
+  fetch_bernstein(m, S0, S1, S2, S3, S4);
+#  if WIDEN_CHORD
+  /* more than the root pass, so every root it found is found again */
+  widen_lambda_chord(w_in, w_out, l1 - l0);
+#  endif
+  F = bernstein_to_power(chord_bernstein(S0, S1, S2, S3, S4, w_in, w_out));
 #else
   p_in = v_p_in;
-  Q_in = unpack_quadric(v_q_in_0, v_q_in_1, v_q_in_2);
+  mat4 Q_in = unpack_quadric(v_q_in_0, v_q_in_1, v_q_in_2);
   float w_out = 1.0 / v_k_out;
   p_out = v_p_out_k * w_out;
-  Q_out = unpack_quadric(v_q_out_0 * w_out, v_q_out_1 * w_out, v_q_out_2 * w_out);
-#endif
+  mat4 Q_out = unpack_quadric(v_q_out_0 * w_out, v_q_out_1 * w_out, v_q_out_2 * w_out);
 
   /* chord cubic (core/quadric.chord_cubic): a = p̂_in, b = p̂_out, d = a - b, D = A - B */
   vec4 a = vec4(p_in, 1.0), b = vec4(p_out, 1.0);
   vec4 d = a - b;
   mat4 D = Q_in - Q_out;
   vec4 Bb = Q_out * b, Db = D * b;
-  vec4 F = vec4(dot(b, Bb),
-                2.0 * dot(d, Bb) + dot(b, Db),
-                dot(d, Q_out * d) + 2.0 * dot(d, Db),
-                dot(d, D * d));
-#if WIDEN_CHORD
+  F = vec4(dot(b, Bb),
+           2.0 * dot(d, Bb) + dot(b, Db),
+           dot(d, Q_out * d) + 2.0 * dot(d, Db),
+           dot(d, D * d));
+#  if WIDEN_CHORD
   /* the chord widened to t in [-T_EPS, 1 + T_EPS], t = T_EPS_A + T_EPS_B s, s in [0, 1]:
    * a root on (or by rounding just beyond) a face shared by two tetrahedra is found by
-   * both, whatever each one's float32 chord says about the sign at the face; the
-   * resolve pass widens more than the root pass, so it finds every root the root pass
-   * found (the nearer of the two tets wins the depth test, one hit per pixel) */
+   * both, whatever each one's float32 chord says about the sign at the face */
   F = widen_chord(F);
+#  endif
 #endif
   /* Bernstein coefficients of F on [0, 1]: all of one sign -> no root (most fragments).
    * GPUs skip the rest for such pixels.  llvmpipe (Mesa 22.3, measured) runs every
@@ -271,7 +242,7 @@ void main()
     live = bracket_first_root(F, lo, hi, s_hi);
   }
   if (!live) {
-    discard;
+    NO_HIT;
   }
 #if ROOT_PASS
   /* the root test only: the depth test keeps the rasterised entry depth, and the colour
@@ -282,14 +253,22 @@ void main()
 #else
   if (live) {
     float t = refine_root(F, lo, hi, s_hi, params.mode.z, params.mode.w, live);
-#if WIDEN_CHORD
+#if WIDEN_CHORD && !CLIPPED_RAY
     t = T_EPS_A + T_EPS_B * t; /* back to the chord parameter */
 #endif
+#  if CLIPPED_RAY
+    /* the hit from its barycentric coordinates: the rounding of λ_in, λ_out lies along
+     * the ray (they come from points far along it), so this p is on the ray and
+     * consistent with the root */
+    vec4 l_hit = mix(w_out, w_in, t);
+    vec3 p = V[0] + mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]) * l_hit.yzw;
+#  else
     vec3 p = mix(p_out, p_in, t);
+#  endif
     vec4 clip = mvp * vec4(p, 1.0);
     float depth = 0.5 * clip.z / clip.w + 0.5;
     if (depth > 1.0) {
-      discard;
+      NO_HIT;
     }
 #  if !RESOLVE_PASS
     depth = max(depth, gl_FragCoord.z); /* not in front of the rasterised entry */
@@ -297,17 +276,24 @@ void main()
 #  if WRITE_DEPTH
     gl_FragDepth = depth;
 #  endif
+    vec4 ph = vec4(p, 1.0);
+#  if CLIPPED_RAY
+    /* exact: ∇C = Σ_i (∂C/∂λ_i) ∇λ_i, ∇λ_1..3 = the rows of Einv, ∇λ_0 = -their sum;
+     * blended: the seed's 2 Q(p)[0:3,:] p̂ with Q(p) = Σ_i λ_i Q_i */
+#    if EXACT_NORMAL
+    vec4 dC = bernstein_dlambda(S0, S1, S2, S3, S4, l_hit);
+    vec3 grad = (dC.yzw - dC.x) * Einv;
+#    else
+    vec4 K0[4], K1[4];
+    vec2 K2[4];
+    fetch_tet_quadrics(m, K0, K1, K2);
+    vec3 grad = 2.0 * (blend_quadric(l_hit, K0, K1, K2) * ph).xyz;
+#    endif
+#  else
     /* normal: the blended quadric's 2 Q(p)[0:3,:] p̂; the exact gradient of C adds
      * Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i = (p̂ R_x p̂ᵀ, p̂ R_y p̂ᵀ, p̂ R_z p̂ᵀ) */
-    vec4 ph = vec4(p, 1.0);
     vec3 grad = 2.0 * ((t * Q_in + (1.0 - t) * Q_out) * ph).xyz;
-#  if EXACT_NORMAL
-#    if defined(NEAR_PASS) || RESOLVE_PASS
-    /* per vertex (∇λ_1..3 = the rows of Einv, ∇λ_0 = -their sum): no R_x, R_y, R_z */
-    vec4 c4 = vec4(packed_form(K0[0], K1[0], K2[0], p), packed_form(K0[1], K1[1], K2[1], p),
-                   packed_form(K0[2], K1[2], K2[2], p), packed_form(K0[3], K1[3], K2[3], p));
-    grad += (c4.yzw - c4.x) * Einv;
-#    else
+#    if EXACT_NORMAL
     mat4 Rx = unpack_quadric(v_rx_0, v_rx_1, v_rx_2);
     mat4 Ry = unpack_quadric(v_ry_0, v_ry_1, v_ry_2);
     mat4 Rz = unpack_quadric(v_rz_0, v_rz_1, v_rz_2);

@@ -57,7 +57,8 @@ void main()
   int m = corner_id >> SLOTS_LOG2;
   int slot = corner_id & ((1 << SLOTS_LOG2) - 1);
 
-  ivec4 vid = fetch_tet(m);
+  int id = fetch_draw_id(m);
+  ivec4 vid = fetch_tet(id);
   vec3 V[4];
   vec4 c[4];
   bool near = false;
@@ -66,7 +67,7 @@ void main()
     c[i] = mvp * vec4(V[i], 1.0);
     near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
   }
-  v_tet = m;
+  v_tet = id;
 
 #ifdef NEAR_PASS
   if (!near) {

@@ -198,7 +198,7 @@ def test_gpu_classification_matches_cpu(draw_module, rng):
     rgba, _ = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
     covered = rgba[..., 3] > 0
     case_gpu = np.rint(rgba[..., 0]).astype(int)[covered]
-    tet_gpu = data.tet_ids[np.rint(rgba[..., 1]).astype(int)[covered]]  # draw order → tet index
+    tet_gpu = data.uploaded_ids[np.rint(rgba[..., 1]).astype(int)[covered]]  # upload id → tet index
     ok = stable[tet_gpu]
     assert ok.mean() > 0.9
     np.testing.assert_array_equal(case_gpu[ok], cpu[tet_gpu[ok]])
@@ -300,10 +300,12 @@ def test_upload_bytes_per_tet(gpu_ready):
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=8)
     full = upload(tq, cull=False)
     culled = upload(tq)
-    # 16 B per tet + 64 B per vertex (positions + quadrics), padded to the texture rows
-    assert full.nbytes >= 16 * tq.n_tets + 64 * tq.n_vertices
-    assert full.bytes_per_tet <= 64
+    # per drawn tet 16 B of indices + 80 B of Bernstein form + 4 B of draw order, per
+    # vertex 64 B (position + quadric), padded to the texture rows
+    assert full.nbytes >= 100 * tq.n_tets + 64 * tq.n_vertices
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
+    assert culled.nbytes >= 100 * culled.n_drawn + 64 * culled.n_vertices
+    assert culled.bytes_per_tet <= 64
     culled.free()
     assert culled.nbytes == 0
 
