@@ -8,10 +8,12 @@ bunny's nearest surface points on a tet grid; skipped when ../shared/data is abs
 times the shared draw function offscreen at each size against drawing a triangle mesh of
 the same surface (its extracted zero set, core.extract) with Blender's builtin
 SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass ray caster
-that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False).  Each figure is the median of several frames;
-a frame is clear + draw + a one-pixel read back (which waits for the GPU).  Prints a table
-with the ratio and the GPU bytes per tetrahedron (over all tets; only tets that may hold
-the surface are uploaded).
+that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
+pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False).  Frames of
+the variants are taken in turns; each time is the median over the frames and each ratio
+the median of the per-round ratios to the mesh.  A frame is clear + draw + a one-pixel
+read back (which waits for the GPU).  Prints a table with the ratio and the GPU bytes per
+tetrahedron (over all tets; only tets that may hold the surface are uploaded).
 """
 
 from __future__ import annotations
@@ -87,19 +89,33 @@ def triangle_batch(tq, keep):
 
 
 def time_frames(fb, size, frames, draw_once):
-    times = []
-    for i in range(frames + 2):
-        t0 = time.perf_counter()
-        with fb.bind():
-            import gpu
+    """Median milliseconds of ``frames`` frames (after two warm-up frames)."""
+    return statistics.median(time_interleaved(fb, size, frames, [draw_once])[0])
 
-            gpu.state.viewport_set(0, 0, size, size)
-            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-            draw_once()
-            fb.read_color(0, 0, 1, 1, 4, 0, "FLOAT")
-        if i >= 2:  # warm-up frames dropped
-            times.append(time.perf_counter() - t0)
-    return 1000.0 * statistics.median(times)
+
+def time_interleaved(fb, size, frames, draws):
+    """Per-frame milliseconds of each of ``draws``, frames taken in turns (round r runs
+    draws[0], draws[1], … once each), so slow spells of a noisy machine hit all of them
+    alike; two warm-up rounds dropped.  Returns one list per draw."""
+    import gpu
+
+    out = [[] for _ in draws]
+    for i in range(frames + 2):
+        for k, draw_once in enumerate(draws):
+            t0 = time.perf_counter()
+            with fb.bind():
+                gpu.state.viewport_set(0, 0, size, size)
+                fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+                draw_once()
+                fb.read_color(0, 0, 1, 1, 4, 0, "FLOAT")
+            if i >= 2:  # warm-up rounds dropped
+                out[k].append(1000.0 * (time.perf_counter() - t0))
+    return out
+
+
+def ratio_median(a, b):
+    """Median of the per-round ratios a[r] / b[r]."""
+    return statistics.median(x / y for x, y in zip(a, b))
 
 
 def pass_times(fb, size, frames, draw_once):
@@ -162,6 +178,10 @@ def main(argv=None) -> None:
                     help="also print the time of each pass (root, resolve, composite; GPU drained between passes)")
     ap.add_argument("--single-pass", action="store_true",
                     help="also time the single-pass ray caster (gl_FragDepth, no early depth, no back-facing culling)")
+    ap.add_argument("--npz", nargs="*", default=[], metavar="FILE",
+                    help="also time these TetraQuad .npz files (e.g. from batch.py build)")
+    ap.add_argument("--seed-root", action="store_true",
+                    help="also time the root pass over the seed's projected triangles (shaders/draw.FACE_ROOT = False)")
     args = ap.parse_args(argv)
 
     import bpy  # noqa: F401
@@ -185,11 +205,21 @@ def main(argv=None) -> None:
     else:
         print(f"# bunny skipped: {DATA / 'stanford-bunny.obj'} not found")
 
+    for path in args.npz:
+        def load(path=path):
+            from tetraquads.core.io import load_npz
+
+            return load_npz(path).tetraquad
+
+        cases.append((Path(path).stem, load))
+
     header = f"{'case':<14}{'tets':>9}{'drawn':>8}{'tris':>8}{'B/tet':>7}{'upload ms':>10}"
     for s in args.sizes:
         header += f"{f'TQ {s}² ms':>13}{f'mesh {s}² ms':>14}{'ratio':>7}"
         if args.single_pass:
             header += f"{'1-pass ms':>11}{'ratio':>7}"
+        if args.seed_root:
+            header += f"{'seed-root':>11}{'ratio':>7}"
     print(header)
     for label, make in cases:
         tq = make()
@@ -221,16 +251,30 @@ def main(argv=None) -> None:
                     gpu.state.depth_test_set("NONE")
                     gpu.state.depth_mask_set(False)
 
-                ms_tq = time_frames(target.framebuffer, size, args.frames, draw_tq)
-                ms_mesh = time_frames(target.framebuffer, size, args.frames, draw_mesh)
-                row += f"{ms_tq:>13.1f}{ms_mesh:>14.1f}{ms_tq / ms_mesh:>7.2f}"
+                draws = [draw_tq, draw_mesh]
                 if args.single_pass:
-                    D.EARLY_DEPTH = False
-                    try:
-                        ms_1 = time_frames(target.framebuffer, size, args.frames, draw_tq)
-                    finally:
-                        D.EARLY_DEPTH = True
-                    row += f"{ms_1:>11.1f}{ms_1 / ms_mesh:>7.2f}"
+                    def draw_single():
+                        D.EARLY_DEPTH = False
+                        try:
+                            draw_tq()
+                        finally:
+                            D.EARLY_DEPTH = True
+
+                    draws.append(draw_single)
+                if args.seed_root:
+                    def draw_seed_root():
+                        D.FACE_ROOT = False
+                        try:
+                            draw_tq()
+                        finally:
+                            D.FACE_ROOT = True
+
+                    draws.append(draw_seed_root)
+                times = time_interleaved(target.framebuffer, size, args.frames, draws)
+                ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
+                row += f"{ms_tq:>13.1f}{ms_mesh:>14.1f}{ratio_median(times[0], times[1]):>7.2f}"
+                for extra in times[2:]:
+                    row += f"{statistics.median(extra):>11.1f}{ratio_median(extra, times[1]):>7.2f}"
             print(row, flush=True)
             if args.passes:
                 for size in args.sizes:

@@ -9,14 +9,21 @@ back straight-alpha RGBA and window depth (row 0 = top, like core.camera's image
 Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs every
 instruction of the fragment shader for every fragment it shades — discards, ifs and
 loops do not skip work — but it skips whole blocks that fail an early depth test, which
-it only does for shaders that do not write gl_FragDepth.  A band of tetrahedra has ~20
-layers per covered pixel.  Hence the early-depth scheme (:func:`_draw_early_depth`): a
-short root-test pass without gl_FragDepth keeps, per pixel, the nearest tet whose chord
-has a root (tets are disjoint along a ray, so it holds the first hit), back-facing tets
-are culled there, and one full-screen pass solves each covered pixel once.  The vertex
-stage shades 5 corners per tet in one indexed draw.  Also the compile-time shader
-variants, the exact Bernstein culling of tets that cannot hold the surface, and the
-near-plane pass only when the object's box crosses the near plane.
+it only does for shaders that do not write gl_FragDepth; and it pays per triangle for
+every varying.  A band of tetrahedra has ~20 layers per covered pixel.  Hence the
+early-depth scheme (:func:`_draw_early_depth`): a short root-test pass without
+gl_FragDepth over the tetrahedra's own faces (back faces culled by the rasteriser: the
+front faces of a convex cell tile its projection once, so there is no per-view
+classification, 4 vertex invocations per tet and 4 smooth varyings) keeps, per pixel,
+the nearest tet whose chord has a root (tets are disjoint along a ray, so it holds the
+first hit), testing the chord on the tet's Bernstein form of C (20 numbers per tet,
+gpu_data); tets facing away are culled there, and one full-screen pass solves each
+covered pixel once.  Also the compile-time shader variants, the exact Bernstein culling
+of tets that cannot hold the surface, and the near-plane pass only when the object's
+box crosses the near plane.  The seed's projected-tetrahedra vertex stage
+(tetra_vert.glsl, its CPU twin core/projection.py) draws the single-pass path
+(``EARLY_DEPTH = False``), the near pass and the debug view; ``FACE_ROOT = False`` runs
+the root test over its triangles instead (bench/render.py ``--seed-root``).
 """
 
 from __future__ import annotations
@@ -286,22 +293,27 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     """Root test, resolve and near passes into a :class:`HitTarget`, then the composite
     into the bound framebuffer.
 
-    1. ROOT: the chord's root test only, no gl_FragDepth (so llvmpipe tests depth before
-       the shader), depth test LESS_EQUAL writing the rasterised entry depth and the
-       tet's id: the target ends with the nearest tet whose chord has a root.  Tets are
-       disjoint along the ray, so that tet holds the first hit.  Tets facing away from
-       the eye are not drawn here (:meth:`GPUTetraQuad.cull_for_eye`) when every ray
-       enters the domain with C > 0 (C > 0 on the mesh boundary, the near plane misses
-       the box): there C only rises along the rays, so their roots are never first hits.
+    1. ROOT: the root test only (program.root_shader: the tets' faces, back faces
+       culled, the chord's cubic from the tet's Bernstein form), no gl_FragDepth (so
+       llvmpipe tests depth before the shader), depth test LESS_EQUAL writing the
+       rasterised entry depth and the tet's id: the target ends with the nearest tet
+       whose chord has a root.  Tets are disjoint along the ray, so that tet holds the
+       first hit.  Tets facing away from the eye are not drawn here
+       (:meth:`GPUTetraQuad.cull_for_eye`) when every ray enters the domain with C > 0
+       (C > 0 on the mesh boundary, the near plane misses the box): there C only rises
+       along the rays, so their roots are never first hits.
     2. RESOLVE: one pass over the object's screen rectangle at the far plane, depth
        test GREATER (pixels without a tet are rejected before shading): the pixel's ray
-       clipped by that tet, the root and the shading; colour and hit depth go to the
-       colour target.  Each pixel is solved once, with no second vertex stage.
-    3. near plane (when the box crosses it): the near variant with gl_FragDepth and depth
-       test LESS_EQUAL; its hits are either in front of the entry depth of pass 1's tet
-       (and win) or behind its exit (and lose).
+       clipped by that tet, the root and the shading; colour and hit depth (or "no
+       hit") go to the colour target.  Each pixel is solved once, with no second vertex
+       stage.
+    3. near plane (when the box crosses it): the colour target is cleared first, then
+       the near variant with gl_FragDepth and depth test LESS_EQUAL; its hits are
+       either in front of the entry depth of pass 1's tet (and win) or behind its exit
+       (and lose).
     4. composite: a pass over the same rectangle writes colour and gl_FragDepth of the
-       hits into the bound framebuffer, depth-tested against the scene.
+       hits into the bound framebuffer, depth-tested against the scene (where the
+       target was not cleared, only pixels the root pass kept count).
     """
     import gpu
 

@@ -6,23 +6,29 @@ portable to Blender's Vulkan and Metal back ends:
 - push constants ``mvp`` (mat4: object → clip) and ``srgbTarget`` (bool, set by Blender
   when the framebuffer is sRGB): 68 of 128 bytes;
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
-- samplers ``positions``, ``quadrics``, ``tets`` (RGBA32F, 2D layout, ``texelFetch``);
-- vertex attribute ``corner_id`` = 8 m + slot (m the tetrahedron, slot 0..4: the centre
-  corner and the silhouette ring; an index buffer makes the four triangles);
-- varyings: p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats;
-  the exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl),
-  R_x, R_y, R_z of the exact gradient flat (30 floats; not in the ROOT stage, which
-  needs no normal), tetrahedron id and case flat (2 ints): 61 (ROOT: 31) of llvmpipe's
-  128.
+- samplers :data:`DATA_SAMPLERS` ``positions``, ``quadrics``, ``tets``, ``order``,
+  ``bernstein`` (RGBA32F / R32F, 2D layout, ``texelFetch``; shaders/gpu_data.py);
+- vertex attribute ``corner_id``: 8 m + slot for the seed's projected triangles (m the
+  position in the draw order, slot 0..4: the centre corner and the silhouette ring; an
+  index buffer makes the four triangles), 4 m + corner for the root pass's faces.
 
-Two geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS`` draws
-those crossing the near plane (fragment-side ray/tet clipping, data fetched from
-textures).  Stages (see shaders/draw.py): ``DIRECT`` (shade and write gl_FragDepth into
-the bound framebuffer: the single-pass path and the debug view), ``ROOT`` (root test
-only, writes the tet id; drawn for the tets not facing away, see draw.py), ``SHADE`` (colour and
-hit depth into a colour target; used by the near pass), and two full-screen programs:
-:func:`resolve_shader` (the pixel's ray clipped by the tet the root pass kept) and
-:func:`composite_shader` (hits → the bound framebuffer).
+Programs:
+
+- :func:`tetra_shader` — the seed's pipeline: the projected-tetrahedra vertex stage
+  (tetra_vert.glsl) and the chord-cubic fragment stage (tetra_frag.glsl).  Varyings:
+  p_in, Q_in (13 floats), k p_out, k Q_out, k with k = w_in / w_out (14 floats; the
+  exact no_perspective quotient in perspective-correct form, see tetra_vert.glsl), R_x,
+  R_y, R_z of the exact gradient flat (30 floats), tetrahedron id and case flat.  Two
+  geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS`` those
+  crossing the near plane (fragment-side ray/tet clipping).  Stages: ``DIRECT`` (shade
+  and write gl_FragDepth into the bound framebuffer: the single-pass path and the debug
+  view), ``ROOT`` (root test only, over the projected triangles: ``draw.FACE_ROOT =
+  False``), ``SHADE`` (colour and hit depth into a colour target; the near pass).
+- :func:`root_shader` — the early-depth scheme's root pass over the tets' own faces
+  (tetra_root_vert.glsl, tetra_root_frag.glsl): smooth λ (4 floats), flat λ of the eye,
+  the 20 Bernstein entries and the id (25 floats).
+- :func:`resolve_shader` (full screen: the pixel's ray clipped by the tet the root pass
+  kept) and :func:`composite_shader` (hits → the bound framebuffer).
 
 The shader is built on first use and cached (never at import or register time).
 """

@@ -3,20 +3,23 @@
  * Receives: from tetra_vert.glsl p_in, Q_in, k p_out, k Q_out and k = w_in / w_out
  * (all perspective-correct; p_out = (k p_out) / k is exact, see tetra_vert.glsl), the
  * flat tetrahedron id and case, and the flat R_x, R_y, R_z = Σ_i (∂λ_i/∂x_d) Q_i of the
- * exact gradient.  Compiled with NEAR_PASS (tetrahedra crossing the near plane) the
- * chord is found here instead, by clipping the pixel's ray (near plane to far plane,
- * from params.inv_mvp) against the tetrahedron's barycentric coordinates, with the
- * tetrahedron's data fetched from the textures.
+ * exact gradient.  Compiled with NEAR_PASS (tetrahedra crossing the near plane) or
+ * RESOLVE_PASS (full screen, the tet of the `ids` target) the chord is found here
+ * instead (CLIPPED_RAY), by clipping the pixel's ray (near plane to far plane, from
+ * params.inv_mvp) against the tetrahedron's barycentric coordinates, and the cubic and
+ * the exact gradient come from the tet's Bernstein form (tetra_bernstein.glsl), as in
+ * the root pass; the hit point is placed from its barycentric coordinates.
  * Along p(t) = t p_in + (1 - t) p_out, Q(t) = t Q_in + (1 - t) Q_out, solves
- * F(t) = p̂(t) Q(t) p̂(t)ᵀ = 0 for the largest root in [0, 1] (t = 1 is the entry, so
- * the largest root is the one nearest the viewer): the critical points of F split
- * [0, 1] into monotone pieces, searched from t = 1 down; the first piece with a sign
- * change is bisected (params.mode.z steps), then refined by Newton (params.mode.w).
+ * F(t) = p̂(t) Q(t) p̂(t)ᵀ = 0 (tetra_roots.glsl) for the largest root in [0, 1]
+ * (t = 1 is the entry, so the largest root is the one nearest the viewer): the
+ * critical points of F split [0, 1] into monotone pieces, searched from t = 1 down;
+ * the first piece with a sign change is bisected (params.mode.z steps), then refined by
+ * Newton (params.mode.w).
  * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD / DEBUG),
  * EXACT_NORMAL (exact ∇C or the blended-quadric normal), NEAR_PASS, and the stage of
  * the early-depth scheme of shaders/draw.py: ROOT_PASS (root test only, writes the
- * tetrahedron id), RESOLVE_PASS (full-screen: the pixel's ray clipped by the tet of the
- * `ids` target, like NEAR_PASS), TO_TARGET (colour target = (rgb, hit depth)),
+ * tetrahedron id, over the projected triangles), RESOLVE_PASS, TO_TARGET (colour
+ * target = (rgb, hit depth); the resolve writes depth 1 for "no hit"),
  * WRITE_DEPTH (gl_FragDepth = hit depth), WIDEN_CHORD (ROOT and RESOLVE: the root is
  * searched on t in [-T_EPS, 1 + T_EPS], so a root on a face shared by two tetrahedra
  * is found whichever way float32 rounds each one's chord).

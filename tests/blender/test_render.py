@@ -141,6 +141,54 @@ def test_model_matrix_and_non_square_image(draw_module, general_tq):
     assert_matches(depth, ref.hit, ref.depth, "model matrix")
 
 
+@pytest.mark.parametrize("mirror", ["model", "projection", "both"])
+def test_mirrored_transforms(draw_module, general_tq, mirror):
+    """The root pass culls back faces by winding: a mirroring model matrix or projection
+    flips the winding on screen (draw.mirrored), and the image must not change."""
+    from tetraquads.shaders.gpu_data import upload
+
+    flip = np.diag([-1.0, 1.0, 1.0, 1.0])
+    M = flip if mirror in ("model", "both") else np.eye(4)
+    V = camera.look_at((0.5, -3.5, 1.5), (0.0, 0.0, 0.0))
+    P = camera.perspective(np.radians(40), 1.0, 1.0, 7.0)
+    if mirror in ("projection", "both"):
+        P = flip @ P
+    assert draw_module.mirrored(P @ V @ M, V @ M, True) == (mirror != "both")
+    data = upload(general_tq)
+    _, depth = draw_module.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, SIZE, SIZE)
+    ref = raycast(general_tq, V, P, SIZE, SIZE, model_matrix=M)
+    assert_matches(depth, ref.hit, ref.depth, f"mirrored {mirror}")
+
+
+def test_empty_root_pass_draws_nothing(draw_module, general_tq):
+    """A draw of zero tetrahedra leaves the target as it was (a zero element count must
+    not mean "the whole batch")."""
+    import gpu
+
+    from tetraquads.shaders import program
+    from tetraquads.shaders.gpu_data import upload
+
+    data = upload(general_tq)
+    V = camera.look_at((0.5, -3.5, 1.5), (0.0, 0.0, 0.0))
+    P = camera.perspective(np.radians(40), 1.0, 1.0, 7.0)
+    MVP = P @ V
+    params = draw_module._pack_params(V, MVP, draw_module.DisplaySettings(), (0, 0, SIZE, SIZE), False, True)
+    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
+    target = draw_module.OffscreenTarget(SIZE, SIZE)
+    counts = {}
+    for count in (0, data.n_drawn):
+        with target.framebuffer.bind():
+            gpu.state.viewport_set(0, 0, SIZE, SIZE)
+            target.framebuffer.clear(color=(-1.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            draw_module._draw_tets(data, MVP, ubo, program.root_shader(), program.face_batch(data.n_drawn), count, per_tet=12)
+            gpu.state.depth_test_set("NONE")
+        rgba, depth = target.read()
+        counts[count] = int((depth < 1.0).sum())
+    assert counts[0] == 0 and counts[data.n_drawn] > 100
+
+
 @pytest.mark.parametrize("mode", ["GRADIENT", "BLENDED"])
 def test_normals_match_reference(draw_module, general_tq, mode):
     V, P = CAMERAS["front"]()

@@ -192,6 +192,30 @@ def test_bernstein_coefficients_reproduce_the_field(rng):
     np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10)
 
 
+def test_packed_bernstein_form_reproduces_the_field_and_gradient(rng):
+    """The 20 entries the GPU stores per tet: C(λ) = Σ (3!/α!) S_α λ^α equals the
+    TetraQuad's field, and (∂C/∂λ_i) through the chain rule its exact gradient."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 2, jitter=0.2, seed=5)
+    Q = rng.normal(size=(len(v), 4, 4))
+    Q = Q + np.swapaxes(Q, 1, 2)
+    tq = TetraQuad(v, t, Q)
+    assert len(pr.BERNSTEIN_INDICES) == 20 and list(pr.BERNSTEIN_INDICES) == sorted(set(pr.BERNSTEIN_INDICES))
+    S = pr.packed_bernstein(tq.vertices, tq.tets, tq.quadrics)
+    assert S.shape == (tq.n_tets, 20)
+    full = pr.bernstein_coefficients(tq.vertices, tq.tets, tq.quadrics)
+    for n, (i, j, k) in enumerate(pr.BERNSTEIN_INDICES):
+        np.testing.assert_array_equal(S[:, n], full[:, i, j, k])
+    lam = rng.dirichlet(np.ones(4), size=tq.n_tets)
+    p = np.einsum("mi,mid->md", lam, tq.vertices[tq.tets])
+    np.testing.assert_allclose(pr.bernstein_field(S, lam), tq.field(p, np.arange(tq.n_tets)), rtol=1e-10, atol=1e-12)
+    # gradient: ∂C/∂λ_i = 3 Σ_jk S_ijk λ_j λ_k, ∇C = Σ_i (∂C/∂λ_i) ∇λ_i
+    dC = 3.0 * np.einsum("mijk,mj,mk->mi", full, lam, lam)
+    P = tq.vertices[tq.tets]
+    G = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))
+    grad = np.einsum("mi,mid->md", dC[:, 1:] - dC[:, :1], G)
+    np.testing.assert_allclose(grad, tq.gradient(p, np.arange(tq.n_tets)), rtol=1e-9, atol=1e-10)
+
+
 def test_culling_keeps_every_tet_with_a_sign_change(rng):
     tq = constant_tetraquad(q.sphere((0.05, 0, 0), 0.6), n=8, jitter=0.2)
     keep = pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
