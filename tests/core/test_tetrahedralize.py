@@ -225,9 +225,12 @@ def test_band_works_in_tiny_and_huge_units(unit, offset):
     q = p * unit + offset
     v, t = T.band_tets(q, n, resolution=0.1)
     assert (tet_volumes(v, t) > 0).all()
-    # results are in the input's own coordinates
+    # results are in the input's own coordinates: around the unit sphere, out to the
+    # band's outer layer (measured 1.88-2.09 units over runs: pytetwild's mesh of the
+    # coarse box differs run to run)
     lo, hi = v.min(axis=0), v.max(axis=0)
-    assert np.all(lo > offset - 2 * unit) and np.all(hi < offset + 2 * unit)
+    assert np.all(lo > offset - 2.5 * unit) and np.all(hi < offset + 2.5 * unit)
+    assert np.all(lo < offset - 0.9 * unit) and np.all(hi > offset + 0.9 * unit)
     ids, lam = T.locate_samples(v, t, q[::4])
     assert (ids >= 0).all() and np.mean(lam > 1e-9) > 0.999
 
