@@ -319,38 +319,31 @@ def may_contain_surface(
 # back-facing culling: tetrahedra whose surface can only be left along the view rays
 
 
-def gradient_cones(
+def gradient_hull(
     vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per tet a cone (unit axis a (M, 3), sin θ (M,)) holding ∇C over the whole tet.
+) -> NDArray[np.float32]:
+    """(M, 10, 3) unit vectors whose conic hull holds ∇C over each whole tet.
 
     With C = Σ_ijk S_ijk λ_i λ_j λ_k (:func:`bernstein_coefficients`) and λ affine in p,
     ∇C = Σ_i (∂C/∂λ_i) ∇λ_i = Σ_jk λ_j λ_k b_jk with b_jk = 3 Σ_i S_ijk ∇λ_i; the weights
-    λ_j λ_k are ≥ 0 and sum to 1, so ∇C lies in the convex hull of the 16 b_jk, hence in
-    the cone around their mean direction through the widest of them.  Tets where that
-    cone is not acute (or some b_jk vanishes) get sin θ = 2: never culled.
+    λ_j λ_k are ≥ 0, so ∇C is a non-negative combination of the 10 distinct b_jk
+    (j ≤ k), returned normalised.  A vanishing b_jk comes back as 0, which no direction
+    test passes (:func:`facing_away`).
     """
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(tets)
-    axis = np.zeros((len(t), 3))
-    sin_t = np.full(len(t), 2.0)
+    j, k = np.triu_indices(4)
+    out = np.zeros((len(t), len(j), 3), dtype=np.float32)
     for s in range(0, len(t), chunk):
         tt = t[s : s + chunk]
         S = bernstein_coefficients(v, tt, quadrics)
         P = v[tt]
         G = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))  # rows: ∇λ_1..3
         g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
-        b = 3.0 * np.einsum("mijk,mid->mjkd", S, g).reshape(len(tt), 16, 3)
-        n = np.linalg.norm(b, axis=2)
-        ok = (n > 0).all(axis=1)
-        u = b / np.where(n > 0, n, 1.0)[..., None]
-        a = u.sum(axis=1)
-        a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
-        cos_t = np.einsum("mkd,md->mk", u, a).min(axis=1)
-        ok &= cos_t > 1e-6
-        axis[s : s + chunk] = a
-        sin_t[s : s + chunk] = np.where(ok, np.sqrt(np.clip(1.0 - cos_t**2, 0.0, 1.0)), 2.0)
-    return axis, sin_t
+        b = 3.0 * np.einsum("mijk,mid->mjkd", S, g)[:, j, k]  # (m, 10, 3)
+        n = np.linalg.norm(b, axis=2, keepdims=True)
+        out[s : s + chunk] = np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0)
+    return out
 
 
 def positive_on_boundary(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> bool:
@@ -376,30 +369,29 @@ def positive_on_boundary(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLi
 
 
 def facing_away(
-    centres: ArrayLike, radii: ArrayLike, axis: ArrayLike, sin_theta: ArrayLike, eye: ArrayLike
+    centres: ArrayLike, radii: ArrayLike, hull: ArrayLike, eye: ArrayLike
 ) -> NDArray[np.bool_]:
     """(M,) True where ∇C·d > 0 over the whole tet for every ray direction d through it,
     so C only rises along the rays there and its roots are exits, never first hits.
 
-    ∇C lies in the tet's cone (``axis``, half-angle θ, :func:`gradient_cones`); the ray
-    directions through the tet's bounding sphere (``centres``, ``radii``) lie in the cone
-    around d_c = centre − eye of half-angle φ = asin(r / |d_c|) (``eye`` = (x, y, z, 1);
-    for orthographic views (d, 0), the ray direction, φ = 0).  Culled when
-    ∠(a, d_c) + θ + φ < 90° − 10⁻³.
+    ∇C is a non-negative combination of the tet's ``hull`` vectors (:func:`gradient_hull`);
+    the ray directions through the tet's bounding sphere (``centres``, ``radii``) lie in
+    the cone around d_c = centre − eye of half-angle φ = asin(r / |d_c|) (``eye`` =
+    (x, y, z, 1); for orthographic views (d, 0), the ray direction, φ = 0).  Every hull
+    vector b with ∠(b, d_c) < 90° − φ has b·d > 0 for all those d, and so has every
+    non-negative combination: culled when cos ∠(b, d_c) > sin φ + 10⁻³ for all of them.
     """
     c = np.asarray(centres, dtype=np.float64)
     e = np.asarray(eye, dtype=np.float64)
-    s = np.asarray(sin_theta, dtype=np.float64)
     if e[3] != 0.0:
         d = c - e[:3] / e[3]
         dist = np.linalg.norm(d, axis=1)
         inside = ~(dist > 1.0001 * np.asarray(radii, dtype=np.float64))
-        phi = np.arcsin(np.clip(np.asarray(radii) / np.where(inside, 1.0, dist), 0.0, 1.0))
+        sin_phi = np.clip(np.asarray(radii) / np.where(inside, 1.0, dist), 0.0, 1.0)
+        d = d / np.where(dist > 0, dist, 1.0)[:, None]
     else:
-        d = np.broadcast_to(e[:3], c.shape)
-        dist = np.full(len(c), np.linalg.norm(e[:3]))
+        d = np.broadcast_to(e[:3] / np.linalg.norm(e[:3]), c.shape)
         inside = np.zeros(len(c), dtype=bool)
-        phi = np.zeros(len(c))
-    cos_a = np.einsum("md,md->m", np.asarray(axis, dtype=np.float64), d) / np.maximum(dist, 1e-300)
-    alpha = np.arccos(np.clip(cos_a, -1.0, 1.0))
-    return (s <= 1.0) & ~inside & (alpha + np.arcsin(np.clip(s, 0.0, 1.0)) + phi < 0.5 * np.pi - 1e-3)
+        sin_phi = np.zeros(len(c))
+    cos_b = np.einsum("mkd,md->mk", np.asarray(hull, dtype=np.float64), d).min(axis=1)
+    return ~inside & (cos_b > sin_phi + 1e-3)

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
-from ..core.projection import facing_away, gradient_cones, may_contain_surface, packed_bernstein, positive_on_boundary
+from ..core.projection import facing_away, gradient_hull, may_contain_surface, packed_bernstein, positive_on_boundary
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
@@ -127,9 +127,9 @@ class GPUTetraQuad:
         self.bernstein, b3 = _texture(packed_bernstein(vertices, tets, quadrics).reshape(-1, 4))
         self.order, b4 = _texture(np.arange(self.n_drawn, dtype=np.float32))
         #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
-        #: drawn tet the cone of ∇C and the bounding sphere (CPU side)
+        #: drawn tet the hull of ∇C and the bounding sphere (CPU side)
         self.cull_ok = positive_on_boundary(vertices, tq.tets, quadrics)
-        self._cone_axis, self._cone_sin = gradient_cones(vertices, tets, quadrics)
+        self._hull = gradient_hull(vertices, tets, quadrics)
         self._radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
         self.nbytes = b0 + b1 + b2 + b3 + b4
 
@@ -171,7 +171,7 @@ class GPUTetraQuad:
         if eye is None:
             order, n_front = self._order, self.n_drawn
         else:
-            away = facing_away(self._centroids, self._radii, self._cone_axis, self._cone_sin, eye)[self._order]
+            away = facing_away(self._centroids, self._radii, self._hull, eye)[self._order]
             order = np.concatenate([self._order[~away], self._order[away]])
             n_front = int((~away).sum())
         self._upload_order(order)

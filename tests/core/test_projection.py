@@ -367,23 +367,25 @@ def test_axis_aligned_grid_projections_tile_every_ray(name, rng):
 # back-facing culling data
 
 
-def test_gradient_cones_hold_the_gradient(rng):
+def test_gradient_hull_holds_the_gradient(rng):
+    """∇C at points of the tet is a non-negative combination of the 10 hull vectors."""
+    from scipy.optimize import nnls
+
     v, t = tet_grid((-1, -1, -1), (1, 1, 1), 6, jitter=0.2, seed=2)
     base = q.pack(q.ellipsoid((0.05, 0.0, -0.05), (0.75, 0.6, 0.65)))
     k = base + 0.05 * rng.normal(size=(len(v), 10))
     tq = TetraQuad(v, t, q.unpack(k))
-    keep = pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
-    ids = np.flatnonzero(keep)
-    axis, sin_t = pr.gradient_cones(tq.vertices, tq.tets[ids], tq.quadrics)
-    ok = sin_t <= 1
-    assert ok.mean() > 0.5  # most band tets have an acute cone
-    np.testing.assert_allclose(np.linalg.norm(axis[ok], axis=1), 1.0)
-    lam = rng.dirichlet((1, 1, 1, 1), size=(len(ids), 30))
+    ids = np.flatnonzero(pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics))[:60]
+    hull = pr.gradient_hull(tq.vertices, tq.tets[ids], tq.quadrics)
+    assert hull.shape == (len(ids), 10, 3)
+    np.testing.assert_allclose(np.linalg.norm(hull, axis=2), 1.0, rtol=1e-5)
+    lam = rng.dirichlet((1, 1, 1, 1), size=(len(ids), 5))
     p = np.einsum("msk,mkd->msd", lam, tq.vertices[tq.tets[ids]])
-    g = tq.gradient(p.reshape(-1, 3), np.repeat(ids, 30), mode="exact").reshape(len(ids), 30, 3)
-    cos = np.einsum("msd,md->ms", g, axis) / np.linalg.norm(g, axis=2)
-    cos_t = np.sqrt(1 - np.minimum(sin_t, 1) ** 2)
-    assert (cos[ok] >= cos_t[ok, None] - 1e-9).all()
+    g = tq.gradient(p.reshape(-1, 3), np.repeat(ids, 5), mode="exact").reshape(len(ids), 5, 3)
+    for m in range(len(ids)):
+        for s in range(5):
+            w, resid = nnls(hull[m].T.astype(np.float64), g[m, s])
+            assert resid <= 1e-5 * np.linalg.norm(g[m, s])
 
 
 def test_positive_on_boundary():
@@ -402,8 +404,8 @@ def test_facing_away_means_c_rises_along_every_ray(rng, eye):
     P = tq.vertices[tq.tets[ids]]
     centres = P.mean(axis=1)
     radii = np.linalg.norm(P - centres[:, None], axis=2).max(axis=1)
-    axis, sin_t = pr.gradient_cones(tq.vertices, tq.tets[ids], tq.quadrics)
-    away = pr.facing_away(centres, radii, axis, sin_t, np.asarray(eye))
+    hull = pr.gradient_hull(tq.vertices, tq.tets[ids], tq.quadrics)
+    away = pr.facing_away(centres, radii, hull, np.asarray(eye))
     assert 0.2 < away.mean() < 0.8  # about the far half of the band
     lam = rng.dirichlet((1, 1, 1, 1), size=(len(ids), 20))
     p = np.einsum("msk,mkd->msd", lam, P)
