@@ -116,6 +116,32 @@ def pixel_rays(
     return p_near, p_far, d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
+def ray_direction_matrix(mvp: ArrayLike) -> NDArray[np.float64]:
+    """3×3 R with R (x, y, 1) = the direction (into the scene, not normalised) of the ray
+    through NDC (x, y), in the space ``mvp`` maps from.
+
+    The ray is the line of the unprojections inv(mvp) (x, y, z, 1); its point at
+    infinity (homogeneous w = 0) is affine in (x, y), so R holds exactly what a shader
+    would otherwise get by subtracting the near- from the far-plane point, whose
+    unprojection cancels in float32 (w = 1/far from terms of size 1/near).
+    Orthographic views: every column but the last is zero.
+    """
+    inv = np.linalg.inv(np.asarray(mvp, dtype=np.float64))
+    w_z = inv[3, 2]
+    if abs(w_z) <= 1e-12 * max(np.abs(inv[3]).max(), 1e-300):  # orthographic: w does not depend on z
+        R = np.zeros((3, 3))
+        R[:, 2] = inv[:3, 2]
+        return R
+    cols = [inv[:, 0] - inv[:, 2] * inv[3, 0] / w_z, inv[:, 1] - inv[:, 2] * inv[3, 1] / w_z,
+            inv[:, 3] - inv[:, 2] * inv[3, 3] / w_z]
+    R = np.stack(cols, axis=1)[:3]
+    near = inv @ [0.0, 0.0, -1.0, 1.0]
+    far = inv @ [0.0, 0.0, 1.0, 1.0]
+    if np.dot(R[:, 2], far[:3] / far[3] - near[:3] / near[3]) < 0:
+        R = -R
+    return R
+
+
 def window_depth(points: ArrayLike, view: ArrayLike, projection: ArrayLike) -> NDArray[np.float64]:
     """Window depth 0.5·ndc_z + 0.5 of world points (..., 3)."""
     p = np.asarray(points, dtype=np.float64)

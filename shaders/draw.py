@@ -34,6 +34,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..core.camera import ray_direction_matrix
 from . import program
 from .gpu_data import GPUTetraQuad, upload
 
@@ -102,7 +103,7 @@ def _pack_params(
     perspective: bool, debug: bool = False,
 ) -> NDArray[np.float32]:
     """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major);
-    ``eye`` = :func:`eye_point`."""
+    ``eye`` = :func:`eye_point`, ``ray_dir`` = core.camera.ray_direction_matrix."""
     normal = np.eye(4)
     normal[:3, :3] = np.linalg.inv(model_view[:3, :3]).T
     shading = program.SHADING_IDS["DEBUG" if debug else settings.shading if settings.shading in SHADINGS else "PHONG"]
@@ -117,7 +118,9 @@ def _pack_params(
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
     eye = eye_point(model_view, perspective).astype(np.float32)
-    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye])
+    ray_dir = np.eye(4)
+    ray_dir[:3, :3] = ray_direction_matrix(mvp)
+    out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye, ray_dir.T.ravel().astype(np.float32)])
     assert out.size == program.PARAMS_FLOATS
     return out
 

@@ -51,10 +51,11 @@ struct TetraParams {
   ivec4 mode;
   ivec4 flags;
   vec4 eye;
+  mat4 ray_dir;
 };
 """
-#: floats in the packed TetraParams (3 mat4 + 5 vec4)
-PARAMS_FLOATS = 3 * 16 + 5 * 4
+#: floats in the packed TetraParams (4 mat4 + 5 vec4)
+PARAMS_FLOATS = 4 * 16 + 5 * 4
 
 #: Shading ids of params.mode.x (tetra_common.glsl).
 SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2, "DEBUG": 3}

@@ -165,49 +165,58 @@ void main()
 #  endif
   vec3 V[4];
   mat3 Einv;
+  /* the ray: from its near-plane point r0 (the unprojection of window depth 0 has no
+   * cancellation, unlike that of the far plane) along its direction from
+   * params.ray_dir (core/camera.ray_direction_matrix, exact in float64 on the CPU);
+   * parametrised by s from o, the foot of V[0] on it, so the barycentric coordinates
+   * l(s) = l0 + s dl stay of the tet's size and carry no rounding from points far
+   * along the ray */
   vec2 ndc = (gl_FragCoord.xy - params.viewport.xy) / params.viewport.zw * 2.0 - 1.0;
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
-  vec4 h1 = params.inv_mvp * vec4(ndc, 1.0, 1.0);
-  vec3 r0 = h0.xyz / h0.w, r1 = h1.xyz / h1.w;
+  vec3 r0 = h0.xyz / h0.w;
+  vec3 dir = normalize(mat3(params.ray_dir) * vec3(ndc, 1.0));
   fetch_tet_geometry(m, V, Einv);
-  vec4 l0 = barycentric(r0, V[0], Einv);
-  vec4 l1 = barycentric(r1, V[0], Einv);
-  /* the chord between the exact crossings of the faces (λ_i = 0); the slack only decides
-   * whether the ray meets the tet at all (a ray grazing the rim, outside by rounding,
-   * takes the slack chord) */
-  float s_enter = 0.0, s_exit = 1.0, e_enter = 0.0, e_exit = 1.0;
+  float s_near = dot(V[0] - r0, dir);
+  vec3 o = r0 + s_near * dir;
+  vec4 l0 = barycentric(o, V[0], Einv);
+  vec3 dl3 = Einv * dir;
+  vec4 dl = vec4(-dl3.x - dl3.y - dl3.z, dl3);
+  /* the chord between the exact crossings of the faces (λ_i = 0), not before the near
+   * plane (s = -s_near); the slack only decides whether the ray meets the tet at all (a
+   * ray grazing the rim, outside by rounding, takes the slack chord); hits beyond the
+   * far plane are dropped by their depth below */
+  float s_enter = -s_near, s_exit = 1e30, e_enter = -s_near, e_exit = 1e30;
   for (int i = 0; i < 4; i++) {
-    float dl = l1[i] - l0[i];
-    if (dl > 0.0) {
-      s_enter = max(s_enter, -l0[i] / dl);
-      e_enter = max(e_enter, (-CLIP_EPS - l0[i]) / dl);
+    if (dl[i] > 0.0) {
+      s_enter = max(s_enter, -l0[i] / dl[i]);
+      e_enter = max(e_enter, (-CLIP_EPS - l0[i]) / dl[i]);
     }
-    else if (dl < 0.0) {
-      s_exit = min(s_exit, -l0[i] / dl);
-      e_exit = min(e_exit, (-CLIP_EPS - l0[i]) / dl);
+    else if (dl[i] < 0.0) {
+      s_exit = min(s_exit, -l0[i] / dl[i]);
+      e_exit = min(e_exit, (-CLIP_EPS - l0[i]) / dl[i]);
     }
     else if (l0[i] < -CLIP_EPS) {
       NO_HIT;
     }
   }
-  if (!(e_enter < e_exit)) {
+  if (!(e_enter < e_exit) || !(e_exit < 1e29)) {
     NO_HIT;
   }
   if (!(s_enter < s_exit)) {
     s_enter = e_enter;
     s_exit = e_exit;
   }
-  vec4 w_in = clamp(mix(l0, l1, s_enter), 0.0, 1.0);
-  vec4 w_out = clamp(mix(l0, l1, s_exit), 0.0, 1.0);
+  vec4 w_in = clamp(l0 + s_enter * dl, 0.0, 1.0);
+  vec4 w_out = clamp(l0 + s_exit * dl, 0.0, 1.0);
   w_in /= dot(w_in, vec4(1.0));
   w_out /= dot(w_out, vec4(1.0));
-  p_in = mix(r0, r1, s_enter);
-  p_out = mix(r0, r1, s_exit);
+  p_in = o + s_enter * dir;
+  p_out = o + s_exit * dir;
   vec4 S0, S1, S2, S3, S4;
   fetch_bernstein(m, S0, S1, S2, S3, S4);
 #  if WIDEN_CHORD
   /* more than the root pass, so every root it found is found again */
-  widen_lambda_chord(w_in, w_out, l1 - l0);
+  widen_lambda_chord(w_in, w_out, dl);
 #  endif
   F = bernstein_to_power(chord_bernstein(S0, S1, S2, S3, S4, w_in, w_out));
 #else

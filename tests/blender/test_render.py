@@ -189,6 +189,28 @@ def test_empty_root_pass_draws_nothing(draw_module, general_tq):
     assert counts[0] == 0 and counts[data.n_drawn] > 100
 
 
+def test_a_reconstruction_loses_no_pixel(draw_module):
+    """A real build (the demo's torus, fitted quadrics, many roots near tet faces) from
+    a camera whose far plane is far: the early-depth path finds every pixel the CPU
+    reference hits.  (With the pixel's ray taken from its far-plane point, whose float32
+    unprojection cancels, the resolve lost 11-16 of ~39k pixels here.)"""
+    import trimesh
+
+    from tetraquads.core.build import BuildParams, build_from_mesh
+
+    mesh = trimesh.creation.torus(major_radius=1.0, minor_radius=0.42, major_sections=96, minor_sections=48)
+    tq = build_from_mesh(mesh.vertices, mesh.faces, BuildParams(samples=20_000, resolution=0.06, seed=0)).tetraquad
+    W, H = 256, 192
+    V, P = camera.frame_bounds(*tq.bounds(), W / H, margin=0.3)
+    _, depth = draw_module.render_tetraquad(tq, V, P, W, H)
+    ref = raycast(tq, V, P, W, H)
+    lost = int((ref.hit & ~(depth < 1.0)).sum())
+    extra = int((~ref.hit & (depth < 1.0)).sum())
+    assert ref.hit.sum() > 10_000
+    assert lost == 0 and extra == 0, f"{lost} lost, {extra} extra pixels"
+    assert_matches(depth, ref.hit, ref.depth, "reconstruction")
+
+
 @pytest.mark.parametrize("mode", ["GRADIENT", "BLENDED"])
 def test_normals_match_reference(draw_module, general_tq, mode):
     V, P = CAMERAS["front"]()

@@ -139,3 +139,24 @@ def test_load_camera_errors(tmp_path):
     fails(tmp_path / "sing.npz", "sing.npz: camera matrices are singular")
     np.savez(tmp_path / "obj.npz", view_matrix=np.array([None] * 16, dtype=object), projection_matrix=P)
     fails(tmp_path / "obj.npz", "obj.npz: not a camera .npz")
+
+
+@pytest.mark.parametrize("kind", ["perspective", "off_centre", "orthographic"])
+def test_ray_direction_matrix_gives_the_pixel_rays(kind):
+    V = cam.look_at((0.4, -3.0, 1.1), (0.1, 0.2, 0.0))
+    if kind == "orthographic":
+        P = cam.orthographic(1.2, 1.5, 0.1, 9.0)
+    else:
+        P = cam.perspective(np.radians(45), 1.5, 0.01, 1000.0)
+        if kind == "off_centre":
+            P[0, 2], P[1, 2] = 0.2, -0.1  # a shifted frustum (lens shift)
+    M = np.diag([1.5, 0.7, 1.0, 1.0])
+    M[:3, 3] = (0.3, -0.2, 0.5)
+    mvp = P @ V @ M
+    R = cam.ray_direction_matrix(mvp)
+    _, _, d_world = cam.pixel_rays(V, P, 7, 5)
+    x, y = cam.pixel_ndc(7, 5)
+    d = np.einsum("ij,hwj->hwi", R, np.stack([x, y, np.ones_like(x)], axis=-1))  # object space
+    d_w = np.einsum("ij,hwj->hwi", M[:3, :3], d)
+    d_w /= np.linalg.norm(d_w, axis=-1, keepdims=True)
+    np.testing.assert_allclose(d_w, d_world, atol=1e-9)
