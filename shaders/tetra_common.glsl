@@ -45,6 +45,22 @@ int fetch_draw_id(int m)
   return int(texelFetch(order, texel_of(m), 0).r + 0.5);
 }
 
+/* The m-th tetrahedron of the draw order: its upload id, vertices and clip positions;
+ * returns whether it crosses the near plane (a vertex in front of it or behind the eye),
+ * where projecting it breaks down. */
+bool project_tet(int m, out int id, out vec3 V[4], out vec4 c[4])
+{
+  id = fetch_draw_id(m);
+  ivec4 vid = fetch_tet(id);
+  bool near = false;
+  for (int i = 0; i < 4; i++) {
+    V[i] = fetch_position(vid[i]);
+    c[i] = mvp * vec4(V[i], 1.0);
+    near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
+  }
+  return near;
+}
+
 /* The 10 packed coefficients of vertex v's quadric as (a b c d), (e f g h), (i j). */
 void fetch_quadric(int v, out vec4 k0, out vec4 k1, out vec2 k2)
 {

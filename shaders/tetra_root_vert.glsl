@@ -19,16 +19,10 @@ void main()
 {
   int m = corner_id >> 2;
   int corner = corner_id & 3;
-  int id = fetch_draw_id(m);
-  ivec4 vid = fetch_tet(id);
+  int id;
   vec3 V[4];
   vec4 c[4];
-  bool near = false;
-  for (int i = 0; i < 4; i++) {
-    V[i] = fetch_position(vid[i]);
-    c[i] = mvp * vec4(V[i], 1.0);
-    near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
-  }
+  bool near = project_tet(m, id, V, c);
   vec4 e = params.eye;
   vec3 l = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0])) * (e.xyz - e.w * V[0]);
   v_lambda_eye = vec4(e.w - l.x - l.y - l.z, l);

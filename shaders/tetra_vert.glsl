@@ -57,16 +57,10 @@ void main()
   int m = corner_id >> SLOTS_LOG2;
   int slot = corner_id & ((1 << SLOTS_LOG2) - 1);
 
-  int id = fetch_draw_id(m);
-  ivec4 vid = fetch_tet(id);
+  int id;
   vec3 V[4];
   vec4 c[4];
-  bool near = false;
-  for (int i = 0; i < 4; i++) {
-    V[i] = fetch_position(vid[i]);
-    c[i] = mvp * vec4(V[i], 1.0);
-    near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
-  }
+  bool near = project_tet(m, id, V, c);
   v_tet = id;
 
 #ifdef NEAR_PASS
@@ -192,6 +186,7 @@ void main()
 #endif
   vec4 qi0 = vec4(0.0), qi1 = vec4(0.0), qo0 = vec4(0.0), qo1 = vec4(0.0);
   vec2 qi2 = vec2(0.0), qo2 = vec2(0.0);
+  ivec4 vid = fetch_tet(id);
   for (int i = 0; i < 4; i++) {
     vec4 k0, k1;
     vec2 k2;
