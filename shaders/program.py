@@ -292,7 +292,7 @@ RESOLVE_CLIP_EPS = 1e-5
 ROOT_T_EPS = 1e-3
 RESOLVE_T_EPS = 2e-3
 #: The least widening of a chord in barycentric units (tetra_bernstein.glsl
-#: ``widen_lambda_chord``), for chords too short for the relative one.
+#: ``chord_widening``), for chords too short for the relative one.
 ROOT_T_ABS = 1e-5
 RESOLVE_T_ABS = 2e-5
 

@@ -62,16 +62,14 @@ vec4 bernstein_dlambda(vec4 S0, vec4 S1, vec4 S2, vec4 S3, vec4 S4, vec4 l)
 }
 
 #ifdef T_ABS
-/* Widens the chord λ_out -> λ_in at both ends by max(T_EPS |λ_in - λ_out|, T_ABS) along
- * `dir`, the ray's direction of travel in λ: a root on (or, by rounding, just beyond) a
- * face shared by two tetrahedra is found by both, however short either chord is.  The
- * extension evaluates the tet's cubic a hair outside it, where C continues its
- * neighbour's to first order. */
-void widen_lambda_chord(inout vec4 l_in, inout vec4 l_out, vec4 dir)
+/* How far to widen, at both ends, a chord of `len` units of its parameter along `dir`
+ * (the ray's direction of travel in λ per unit of the parameter): by
+ * max(T_EPS |chord|, T_ABS) in λ, returned in units of the parameter.  A root on (or, by
+ * rounding, just beyond) a face shared by two tetrahedra is then found by both, however
+ * short either chord is; the extension evaluates the tet's cubic a hair outside it,
+ * where C continues its neighbour's to first order. */
+float chord_widening(float len, vec4 dir)
 {
-  float ext = max(T_EPS * length(l_in - l_out), T_ABS);
-  vec4 e = (ext / max(length(dir), 1e-30)) * dir;
-  l_in -= e;
-  l_out += e;
+  return max(T_EPS * len, T_ABS * inversesqrt(dot(dir, dir)));
 }
 #endif

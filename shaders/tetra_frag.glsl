@@ -186,14 +186,15 @@ void main()
    * ray grazing the rim, outside by rounding, takes the slack chord); hits beyond the
    * far plane are dropped by their depth below */
   float s_enter = -s_near, s_exit = 1e30, e_enter = -s_near, e_exit = 1e30;
+  vec4 s_face = -l0 / dl, e_face = s_face - CLIP_EPS / dl;
   for (int i = 0; i < 4; i++) {
     if (dl[i] > 0.0) {
-      s_enter = max(s_enter, -l0[i] / dl[i]);
-      e_enter = max(e_enter, (-CLIP_EPS - l0[i]) / dl[i]);
+      s_enter = max(s_enter, s_face[i]);
+      e_enter = max(e_enter, e_face[i]);
     }
     else if (dl[i] < 0.0) {
-      s_exit = min(s_exit, -l0[i] / dl[i]);
-      e_exit = min(e_exit, (-CLIP_EPS - l0[i]) / dl[i]);
+      s_exit = min(s_exit, s_face[i]);
+      e_exit = min(e_exit, e_face[i]);
     }
     else if (l0[i] < -CLIP_EPS) {
       NO_HIT;
@@ -215,8 +216,12 @@ void main()
   vec4 S0, S1, S2, S3, S4;
   fetch_bernstein(m, S0, S1, S2, S3, S4);
 #  if WIDEN_CHORD
-  /* more than the root pass, so every root it found is found again */
-  widen_lambda_chord(w_in, w_out, dl);
+  {
+    /* more than the root pass, so every root it found is found again */
+    float ext = chord_widening(s_exit - s_enter, dl);
+    w_in -= ext * dl;
+    w_out += ext * dl;
+  }
 #  endif
   F = bernstein_to_power(chord_bernstein(S0, S1, S2, S3, S4, w_in, w_out));
 #else

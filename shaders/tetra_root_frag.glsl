@@ -6,7 +6,7 @@
  * The exit: along λ(s) = λ_in + s δ, δ = e.w λ_in - λ_eye (the ray's direction in
  * barycentric coordinates), the first face reached is the smallest s_i = -λ_in,i / δ_i
  * over δ_i < 0; λ_out = λ_in + s_exit δ.  The chord is widened at both ends
- * (widen_lambda_chord: a root on a face shared by two tetrahedra is found by both,
+ * (chord_widening: a root on a face shared by two tetrahedra is found by both,
  * whatever float32 says); its Bernstein coefficients come from blossoms
  * (tetra_bernstein.glsl): all of one sign, no root; otherwise the monotone-piece
  * bracketing of tetra_frag.glsl decides.
@@ -19,9 +19,8 @@ void main()
   vec4 delta = params.eye.w * l_in - v_lambda_eye;
   vec4 s_face = mix(vec4(1e30), -l_in / delta, lessThan(delta, vec4(0.0)));
   float s_exit = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
-  vec4 l_out = l_in + s_exit * delta;
-  widen_lambda_chord(l_in, l_out, delta);
-  vec4 b = chord_bernstein(v_s0, v_s1, v_s2, v_s3, v_s4, l_in, l_out);
+  float ext = chord_widening(s_exit, delta);
+  vec4 b = chord_bernstein(v_s0, v_s1, v_s2, v_s3, v_s4, l_in - ext * delta, l_in + (s_exit + ext) * delta);
   if (all(greaterThan(b, vec4(0.0))) || all(lessThan(b, vec4(0.0)))) {
     discard;
   }
