@@ -1,8 +1,8 @@
 /* Vertex stage = the seed's geometry stage (brief §2.2; CPU twin: core/projection.py).
  *
  * Receives: the vertex attribute `corner_id` = 8 m + slot (m = the tetrahedron's
- * position in the `tets` texture; slot 0 = the centre corner, 1..4 = the silhouette
- * ring; an index buffer makes the four triangles (0 1 2) (0 2 3) (0 3 4) (0 4 1), so
+ * position in the draw order, texture `order`; slot 0 = the centre corner, 1..4 = the
+ * silhouette ring; an index buffer makes the four triangles (0 1 2) (0 2 3) (0 3 4) (0 4 1), so
  * the vertex stage runs 5 times per tetrahedron, not 12, in one draw without
  * instancing); the textures and `mvp` of tetra_common.glsl.
  * Every invocation projects its tetrahedron's four vertices, classifies the projection
