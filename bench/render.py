@@ -1,11 +1,12 @@
 """Benchmark of the GPU ray caster (not a test): milliseconds per frame.
 
-    .venv/bin/python bench/render.py [--big] [--frames 7] [--sizes 512 1024] [--passes]
+    .venv/bin/python bench/render.py [--big] [--frames 7] [--sizes 512 1024 1920x1080] [--passes]
 
 For TetraQuads of about 10k, 100k (and with --big 1M) tets (a sphere quadric on a
 jittered Kuhn grid) and a bunny-like surface (plane quadrics fitted to the Stanford
 bunny's nearest surface points on a tet grid; skipped when ../shared/data is absent),
-times the shared draw function offscreen at each size against drawing a triangle mesh of
+times the shared draw function offscreen at each size (N for N², or WxH such as
+1920x1080 for a GPU run at full HD) against drawing a triangle mesh of
 the same surface (its extracted zero set, core.extract) with Blender's builtin
 SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass ray caster
 that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
@@ -88,6 +89,16 @@ def triangle_batch(tq, keep):
     return shader, batch, len(faces)
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'512' → (512, 512); '1920x1080' → (1920, 1080)."""
+    w, _, h = str(text).lower().partition("x")
+    return int(w), int(h or w)
+
+
+def size_label(size: tuple[int, int]) -> str:
+    return f"{size[0]}²" if size[0] == size[1] else f"{size[0]}×{size[1]}"
+
+
 def time_frames(fb, size, frames, draw_once):
     """Median milliseconds of ``frames`` frames (after two warm-up frames)."""
     return statistics.median(time_interleaved(fb, size, frames, [draw_once])[0])
@@ -104,7 +115,7 @@ def time_interleaved(fb, size, frames, draws):
         for k, draw_once in enumerate(draws):
             t0 = time.perf_counter()
             with fb.bind():
-                gpu.state.viewport_set(0, 0, size, size)
+                gpu.state.viewport_set(0, 0, *size)
                 fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
                 draw_once()
                 fb.read_color(0, 0, 1, 1, 4, 0, "FLOAT")
@@ -156,7 +167,7 @@ def pass_times(fb, size, frames, draw_once):
             tet_passes = iter(("root", "near"))
             t0 = time.perf_counter()
             with fb.bind():
-                gpu.state.viewport_set(0, 0, size, size)
+                gpu.state.viewport_set(0, 0, *size)
                 fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
                 draw_once()
                 sync()
@@ -172,7 +183,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--big", action="store_true", help="include the ~1M-tet case (slow on llvmpipe)")
     ap.add_argument("--frames", type=int, default=7)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
+    ap.add_argument("--sizes", type=parse_size, nargs="+", default=[(512, 512), (1024, 1024)],
+                    help="image sizes: N (square) or WxH, e.g. 1920x1080")
     ap.add_argument("--no-cull", action="store_true", help="also time uploading every tet (no surface culling)")
     ap.add_argument("--passes", action="store_true",
                     help="also print the time of each pass (root, resolve, composite; GPU drained between passes)")
@@ -215,7 +227,8 @@ def main(argv=None) -> None:
 
     header = f"{'case':<14}{'tets':>9}{'drawn':>8}{'tris':>8}{'B/tet':>7}{'upload ms':>10}"
     for s in args.sizes:
-        header += f"{f'TQ {s}² ms':>13}{f'mesh {s}² ms':>14}{'ratio':>7}"
+        w = 13 if s[0] == s[1] else 17
+        header += f"{f'TQ {size_label(s)} ms':>{w}}{f'mesh {size_label(s)} ms':>{w + 1}}{'ratio':>7}"
         if args.single_pass:
             header += f"{'1-pass ms':>11}{'ratio':>7}"
         if args.seed_root:
@@ -230,14 +243,14 @@ def main(argv=None) -> None:
             up_ms = 1000 * (time.perf_counter() - t0)
             keep = may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
             shader, tri_batch, n_tris = triangle_batch(tq, keep)
-            V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.75)
             settings = D.DisplaySettings()
             row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{data.bytes_per_tet:>7.1f}{up_ms:>10.0f}"
             for size in args.sizes:
-                target = D.OffscreenTarget(size, size)
+                target = D.OffscreenTarget(*size)
+                V, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
 
                 def draw_tq():
-                    D.draw([(data, np.eye(4), settings)], V, P, (size, size), to_framebuffer_space=False)
+                    D.draw([(data, np.eye(4), settings)], V, P, size, to_framebuffer_space=False)
 
                 def draw_mesh():
                     from mathutils import Matrix
@@ -272,16 +285,18 @@ def main(argv=None) -> None:
                     draws.append(draw_seed_root)
                 times = time_interleaved(target.framebuffer, size, args.frames, draws)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
-                row += f"{ms_tq:>13.1f}{ms_mesh:>14.1f}{ratio_median(times[0], times[1]):>7.2f}"
+                w = 13 if size[0] == size[1] else 17
+                row += f"{ms_tq:>{w}.1f}{ms_mesh:>{w + 1}.1f}{ratio_median(times[0], times[1]):>7.2f}"
                 for extra in times[2:]:
                     row += f"{statistics.median(extra):>11.1f}{ratio_median(extra, times[1]):>7.2f}"
             print(row, flush=True)
             if args.passes:
                 for size in args.sizes:
-                    target = D.OffscreenTarget(size, size)
+                    target = D.OffscreenTarget(*size)
+                    V, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
                     med = pass_times(target.framebuffer, size, args.frames,
-                                     lambda: D.draw([(data, np.eye(4), settings)], V, P, (size, size), to_framebuffer_space=False))
-                    print(f"#   {name} {size}² passes ms: " + "  ".join(f"{k} {v:.1f}" for k, v in med.items()), flush=True)
+                                     lambda: D.draw([(data, np.eye(4), settings)], V, P, size, to_framebuffer_space=False))
+                    print(f"#   {name} {size_label(size)} passes ms: " + "  ".join(f"{k} {v:.1f}" for k, v in med.items()), flush=True)
             data.free()
 
 
