@@ -346,24 +346,42 @@ def gradient_hull(
     return out
 
 
+def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(m, f): the faces met by one tetrahedron only, as tet index m and the index f of
+    the vertex opposite (face f of tet m leaves vertex f out).  Faces are grouped by
+    sorting their vertex triples, packed into one int64 when n³ < 2⁶³ (``int64_keys``
+    forces either way)."""
+    t = np.asarray(tets, dtype=np.int64)
+    faces = np.stack([np.delete(t, f, axis=1) for f in range(4)], axis=1)  # (M, 4, 3)
+    key = np.sort(faces, axis=2).reshape(-1, 3)
+    n = int(t.max()) + 1 if t.size else 1
+    if int64_keys if int64_keys is not None else n < 2_097_152:
+        code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
+        order = np.argsort(code, kind="stable")
+        same = code[order][1:] == code[order][:-1]  # a face met twice is interior
+    else:
+        order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+        same = (key[order][1:] == key[order][:-1]).all(axis=1)
+    shared = np.zeros(len(key), dtype=bool)
+    shared[1:] |= same
+    shared[:-1] |= same
+    once = np.empty(len(key), dtype=bool)
+    once[order] = ~shared
+    m, f = np.nonzero(once.reshape(len(t), 4))
+    return m, f
+
+
 def positive_on_boundary(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> bool:
     """True when C > 0 on every boundary face of the tet mesh (Bernstein coefficients of
     C restricted to each face, those without the opposite vertex, all > 0).  Then every
     ray from outside the mesh's box enters the domain with C > 0, and its first hit is
     where C falls through 0: tets where C only rises along the rays cannot hold it."""
     t = np.asarray(tets, dtype=np.int64)
-    opp = np.repeat(np.arange(4)[None], len(t), axis=0)  # face f of tet m: without vertex f
-    faces = np.stack([np.delete(t, f, axis=1) for f in range(4)], axis=1)  # (M, 4, 3)
-    key = np.sort(faces, axis=2).reshape(-1, 3)
-    n = int(t.max()) + 1 if t.size else 1
-    code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
-    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
-    once = (counts[inv] == 1).reshape(len(t), 4)
-    m, f = np.nonzero(once)
+    m, f = faces_met_once(t)
     if len(m) == 0:
         return True
     S = bernstein_coefficients(vertices, t[m], quadrics)  # (B, 4, 4, 4)
-    keep = np.arange(4)[None] != opp[m, f][:, None]  # (B, 4) indices on the face
+    keep = np.arange(4)[None] != f[:, None]  # (B, 4) indices on the face
     mask = keep[:, :, None, None] & keep[:, None, :, None] & keep[:, None, None, :]
     return bool(np.where(mask, S, np.inf).min() > 0.0)
 

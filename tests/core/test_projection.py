@@ -388,6 +388,19 @@ def test_gradient_hull_holds_the_gradient(rng):
             assert resid <= 1e-5 * np.linalg.norm(g[m, s])
 
 
+@pytest.mark.parametrize("int64_keys", [True, False])
+def test_faces_met_once_are_the_boundary(int64_keys, rng):
+    from tetraquads.core.tetrahedralize import boundary_faces
+
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 3, jitter=0.1, seed=1)
+    t = t[rng.permutation(len(t))]
+    m, f = pr.faces_met_once(t, int64_keys=int64_keys)
+    faces = np.sort(np.stack([np.delete(t[mm], ff) for mm, ff in zip(m, f)]), axis=1)
+    uniq, counts = boundary_faces(t)
+    np.testing.assert_array_equal(np.unique(faces, axis=0), uniq[counts == 1])
+    assert len(faces) == (counts == 1).sum() == 6 * 2 * 3 * 3  # 2 triangles per cell face
+
+
 def test_positive_on_boundary():
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=5, jitter=0.1)
     assert pr.positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
