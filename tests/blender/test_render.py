@@ -458,6 +458,17 @@ def test_early_depth_matches_the_single_pass(draw_module, general_tq, name, monk
     assert np.percentile(np.abs(rgba_1[both] - rgba_2[both]), 99) < 1e-3
 
 
+@pytest.mark.parametrize("name", ["front", "ortho", "inside_box"])
+def test_root_test_over_the_seed_triangles(draw_module, general_tq, name, monkeypatch):
+    """The root pass over the seed's projected triangles (draw.FACE_ROOT = False, the
+    benchmark's --seed-root) finds the same first hits as the CPU reference."""
+    monkeypatch.setattr(draw_module, "FACE_ROOT", False)
+    V, P = CAMERAS[name]()
+    _, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE)
+    ref = raycast(general_tq, V, P, SIZE, SIZE)
+    assert_matches(depth, ref.hit, ref.depth, f"seed root {name}")
+
+
 def test_draw_into_a_viewport_offset(draw_module, general_tq):
     """draw() into a sub-rectangle of the bound framebuffer: the composite reads its hit
     target at the viewport's offset."""
