@@ -9,7 +9,7 @@
  * (chord_widening: a root on a face shared by two tetrahedra is found by both,
  * whatever float32 says); its Bernstein coefficients come from blossoms
  * (tetra_bernstein.glsl): all of one sign, no root; otherwise the monotone-piece
- * bracketing of tetra_frag.glsl decides.
+ * bracketing of tetra_roots.glsl decides.
  * Emits: frag_color.r = the upload id where the chord has a root; discards elsewhere.
  */
 
