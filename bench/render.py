@@ -99,11 +99,6 @@ def size_label(size: tuple[int, int]) -> str:
     return f"{size[0]}²" if size[0] == size[1] else f"{size[0]}×{size[1]}"
 
 
-def time_frames(fb, size, frames, draw_once):
-    """Median milliseconds of ``frames`` frames (after two warm-up frames)."""
-    return statistics.median(time_interleaved(fb, size, frames, [draw_once])[0])
-
-
 def time_interleaved(fb, size, frames, draws):
     """Per-frame milliseconds of each of ``draws``, frames taken in turns (round r runs
     draws[0], draws[1], … once each), so slow spells of a noisy machine hit all of them

@@ -116,7 +116,7 @@ def pixel_rays(
     return p_near, p_far, d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def ray_direction_matrix(mvp: ArrayLike, inverse: ArrayLike | None = None) -> NDArray[np.float64]:
+def ray_direction_matrix(mvp: ArrayLike) -> NDArray[np.float64]:
     """3×3 R with R (x, y, 1) = the direction (into the scene, not normalised) of the ray
     through NDC (x, y), in the space ``mvp`` maps from.
 
@@ -124,10 +124,9 @@ def ray_direction_matrix(mvp: ArrayLike, inverse: ArrayLike | None = None) -> ND
     infinity (homogeneous w = 0) is affine in (x, y), so R holds exactly what a shader
     would otherwise get by subtracting the near- from the far-plane point, whose
     unprojection cancels in float32 (w = 1/far from terms of size 1/near).
-    Orthographic views: every column but the last is zero.  ``inverse``: inv(mvp) when
-    the caller has it.
+    Orthographic views: every column but the last is zero.
     """
-    inv = np.linalg.inv(np.asarray(mvp, dtype=np.float64)) if inverse is None else np.asarray(inverse, dtype=np.float64)
+    inv = np.linalg.inv(np.asarray(mvp, dtype=np.float64))
     w_z = inv[3, 2]
     if abs(w_z) <= 1e-12 * max(np.abs(inv[3]).max(), 1e-300):  # orthographic: w does not depend on z
         R = np.zeros((3, 3))

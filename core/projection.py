@@ -358,10 +358,12 @@ def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDA
     if int64_keys if int64_keys is not None else n < 2_097_152:
         code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
         order = np.argsort(code, kind="stable")
-        same = code[order][1:] == code[order][:-1]  # a face met twice is interior
+        ranked = code[order]
+        same = ranked[1:] == ranked[:-1]  # a face met twice is interior
     else:
         order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
-        same = (key[order][1:] == key[order][:-1]).all(axis=1)
+        ranked = key[order]
+        same = (ranked[1:] == ranked[:-1]).all(axis=1)
     shared = np.zeros(len(key), dtype=bool)
     shared[1:] |= same
     shared[:-1] |= same
@@ -411,5 +413,6 @@ def facing_away(
         d = np.broadcast_to(e[:3] / np.linalg.norm(e[:3]), c.shape)
         inside = np.zeros(len(c), dtype=bool)
         sin_phi = np.zeros(len(c))
-    cos_b = np.einsum("mkd,md->mk", np.asarray(hull, dtype=np.float64), d).min(axis=1)
+    hull = np.asarray(hull)
+    cos_b = np.einsum("mkd,md->mk", hull, d.astype(hull.dtype)).min(axis=1)
     return ~inside & (cos_b > sin_phi + 1e-3)

@@ -98,23 +98,6 @@ def _mathutils(m: NDArray[np.float64]):
     return Matrix(m.tolist())
 
 
-_inverses: dict[bytes, NDArray[np.float64]] = {}
-
-
-def _inverse(m: NDArray) -> NDArray[np.float64]:
-    """np.linalg.inv of a view-dependent matrix, remembered for the few latest (a frame
-    asks for the same inverses several times)."""
-    m = np.ascontiguousarray(m, dtype=np.float64)
-    key = m.tobytes() + bytes(m.shape)
-    inv = _inverses.get(key)
-    if inv is None:
-        if len(_inverses) >= 32:
-            _inverses.clear()
-        inv = _inverses[key] = np.linalg.inv(m)
-        inv.flags.writeable = False  # shared: callers read it only
-    return inv
-
-
 def _pack_params(
     model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
     perspective: bool, debug: bool = False,
@@ -122,7 +105,7 @@ def _pack_params(
     """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major);
     ``eye`` = :func:`eye_point`, ``ray_dir`` = core.camera.ray_direction_matrix."""
     normal = np.eye(4)
-    normal[:3, :3] = _inverse(model_view)[:3, :3].T
+    normal[:3, :3] = np.linalg.inv(model_view[:3, :3]).T
     shading = program.SHADING_IDS["DEBUG" if debug else settings.shading if settings.shading in SHADINGS else "PHONG"]
     mode = np.array(
         [shading, program.NORMAL_IDS.get(settings.normal_mode, 0), max(int(settings.bisection_iterations), 0),
@@ -131,12 +114,12 @@ def _pack_params(
     )
     flags = np.array([int(to_fb), int(perspective), 0, 0], dtype=np.int32)
     floats = np.concatenate([
-        model_view.T.ravel(), _inverse(mvp).T.ravel(), normal.T.ravel(),
+        model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
     eye = eye_point(model_view, perspective).astype(np.float32)
     ray_dir = np.eye(4)
-    ray_dir[:3, :3] = ray_direction_matrix(mvp, inverse=_inverse(mvp))
+    ray_dir[:3, :3] = ray_direction_matrix(mvp)
     out = np.concatenate([floats, mode.view(np.float32), flags.view(np.float32), eye, ray_dir.T.ravel().astype(np.float32)])
     assert out.size == program.PARAMS_FLOATS
     return out
@@ -144,7 +127,7 @@ def _pack_params(
 
 def object_eye(model_view: NDArray, perspective: bool) -> NDArray[np.float64]:
     """Object-space eye (x, y, z, 1), or for orthographic views the ray direction (d, 0)."""
-    inv_mv = _inverse(model_view)
+    inv_mv = np.linalg.inv(model_view)
     return inv_mv[:, 3].copy() if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
 
 
@@ -160,7 +143,7 @@ def mirrored(mvp: NDArray, model_view: NDArray, perspective: bool) -> bool:
     clockwise on the screen (a mirroring model matrix or projection): the root pass's
     back-face culling then flips its front-face rule.  Decided on a small triangle
     unprojected from a counter-clockwise window triangle."""
-    inv = _inverse(mvp)
+    inv = np.linalg.inv(mvp)
     pts = np.array([[0.0, 0.0, 0.0, 1.0], [0.1, 0.0, 0.0, 1.0], [0.0, 0.1, 0.0, 1.0]]) @ inv.T
     a, b, c = pts[:, :3] / pts[:, 3:]
     e = eye_point(model_view, perspective)
@@ -222,7 +205,7 @@ def draw(
             MV = V @ M
             MVP = P @ MV
             if FRONT_TO_BACK:
-                data.sort_for_view(_inverse(MV)[:3, :3] @ np.array([0.0, 0.0, -1.0]))
+                data.sort_for_view(np.linalg.inv(MV[:3, :3]) @ np.array([0.0, 0.0, -1.0]))
             near = crosses_near_plane(data.bounds, MVP)
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"

@@ -101,9 +101,8 @@ class GPUTetraQuad:
         self._edges_src = (vertices[used], local)
         self._local = local
         self._centroids = vertices[tets].mean(axis=1) if len(tets) else np.zeros((0, 3))
-        self._keep_ids = np.flatnonzero(keep)
-        self.uploaded_ids = self._keep_ids
-        self.tet_ids = self._keep_ids
+        self.uploaded_ids = np.flatnonzero(keep)
+        self.tet_ids = self.uploaded_ids
         self._bucket = None
         #: bounding box of the uploaded vertices (local frame)
         self.bounds = (vertices[used].min(axis=0), vertices[used].max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
@@ -153,7 +152,7 @@ class GPUTetraQuad:
     def _upload_order(self, order: NDArray[np.int64]) -> None:
         texture, _ = _texture(order.astype(np.float32))
         self.order = texture
-        self.tet_ids = self._keep_ids[order]
+        self.tet_ids = self.uploaded_ids[order]
 
     def cull_for_eye(self, eye: NDArray[np.float64] | None) -> int:
         """Move the tets facing away from ``eye`` (object space (x, y, z, 1), or the ray

@@ -42,20 +42,19 @@ vec4 widen_chord(vec4 F)
 }
 #endif
 
-/* Vertices and inverse edge matrix (rows: ∇λ_1..3) of tetrahedron `id`. */
-void fetch_tet_geometry(int id, out vec3 V[4], out mat3 Einv)
+/* Vertices and inverse edge matrix (rows: ∇λ_1..3) of the tetrahedron with vertex
+ * indices `vid`. */
+void fetch_tet_geometry(ivec4 vid, out vec3 V[4], out mat3 Einv)
 {
-  ivec4 vid = fetch_tet(id);
   for (int i = 0; i < 4; i++) {
     V[i] = fetch_position(vid[i]);
   }
   Einv = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]));
 }
 
-/* The packed quadrics (tetra_common.glsl fetch_quadric) of tetrahedron `id`'s vertices. */
-void fetch_tet_quadrics(int id, out vec4 K0[4], out vec4 K1[4], out vec2 K2[4])
+/* The packed quadrics (tetra_common.glsl fetch_quadric) of vertices `vid`. */
+void fetch_tet_quadrics(ivec4 vid, out vec4 K0[4], out vec4 K1[4], out vec2 K2[4])
 {
-  ivec4 vid = fetch_tet(id);
   for (int i = 0; i < 4; i++) {
     fetch_quadric(vid[i], K0[i], K1[i], K2[i]);
   }
@@ -175,7 +174,8 @@ void main()
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
   vec3 r0 = h0.xyz / h0.w;
   vec3 dir = normalize(mat3(params.ray_dir) * vec3(ndc, 1.0));
-  fetch_tet_geometry(m, V, Einv);
+  ivec4 vid = fetch_tet(m);
+  fetch_tet_geometry(vid, V, Einv);
   float s_near = dot(V[0] - r0, dir);
   vec3 o = r0 + s_near * dir;
   vec4 l0 = barycentric(o, V[0], Einv);
@@ -303,7 +303,7 @@ void main()
 #    else
     vec4 K0[4], K1[4];
     vec2 K2[4];
-    fetch_tet_quadrics(m, K0, K1, K2);
+    fetch_tet_quadrics(vid, K0, K1, K2);
     vec3 grad = 2.0 * (blend_quadric(l_hit, K0, K1, K2) * ph).xyz;
 #    endif
 #  else
