@@ -131,7 +131,6 @@ def pass_times(fb, size, frames, draw_once):
     import gpu
 
     from tetraquads.shaders import draw as D
-    from tetraquads.shaders import program
 
     def sync():
         gpu.state.active_framebuffer_get().read_color(0, 0, 1, 1, 4, 0, "FLOAT")
@@ -147,15 +146,9 @@ def pass_times(fb, size, frames, draw_once):
         acc.setdefault(name, []).append(1000.0 * (time.perf_counter() - t0))
         return out
 
-    fullscreen = program.fullscreen_batch()
-
-    class Timed:
-        def draw(self, shader):
-            return timed(next(names), fullscreen.draw, shader)
-
-    orig_tets, orig_fs = D._draw_tets, program.fullscreen_batch
+    orig_tets, orig_cover = D._draw_tets, D._draw_cover
     D._draw_tets = lambda *a, **k: timed(next(tet_passes), orig_tets, *a, **k)
-    program.fullscreen_batch = lambda: Timed()
+    D._draw_cover = lambda *a, **k: timed(next(names), orig_cover, *a, **k)
     try:
         for i in range(frames + 2):
             names = iter(("resolve", "composite"))
@@ -168,7 +161,7 @@ def pass_times(fb, size, frames, draw_once):
                 sync()
             acc.setdefault("frame", []).append(1000.0 * (time.perf_counter() - t0))
     finally:
-        D._draw_tets, program.fullscreen_batch = orig_tets, orig_fs
+        D._draw_tets, D._draw_cover = orig_tets, orig_cover
     med = {k: statistics.median(v[2:]) for k, v in acc.items()}
     med["rest"] = med["frame"] - sum(v for k, v in med.items() if k != "frame")
     return med

@@ -278,20 +278,23 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("bernstein", data.bernstein)
 
 
-def screen_rect(bounds: tuple[NDArray, NDArray], mvp: NDArray, width: int, height: int) -> tuple[float, ...]:
-    """NDC rectangle (x0, y0, x1, y1) holding the projection of the box (object space),
-    one pixel of margin, clamped to the viewport; the whole viewport when the box
-    crosses the near plane."""
-    if crosses_near_plane(bounds, mvp):
-        return (-1.0, -1.0, 1.0, 1.0)
-    lo, hi = bounds
-    corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
-    clip = corners @ mvp.T
-    xy = clip[:, :2] / clip[:, 3:]
-    pad = np.array([2.0 / max(width, 1), 2.0 / max(height, 1)])
-    a = np.clip(xy.min(axis=0) - pad, -1.0, 1.0)
-    b = np.clip(xy.max(axis=0) + pad, -1.0, 1.0)
-    return (float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+def _draw_cover(shader, data: GPUTetraQuad, MVP: NDArray, near: bool) -> None:
+    """Draw the cover of the screen passes with the bound ``shader``: the data's convex
+    hull (core.projection.covering_hull) with its back faces culled (with the eye
+    outside a convex mesh, either side tiles its projection once), or, when the object
+    crosses the near plane (the eye may be inside the hull), a quad over the whole
+    viewport, unprojected to object space (homogeneous) through this frame's MVP."""
+    import gpu
+
+    if near:
+        ndc = np.array([[x, y, 0.0, 1.0] for x, y in program.SCREEN_QUAD_NDC])
+        program.cover_batch(ndc @ np.linalg.inv(MVP).T).draw(shader)
+        return
+    gpu.state.face_culling_set("BACK")
+    try:
+        data.cover.draw(shader)
+    finally:
+        gpu.state.face_culling_set("NONE")
 
 
 def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
@@ -307,7 +310,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        (:meth:`GPUTetraQuad.cull_for_eye`) when every ray enters the domain with C > 0
        (C > 0 on the mesh boundary, the near plane misses the box): there C only rises
        along the rays, so their roots are never first hits.
-    2. RESOLVE: one pass over the object's screen rectangle at the far plane, depth
+    2. RESOLVE: one pass over the object's cover (:func:`_draw_cover`) at the far plane, depth
        test GREATER (pixels without a tet are rejected before shading): the pixel's ray
        clipped by that tet, the root and the shading; colour and hit depth (or "no
        hit") go to the colour target.  Each pixel is solved once, with no second vertex
@@ -316,7 +319,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        the near variant with gl_FragDepth and depth test LESS_EQUAL; its hits are
        either in front of the entry depth of pass 1's tet (and win) or behind its exit
        (and lose).
-    4. composite: a pass over the same rectangle writes colour and gl_FragDepth of the
+    4. composite: a pass over the same cover writes colour and gl_FragDepth of the
        hits into the bound framebuffer, depth-tested against the scene (where the
        target was not cleared, only pixels the root pass kept count).
     """
@@ -350,12 +353,10 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
             target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
         gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
-        rect = screen_rect(data.bounds, MVP, w, h)
         shader = program.resolve_shader(shading, exact)
         _bind_tet_shader(shader, data, MVP, ubo)
-        shader.uniform_float("rect", rect)
         shader.uniform_sampler("ids", target.ids)
-        program.fullscreen_batch().draw(shader)
+        _draw_cover(shader, data, MVP, near)
         if near:
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
@@ -365,13 +366,13 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     gpu.state.depth_mask_set(True)
     shader = program.composite_shader(to_fb)
     shader.bind()
-    shader.uniform_float("rect", rect)
+    shader.uniform_float("mvp", _mathutils(MVP))
     shader.uniform_float("offset", (float(viewport[0]), float(viewport[1])))
     shader.uniform_float("alpha", float(np.asarray(settings.color, dtype=np.float64).ravel()[3]))
     shader.uniform_sampler("hits", target.color)
     shader.uniform_sampler("ids", target.ids)
     shader.uniform_int("check_ids", 0 if near else 1)
-    program.fullscreen_batch().draw(shader)
+    _draw_cover(shader, data, MVP, near)
 
 
 def _draw_wireframe(wire, P: NDArray, to_fb: bool) -> None:

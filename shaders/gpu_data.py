@@ -10,6 +10,8 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
 - ``bernstein``: five texels per drawn tetrahedron, the 20 entries of C's Bernstein
   form over it (core.projection.packed_bernstein), upload order 80 bytes / tet
 - ``order`` (R32F): the current draw order, upload ids           4 bytes / tet
+- ``cover``: a batch of the convex hull around the uploaded vertices (a few hundred
+  triangles), the geometry of the screen passes (shaders/draw.py)
 
 Re-sorting for a new view re-uploads ``order`` only.
 
@@ -33,12 +35,17 @@ from numpy.typing import NDArray
 from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
-from ..core.projection import facing_away, gradient_hull, may_contain_surface, packed_bernstein, positive_on_boundary
+from ..core.projection import (
+    covering_hull, facing_away, gradient_hull, may_contain_surface, packed_bernstein, positive_on_boundary,
+)
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
 TEXTURE_WIDTH_LOG2 = 10
 TEXTURE_WIDTH = 1 << TEXTURE_WIDTH_LOG2
+#: Margin of the cover (core.projection.covering_hull) around the uploaded vertices,
+#: relative to the largest side of their box.
+COVER_MARGIN = 1e-4
 #: Largest vertex count whose indices survive the float storage exactly.
 MAX_VERTICES = 1 << 24
 
@@ -109,7 +116,7 @@ class GPUTetraQuad:
         self._edges = None
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
-        self.positions = self.quadrics = self.tets = self.bernstein = self.order = None
+        self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
         self.cull_ok = False
         self._order = np.arange(self.n_drawn)
         self._view_key = None
@@ -128,9 +135,17 @@ class GPUTetraQuad:
         #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
         #: drawn tet the hull of ∇C and the bounding sphere (CPU side)
         self.cull_ok = positive_on_boundary(vertices, tq.tets, quadrics)
+        #: the cover of the screen passes (shaders/draw.py): a convex mesh around the
+        #: uploaded vertices, a hair outside them (far above float32 rounding)
+        lo, hi = self.bounds
+        cover_v, cover_f = covering_hull(vertices[used], COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
+        from .program import cover_batch
+
+        self.cover = cover_batch(cover_v, cover_f)
+        self._cover_bytes = 16 * len(cover_v) + 12 * len(cover_f)
         self._hull = gradient_hull(vertices, tets, quadrics)
         self._radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
-        self.nbytes = b0 + b1 + b2 + b3 + b4
+        self.nbytes = b0 + b1 + b2 + b3 + b4 + self._cover_bytes
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
         """Order the drawn tets front to back along ``forward`` (object-space viewing
@@ -199,7 +214,7 @@ class GPUTetraQuad:
 
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
-        self.positions = self.quadrics = self.tets = self.bernstein = self.order = None
+        self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
         self._edges = self._ubo = None
         self.nbytes = 0
         self.n_drawn = 0

@@ -27,8 +27,9 @@ Programs:
 - :func:`root_shader` — the early-depth scheme's root pass over the tets' own faces
   (tetra_root_vert.glsl, tetra_root_frag.glsl): smooth λ (4 floats), flat λ of the eye,
   the 20 Bernstein entries and the id (25 floats).
-- :func:`resolve_shader` (full screen: the pixel's ray clipped by the tet the root pass
-  kept) and :func:`composite_shader` (hits → the bound framebuffer).
+- :func:`resolve_shader` (over the object's cover: the pixel's ray clipped by the tet
+  the root pass kept) and :func:`composite_shader` (hits → the bound framebuffer), both
+  drawing a :func:`cover_batch`.
 
 The shader is built on first use and cached (never at import or register time).
 """
@@ -262,7 +263,7 @@ def composite_shader(to_framebuffer: bool = False):
         import gpu
 
         info = gpu.types.GPUShaderCreateInfo()
-        info.push_constant("VEC4", "rect")
+        info.push_constant("MAT4", "mvp")
         info.push_constant("VEC2", "offset")
         info.push_constant("FLOAT", "alpha")
         info.push_constant("BOOL", "srgbTarget")
@@ -272,7 +273,7 @@ def composite_shader(to_framebuffer: bool = False):
         info.define("TO_FRAMEBUFFER", "1" if to_framebuffer else "0")
         info.define("RESOLVE_PASS", "0")
         info.define("FULLSCREEN_Z", "0.0")
-        info.vertex_in(0, "VEC2", "pos")
+        info.vertex_in(0, "VEC4", "pos")
         info.fragment_out(0, "VEC4", "frag_color")
         info.depth_write("ANY")
         src = glsl_source("tetra_composite.glsl")
@@ -308,7 +309,6 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
 
         info = gpu.types.GPUShaderCreateInfo()
         _declare_data(info)
-        info.push_constant("VEC4", "rect")
         info.sampler(len(DATA_SAMPLERS), "FLOAT_2D", "ids")
         info.define("SHADING", str(SHADING_IDS[shading]))
         info.define("EXACT_NORMAL", "1" if exact_normal else "0")
@@ -322,7 +322,7 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
         info.define("TO_TARGET", "1")
         info.define("WRITE_DEPTH", "0")
         info.define("FULLSCREEN_Z", "0.9999999")
-        info.vertex_in(0, "VEC2", "pos")
+        info.vertex_in(0, "VEC4", "pos")
         info.fragment_out(0, "VEC4", "frag_color")
         info.vertex_source("#define COMPOSITE_VERTEX\n" + glsl_source("tetra_composite.glsl"))
         info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"))
@@ -331,20 +331,28 @@ def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
     return shader
 
 
-def fullscreen_batch():
-    """Two triangles over the unit square (attribute pos); the full-screen programs map it
-    onto their push constant ``rect`` (NDC x0 y0 x1 y1: the object's screen rectangle)."""
-    batch = _cache.get("fullscreen")
-    if batch is None:
-        import gpu
+def cover_batch(vertices, triangles=None):
+    """GPUBatch of a cover of the screen passes (tetra_composite.glsl): attribute ``pos``
+    = homogeneous object-space points (K, 4) (or (K, 3), w = 1), indexed ``triangles``
+    (F, 3), or two triangles over four points in order when ``triangles`` is None."""
+    import numpy as np
+    import gpu
 
-        fmt = gpu.types.GPUVertFormat()
-        fmt.attr_add(id="pos", comp_type="F32", len=2, fetch_mode="FLOAT")
-        vbo = gpu.types.GPUVertBuf(fmt, 6)
-        vbo.attr_fill("pos", [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
-        batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
-        _cache["fullscreen"] = batch
-    return batch
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.shape[1] == 3:
+        v = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+    fmt = gpu.types.GPUVertFormat()
+    fmt.attr_add(id="pos", comp_type="F32", len=4, fetch_mode="FLOAT")
+    vbo = gpu.types.GPUVertBuf(fmt, len(v))
+    vbo.attr_fill("pos", v.astype(np.float32))
+    tris = np.array([[0, 1, 2], [0, 2, 3]]) if triangles is None else np.asarray(triangles)
+    ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=tris.astype(np.int32))
+    return gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
+
+
+#: A quad beyond the viewport's edges in NDC (x, y; z = 0): the cover of the screen
+#: passes when the object crosses the near plane, unprojected per frame.
+SCREEN_QUAD_NDC = ((-2.0, -2.0), (2.0, -2.0), (2.0, 2.0), (-2.0, 2.0))
 
 
 def clear_cache() -> None:
