@@ -36,7 +36,7 @@ from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
-    covering_hull, facing_away, gradient_hull, may_contain_surface, packed_bernstein, positive_on_boundary,
+    covering_hull, facing_away, first_entries_positive, gradient_hull, may_contain_surface, packed_bernstein,
 )
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
@@ -132,9 +132,10 @@ class GPUTetraQuad:
         self.tets, b2 = _texture(local.astype(np.float32))
         self.bernstein, b3 = _texture(packed_bernstein(vertices, tets, quadrics).reshape(-1, 4))
         self.order, b4 = _texture(np.arange(self.n_drawn, dtype=np.float32))
-        #: back-facing culling (shaders/draw.py): C > 0 on the mesh boundary, and per
-        #: drawn tet the hull of ∇C and the bounding sphere (CPU side)
-        self.cull_ok = positive_on_boundary(vertices, tq.tets, quadrics)
+        #: back-facing culling (shaders/draw.py): rays enter the domain with C > 0
+        #: (core.projection.first_entries_positive), and per drawn tet the hull of ∇C
+        #: and the bounding sphere (CPU side)
+        self.cull_ok = first_entries_positive(vertices, tq.tets, quadrics)
         #: the cover of the screen passes (shaders/draw.py): a convex mesh around the
         #: uploaded vertices, a hair outside them (far above float32 rounding)
         lo, hi = self.bounds

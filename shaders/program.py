@@ -38,6 +38,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..core.projection import TET_FACES_OUTWARD
+
 _HERE = Path(__file__).resolve().parent
 
 #: std140 layout of the uniform buffer; the Python side packs the same order
@@ -230,7 +232,7 @@ def corner_batch(n_tets: int):
 
 #: The four faces of a tetrahedron over its corners 0..3, wound outward for a
 #: positively oriented tetrahedron (counter-clockwise seen from outside).
-TET_FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))
+TET_FACES = TET_FACES_OUTWARD
 
 
 def face_batch(n_tets: int):

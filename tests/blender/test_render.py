@@ -515,6 +515,33 @@ def test_backface_culling_changes_nothing(draw_module, general_tq, name, monkeyp
     assert_matches(depth_2, ref.hit, ref.depth, name)
 
 
+@pytest.mark.parametrize("name", ["front", "below", "ortho"])
+def test_backface_culling_on_a_band(draw_module, name, monkeypatch):
+    """A band of tets around a closed surface (C < 0 on its inner boundary, as the
+    build's bands): rays enter with C > 0 before their first root, so the culling
+    applies (core.projection.first_entries_positive) and changes nothing."""
+    from tetraquads.shaders.gpu_data import upload
+
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 10, jitter=0.15, seed=5)
+    r = np.linalg.norm(v[t].mean(axis=1), axis=1)
+    t = t[(r > 0.35) & (r < 0.95)]
+    used, local = np.unique(t, return_inverse=True)
+    band = TetraQuad(v[used], local.reshape(t.shape), np.broadcast_to(q.sphere((0.03, 0, -0.02), 0.66), (len(used), 4, 4)).copy())
+    data = upload(band)
+    assert data.cull_ok
+    V, P = CAMERAS[name]()
+    s = draw_module.DisplaySettings(shading="NORMAL")
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
+    rgba_1, depth_1 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, SIZE, SIZE)
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
+    rgba_2, depth_2 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, SIZE, SIZE)
+    assert data.n_front < 0.75 * data.n_drawn  # the culling is live
+    np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
+    np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
+    ref = raycast(band, V, P, SIZE, SIZE)
+    assert_matches(depth_2, ref.hit, ref.depth, f"band {name}")
+
+
 def test_backface_culling_is_guarded(draw_module):
     """C < 0 outside (the first hits are where C rises through 0): culling those tets
     would show the sphere's far side, so the upload refuses it; forced on, it does."""

@@ -460,3 +460,69 @@ def test_covering_hull_holds_every_point_with_its_margin(shape, rng):
     # not looser than the margin: every hull vertex within margin·√3 of a point's cube
     nearest = np.abs(v[:, None, :] - pts[None]).max(axis=2).min(axis=1)
     assert nearest.max() <= margin * (1 + 1e-9)
+
+
+def _selected(v, t, keep, Q):
+    """The TetraQuad of the tets ``keep`` of a grid (vertices renumbered)."""
+    t = t[keep]
+    used, local = np.unique(t, return_inverse=True)
+    return TetraQuad(v[used], local.reshape(t.shape), Q[used])
+
+
+def _constant_field(n_vertices, value):
+    """Per-vertex quadrics with only the constant term: C = Σ λ_i value_i."""
+    Q = np.zeros((n_vertices, 4, 4))
+    Q[:, 3, 3] = value
+    return Q
+
+
+def test_first_entries_positive_accepts_a_band_around_a_closed_surface():
+    """A band of tets around a sphere: C > 0 on its outer boundary, C < 0 on its inner one
+    (reached only after crossing the surface): accepted, although C is not positive on
+    the whole boundary; negated (C < 0 outside) or cut open, refused."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 14, jitter=0.15, seed=3)
+    r = np.linalg.norm(v[t].mean(axis=1), axis=1)
+    band = (r > 0.4) & (r < 0.95)
+    Q = np.broadcast_to(q.sphere((0.02, -0.01, 0.03), 0.7), (len(v), 4, 4)).copy()
+    tq = _selected(v, t, band, Q)
+    faces, sign = pr.boundary_face_signs(tq.vertices, tq.tets, tq.quadrics)
+    assert (sign > 0).any() and (sign < 0).any() and not (sign == 0).any()
+    assert not pr.positive_on_boundary(tq.vertices, tq.tets, tq.quadrics)
+    assert pr.first_entries_positive(tq.vertices, tq.tets, tq.quadrics)
+    assert not pr.first_entries_positive(tq.vertices, tq.tets, -tq.quadrics)
+    cut = _selected(v, t, band & (v[t].mean(axis=1)[:, 2] > 0.1), Q)  # the surface leaves the band
+    assert not pr.first_entries_positive(cut.vertices, cut.tets, cut.quadrics)
+    # the whole grid: one positive component, like positive_on_boundary
+    full = _selected(v, t, np.ones(len(t), bool), Q)
+    assert pr.positive_on_boundary(full.vertices, full.tets, full.quadrics)
+    assert pr.first_entries_positive(full.vertices, full.tets, full.quadrics)
+
+
+def test_first_entries_positive_reads_the_nesting_of_the_boundary():
+    """Piecewise-linear fields from per-vertex constants on a block with a cavity: the
+    cavity's boundary may be negative (a ray reaches it only through C = 0) but a
+    separate block with C < 0 on its boundary is met first by some rays: refused."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 8, jitter=0.0)
+    c = v[t].mean(axis=1)
+    cavity = (np.abs(c) < 0.5).all(axis=1)
+    value = np.where((np.abs(v) < 0.51).all(axis=1), -1.0, 1.0)  # −1 on the cavity's wall
+    block = _selected(v, t, ~cavity, _constant_field(len(v), value))
+    faces, sign = pr.boundary_face_signs(block.vertices, block.tets, block.quadrics)
+    assert set(sign.tolist()) == {-1, 1}
+    assert pr.first_entries_positive(block.vertices, block.tets, block.quadrics)
+    # all +1: the cavity's wall positive too, fine
+    plus = _selected(v, t, ~cavity, _constant_field(len(v), np.ones(len(v))))
+    assert pr.first_entries_positive(plus.vertices, plus.tets, plus.quadrics)
+    # the wall negative, the outside negative too: refused
+    minus = _selected(v, t, ~cavity, _constant_field(len(v), -np.ones(len(v))))
+    assert not pr.first_entries_positive(minus.vertices, minus.tets, minus.quadrics)
+    # a second, separate block beside the first with C = −1 on its boundary: refused
+    v2, t2 = tet_grid((1.5, -1, -1), (2.5, 1, 1), 3, jitter=0.0)
+    both = TetraQuad(
+        np.concatenate([block.vertices, v2]), np.concatenate([block.tets, t2 + len(block.vertices)]),
+        np.concatenate([block.quadrics, _constant_field(len(v2), -np.ones(len(v2)))]),
+    )
+    assert not pr.first_entries_positive(both.vertices, both.tets, both.quadrics)
+    # ... and accepted with C = +1 there
+    both.quadrics[len(block.vertices):, 3, 3] = 1.0
+    assert pr.first_entries_positive(both.vertices, both.tets, both.quadrics)
