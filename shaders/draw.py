@@ -6,19 +6,20 @@ model matrix, its display settings) into the currently bound framebuffer, depth-
 ``render_offscreen`` wraps it in a float colour + DEPTH_COMPONENT32F framebuffer and reads
 back straight-alpha RGBA and window depth (row 0 = top, like core.camera's images).
 
-Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs every
-instruction of the fragment shader for every fragment it shades — discards, ifs and
-loops do not skip work — but it skips whole blocks that fail an early depth test, which
-it only does for shaders that do not write gl_FragDepth; and it pays per triangle for
-every varying.  A band of tetrahedra has ~20 layers per covered pixel.  Hence the
+Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs the straight-line
+code of the fragment shader for every fragment it shades — a discard or an if skips
+nothing, even when a whole block of pixels takes it; only a loop stops once no pixel of
+the block is still in it — but it skips whole blocks that fail an early depth test,
+which it only does for shaders that do not write gl_FragDepth; and it pays per triangle
+for every varying.  A band of tetrahedra has ~20 layers per covered pixel.  Hence the
 early-depth scheme (:func:`_draw_early_depth`): a short root-test pass without
 gl_FragDepth over the tetrahedra's own faces (back faces culled by the rasteriser: the
 front faces of a convex cell tile its projection once, so there is no per-view
 classification, 4 vertex invocations per tet and 4 smooth varyings) keeps, per pixel,
 the nearest tet whose chord has a root (tets are disjoint along a ray, so it holds the
 first hit), testing the chord on the tet's Bernstein form of C (20 numbers per tet,
-gpu_data); tets facing away are culled there, and one full-screen pass solves each
-covered pixel once.  Also the compile-time shader variants, the exact Bernstein culling
+gpu_data); tets facing away are culled there, and one pass over the object's convex
+cover solves each covered pixel once.  Also the compile-time shader variants, the exact Bernstein culling
 of tets that cannot hold the surface, and the near-plane pass only when the object's
 box crosses the near plane.  The seed's projected-tetrahedra vertex stage
 (tetra_vert.glsl, its CPU twin core/projection.py) draws the single-pass path

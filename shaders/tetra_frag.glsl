@@ -248,9 +248,10 @@ void main()
 #  endif
 #endif
   /* Bernstein coefficients of F on [0, 1]: all of one sign -> no root (most fragments).
-   * GPUs skip the rest for such pixels.  llvmpipe (Mesa 22.3, measured) runs every
-   * instruction for every fragment, discards, ifs and loops included, so on it the
-   * cost is the shader's length times the fragments: keep the shader short. */
+   * GPUs skip the rest for such pixels.  llvmpipe (Mesa 22.3, measured) runs the
+   * straight-line code for every fragment, discards and ifs included (loops stop once
+   * no pixel of a block is left in them), so on it the cost is the shader's length
+   * times the fragments: keep the shader short. */
   vec4 Bz = vec4(F.x, F.x + F.y / 3.0, F.x + (2.0 * F.y + F.z) / 3.0, F.x + F.y + F.z + F.w);
   bool live = !(all(greaterThan(Bz, vec4(0.0))) || all(lessThan(Bz, vec4(0.0))));
   float lo = 0.0, hi = 1.0;
