@@ -53,6 +53,14 @@ BACKFACE_CULLING = True
 #: (program.root_shader); False: over the seed's projected triangles.
 FACE_ROOT = True
 NORMAL_MODES = ("GRADIENT", "BLENDED")
+#: On a software rasteriser (llvmpipe: vertex work and triangle setup on the calling
+#: thread, rasterisation on worker threads), the root pass of at least
+#: SPLIT_ROOT_MIN_TETS tets is drawn in ROOT_PASS_PARTS parts with a flush between them,
+#: so the workers rasterise the first part while the second is set up (measured: 3-9 %
+#: off the frame on 25k-32k drawn tets, nothing on 7k; images bit for bit the same).
+#: GPUs get one draw (a framebuffer switch would break their render pass).
+ROOT_PASS_PARTS = 2
+SPLIT_ROOT_MIN_TETS = 10_000
 
 
 @dataclass
@@ -231,11 +239,47 @@ def draw(
         gpu.state.blend_set(blend)
 
 
-def _draw_tets(data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None, per_tet: int = 12) -> None:
-    if (data.n_drawn if count is None else count) <= 0:
+def _draw_tets(
+    data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None, per_tet: int = 12, parts: int = 1
+) -> None:
+    """Draw the first ``count`` tets of the draw order (all by default) with ``shader``,
+    in ``parts`` consecutive ranges with a flush of the queued work between them."""
+    n = data.n_drawn if count is None else count
+    if n <= 0:
         return  # (an element count of 0 would draw the whole batch)
-    _bind_tet_shader(shader, data, MVP, ubo)
-    batch.draw_range(shader, elem_start=0, elem_count=per_tet * (data.n_drawn if count is None else count))
+    ends = np.linspace(0, n, max(int(parts), 1) + 1).astype(int)
+    for i, (a, b) in enumerate(zip(ends[:-1], ends[1:])):
+        if i:
+            _flush()
+        _bind_tet_shader(shader, data, MVP, ubo)
+        batch.draw_range(shader, elem_start=per_tet * int(a), elem_count=per_tet * int(b - a))
+
+
+_flush_target: list = []
+
+
+def _flush() -> None:
+    """Hand the queued draws to the GPU (to llvmpipe's rasteriser threads) without
+    waiting: a clear of a 1×1 framebuffer, bound and unbound (the gpu module has no
+    flush of its own)."""
+    import gpu
+
+    if not _flush_target:
+        tex = gpu.types.GPUTexture((1, 1), format="R32F")
+        _flush_target.append((tex, gpu.types.GPUFrameBuffer(color_slots=(tex,))))
+    fb = _flush_target[0][1]
+    with fb.bind():
+        fb.clear(color=(0.0, 0.0, 0.0, 0.0))
+
+
+def _root_parts(n_root: int) -> int:
+    """ROOT_PASS_PARTS on a software OpenGL rasteriser for large root passes, else 1."""
+    import gpu
+
+    if n_root < SPLIT_ROOT_MIN_TETS:
+        return 1
+    software = gpu.platform.backend_type_get() == "OPENGL" and gpu.platform.device_type_get() == "SOFTWARE"
+    return ROOT_PASS_PARTS if software else 1
 
 
 _hit_targets: dict[tuple[int, int], "HitTarget"] = {}
@@ -342,7 +386,8 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
             gpu.state.face_culling_set("BACK")
             gpu.state.front_facing_set(mirrored(MVP, MV, perspective))
             try:
-                _draw_tets(data, MVP, ubo, program.root_shader(), program.face_batch(data.n_drawn), n_root, per_tet=12)
+                _draw_tets(data, MVP, ubo, program.root_shader(), program.face_batch(data.n_drawn), n_root, per_tet=12,
+                           parts=_root_parts(n_root))
             finally:
                 gpu.state.face_culling_set("NONE")
                 gpu.state.front_facing_set(False)

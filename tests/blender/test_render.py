@@ -469,6 +469,40 @@ def test_root_test_over_the_seed_triangles(draw_module, general_tq, name, monkey
     assert_matches(depth, ref.hit, ref.depth, f"seed root {name}")
 
 
+def test_root_pass_in_parts_draws_the_same(draw_module, general_tq, monkeypatch):
+    """The root pass split in parts with a flush between them (software rasterisers,
+    draw.ROOT_PASS_PARTS) gives the same image bit for bit, also into a viewport offset
+    in the bound framebuffer (the flush binds another framebuffer in between)."""
+    import gpu
+
+    from tetraquads.shaders.gpu_data import upload
+
+    V, P = CAMERAS["front"]()
+    data = upload(general_tq)
+    calls = []
+    flush = draw_module._flush
+    monkeypatch.setattr(draw_module, "_flush", lambda: (calls.append(1), flush()))
+
+    def render():
+        target = draw_module.OffscreenTarget(70, 60)
+        with target.framebuffer.bind():
+            target.framebuffer.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.viewport_set(9, 4, 48, 48)
+            draw_module.draw([(data, np.eye(4), draw_module.DisplaySettings())], V, P, (48, 48), to_framebuffer_space=False)
+        return target.read()
+
+    monkeypatch.setattr(draw_module, "SPLIT_ROOT_MIN_TETS", 10**9)
+    rgba_1, depth_1 = render()
+    assert not calls
+    monkeypatch.setattr(draw_module, "SPLIT_ROOT_MIN_TETS", 0)
+    monkeypatch.setattr(draw_module, "ROOT_PASS_PARTS", 3)
+    rgba_3, depth_3 = render()
+    assert len(calls) == (2 if gpu.platform.device_type_get() == "SOFTWARE" else 0)
+    assert (depth_1 < 1).sum() > 300
+    np.testing.assert_array_equal(depth_1, depth_3)
+    np.testing.assert_array_equal(rgba_1, rgba_3)
+
+
 def test_draw_into_a_viewport_offset(draw_module, general_tq):
     """draw() into a sub-rectangle of the bound framebuffer: the composite reads its hit
     target at the viewport's offset."""
