@@ -19,9 +19,9 @@ classification, 4 vertex invocations per tet and 4 smooth varyings) keeps, per p
 the nearest tet whose chord has a root (tets are disjoint along a ray, so it holds the
 first hit), testing the chord on the tet's Bernstein form of C (20 numbers per tet,
 gpu_data); tets facing away are culled there, and one pass over the object's convex
-cover solves each covered pixel once.  Also the compile-time shader variants, the exact Bernstein culling
-of tets that cannot hold the surface, and the near-plane pass only when the object's
-box crosses the near plane.  The seed's projected-tetrahedra vertex stage
+cover solves each covered pixel once.  Also the compile-time shader variants, the exact
+Bernstein culling of tets that cannot hold the surface, and the near-plane pass only
+when the object's box crosses the near plane.  The seed's projected-tetrahedra vertex stage
 (tetra_vert.glsl, its CPU twin core/projection.py) draws the single-pass path
 (``EARLY_DEPTH = False``), the near pass and the debug view; ``FACE_ROOT = False`` runs
 the root test over its triangles instead (bench/render.py ``--seed-root``).
@@ -56,7 +56,7 @@ NORMAL_MODES = ("GRADIENT", "BLENDED")
 #: On a software rasteriser (llvmpipe: vertex work and triangle setup on the calling
 #: thread, rasterisation on worker threads), the root pass of at least
 #: SPLIT_ROOT_MIN_TETS tets is drawn in ROOT_PASS_PARTS parts with a flush between them,
-#: so the workers rasterise the first part while the second is set up (measured: 3-9 %
+#: so the workers rasterise the first part while the second is set up (measured: 2-9 %
 #: off the frame on 25k-32k drawn tets, nothing on 7k; images bit for bit the same).
 #: GPUs get one draw (a framebuffer switch would break their render pass).
 ROOT_PASS_PARTS = 2
@@ -285,6 +285,13 @@ def _root_parts(n_root: int) -> int:
 _hit_targets: dict[tuple[int, int], "HitTarget"] = {}
 
 
+def release_targets() -> None:
+    """Drop the cached render targets (root-pass targets per viewport size, the flush
+    target); they are made again on the next draw."""
+    _hit_targets.clear()
+    _flush_target.clear()
+
+
 class HitTarget:
     """Targets of the early-depth scheme, the size of the viewport, reused across frames:
     ``ids`` (R32F, the tetrahedron of each pixel's first hit, −1 for none), ``hits``
@@ -353,12 +360,14 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        whose chord has a root.  Tets are disjoint along the ray, so that tet holds the
        first hit.  Tets facing away from the eye are not drawn here
        (:meth:`GPUTetraQuad.cull_for_eye`) when every ray enters the domain with C > 0
-       (C > 0 on the mesh boundary, the near plane misses the box): there C only rises
-       along the rays, so their roots are never first hits.
-    2. RESOLVE: one pass over the object's cover (:func:`_draw_cover`) at the far plane, depth
-       test GREATER (pixels without a tet are rejected before shading): the pixel's ray
-       clipped by that tet, the root and the shading; colour and hit depth (or "no
-       hit") go to the colour target.  Each pixel is solved once, with no second vertex
+       before its first root (core.projection.first_entries_positive, and the near
+       plane misses the box): there C only rises along the rays, so their roots are
+       never first hits.  Large root passes are drawn in parts on software rasterisers
+       (:data:`ROOT_PASS_PARTS`).
+    2. RESOLVE: one pass over the object's cover (:func:`_draw_cover`) at the far
+       plane, depth test GREATER (pixels without a tet are rejected before shading):
+       the pixel's ray clipped by that tet, the root and the shading; colour and hit
+       depth (or "no hit") go to the colour target.  Each pixel is solved once, with no second vertex
        stage.
     3. near plane (when the box crosses it): the colour target is cleared first, then
        the near variant with gl_FragDepth and depth test LESS_EQUAL; its hits are

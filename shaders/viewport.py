@@ -190,4 +190,8 @@ def unregister() -> None:
         while fn in lst:
             lst.remove(fn)
     free_all()
+    from . import draw, program
+
+    draw.release_targets()
+    program.clear_cache()
     _tag_redraw()

@@ -131,10 +131,15 @@ def test_undo_load_and_unregister_free_everything(gpu_ready, sphere_tq):
     bpy.ops.wm.read_homefile(use_empty=True)  # load_post
     assert viewport._cache == {}
     storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
-    viewport.visible_items(bpy.context)
+    items = viewport.visible_items(bpy.context)
+    from tetraquads.shaders import draw, program
+
+    draw.render_offscreen(items, np.eye(4), camera.perspective(0.8, 1.0, 0.1, 10.0), 16, 16)
+    assert draw._hit_targets and program._cache  # render targets and programs cached
     viewport.unregister()
     try:
         assert viewport._cache == {} and viewport._handle is None
+        assert draw._hit_targets == {} and draw._flush_target == [] and program._cache == {}
         assert viewport._on_depsgraph_update not in bpy.app.handlers.depsgraph_update_post
     finally:
         viewport.register()
