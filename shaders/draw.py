@@ -46,8 +46,9 @@ FRONT_TO_BACK = True
 #: (:func:`_draw_early_depth`); False: one pass writing gl_FragDepth.
 EARLY_DEPTH = True
 #: Skip, in the root pass, tets where C only rises along the view rays (their roots
-#: are exits, never first hits), when C > 0 on the mesh boundary and the near plane
-#: misses the box (every ray then enters the domain with C > 0).
+#: are exits, never first hits), when every ray enters the domain with C > 0 before its
+#: first root (core.projection.first_entries_positive) and the near plane misses the
+#: box.
 BACKFACE_CULLING = True
 #: Root pass over the tetrahedra's own faces with the Bernstein form
 #: (program.root_shader); False: over the seed's projected triangles.

@@ -301,9 +301,10 @@ RESOLVE_T_ABS = 2e-5
 
 
 def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
-    """The cached full-screen program of the early-depth scheme's second pass: for each
-    pixel, the tetrahedron id left by the ROOT pass (sampler ``ids``), its chord by ray/tet
-    clipping, the root and the shading, written as (rgb, hit depth) to the colour target."""
+    """The cached program of the early-depth scheme's second pass, drawn over the
+    object's cover (:func:`cover_batch`): for each pixel, the tetrahedron id left by the
+    ROOT pass (sampler ``ids``), its chord by ray/tet clipping, the root and the shading,
+    written as (rgb, hit depth) to the colour target."""
     key = ("resolve", shading, bool(exact_normal))
     shader = _cache.get(key)
     if shader is None:
