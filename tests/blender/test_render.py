@@ -411,6 +411,18 @@ def interior(hit):
     return out
 
 
+def assert_no_holes(depth, ref, label):
+    """No GPU hole inside the CPU reference's hits and no stray GPU pixel inside its
+    empty area (silhouettes excepted), then the usual coverage and depth limits."""
+    hit_gpu = depth < 1.0
+    inside = interior(ref.hit)
+    assert inside.sum() > 0.05 * ref.hit.size
+    missing = int((inside & ~hit_gpu).sum())
+    extra = int((interior(~ref.hit) & hit_gpu).sum())
+    assert missing == 0 and extra == 0, f"{label}: {missing} holes, {extra} stray pixels inside"
+    assert_matches(depth, ref.hit, ref.depth, label)
+
+
 @pytest.fixture(scope="module")
 def edge_on_tqs():
     rng = np.random.default_rng(11)
@@ -428,14 +440,7 @@ def test_edge_on_tets_leave_no_holes(draw_module, edge_on_tqs, name, shape):
     tq = edge_on_tqs[shape]
     V, P = EDGE_ON_CAMERAS[name]()
     _, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
-    ref = raycast(tq, V, P, SIZE, SIZE)
-    hit_gpu = depth < 1.0
-    inside = interior(ref.hit)
-    assert inside.sum() > 0.05 * ref.hit.size
-    missing = int((inside & ~hit_gpu).sum())
-    extra = int((interior(~ref.hit) & hit_gpu).sum())
-    assert missing == 0 and extra == 0, f"{name}/{shape}: {missing} holes, {extra} stray pixels inside"
-    assert_matches(depth, ref.hit, ref.depth, f"{name}/{shape}")
+    assert_no_holes(depth, raycast(tq, V, P, SIZE, SIZE), f"{name}/{shape}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -628,11 +633,4 @@ def test_roots_on_shared_faces_leave_no_holes(draw_module, shape, name):
     P = camera.perspective(np.radians(45), 1.0, 0.5, 20.0)
     size = 96
     _, depth = draw_module.render_tetraquad(tq, V, P, size, size)
-    ref = raycast(tq, V, P, size, size)
-    hit_gpu = depth < 1.0
-    inside = interior(ref.hit)
-    assert inside.sum() > 0.05 * ref.hit.size
-    missing = int((inside & ~hit_gpu).sum())
-    extra = int((interior(~ref.hit) & hit_gpu).sum())
-    assert missing == 0 and extra == 0, f"{shape}/{name}: {missing} holes, {extra} stray pixels inside"
-    assert_matches(depth, ref.hit, ref.depth, f"{shape}/{name}")
+    assert_no_holes(depth, raycast(tq, V, P, size, size), f"{shape}/{name}")
