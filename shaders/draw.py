@@ -331,21 +331,29 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
     shader.uniform_sampler("bernstein", data.bernstein)
 
 
-def _draw_cover(shader, data: GPUTetraQuad, MVP: NDArray, near: bool) -> None:
-    """Draw the cover of the screen passes with the bound ``shader``: the data's convex
-    hull (core.projection.covering_hull) with its back faces culled (with the eye
-    outside a convex mesh, either side tiles its projection once), or, when the object
-    crosses the near plane (the eye may be inside the hull), a quad over the whole
-    viewport, unprojected to object space (homogeneous) through this frame's MVP."""
+def _cover(data: GPUTetraQuad, MVP: NDArray, near: bool):
+    """The cover of this frame's screen passes: the data's convex hull
+    (core.projection.covering_hull), or, when the object crosses the near plane (the eye
+    may be inside the hull), a quad over the whole viewport, unprojected to object space
+    (homogeneous) through this frame's MVP."""
+    if not near:
+        return data.cover
+    ndc = np.array([[x, y, 0.0, 1.0] for x, y in program.SCREEN_QUAD_NDC])
+    return program.cover_batch(ndc @ np.linalg.inv(MVP).T)
+
+
+def _draw_cover(shader, cover, near: bool) -> None:
+    """Draw ``cover`` (:func:`_cover`) with the bound ``shader``: the hull with its back
+    faces culled (with the eye outside a convex mesh, either side tiles its projection
+    once), the near-plane quad as it is."""
     import gpu
 
     if near:
-        ndc = np.array([[x, y, 0.0, 1.0] for x, y in program.SCREEN_QUAD_NDC])
-        program.cover_batch(ndc @ np.linalg.inv(MVP).T).draw(shader)
+        cover.draw(shader)
         return
     gpu.state.face_culling_set("BACK")
     try:
-        data.cover.draw(shader)
+        cover.draw(shader)
     finally:
         gpu.state.face_culling_set("NONE")
 
@@ -385,6 +393,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     params = _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective)
     ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
     cull = BACKFACE_CULLING and data.cull_ok and not near
+    cover = _cover(data, MVP, near)  # one per frame, for the resolve and the composite
     n_root = data.cull_for_eye(object_eye(MV, perspective) if cull else None)
     data._ubo = ubo
     with target.ids_framebuffer.bind():
@@ -412,7 +421,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
         shader = program.resolve_shader(shading, exact)
         _bind_tet_shader(shader, data, MVP, ubo)
         shader.uniform_sampler("ids", target.ids)
-        _draw_cover(shader, data, MVP, near)
+        _draw_cover(shader, cover, near)
         if near:
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
@@ -428,7 +437,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     shader.uniform_sampler("hits", target.color)
     shader.uniform_sampler("ids", target.ids)
     shader.uniform_int("check_ids", 0 if near else 1)
-    _draw_cover(shader, data, MVP, near)
+    _draw_cover(shader, cover, near)
 
 
 def _draw_wireframe(wire, P: NDArray, to_fb: bool) -> None:

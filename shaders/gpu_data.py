@@ -38,6 +38,7 @@ from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
     covering_hull, facing_away, first_entries_positive, gradient_hull, may_contain_surface, packed_bernstein,
 )
+from .program import cover_batch
 
 #: Width of the data textures: a power of two (the shaders use shifts and masks;
 #: llvmpipe's maximum size is 16384).
@@ -140,8 +141,6 @@ class GPUTetraQuad:
         #: uploaded vertices, a hair outside them (far above float32 rounding)
         lo, hi = self.bounds
         cover_v, cover_f = covering_hull(vertices[used], COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
-        from .program import cover_batch
-
         self.cover = cover_batch(cover_v, cover_f)
         self._cover_bytes = 16 * len(cover_v) + 12 * len(cover_f)
         self._hull = gradient_hull(vertices, tets, quadrics)

@@ -230,15 +230,10 @@ def corner_batch(n_tets: int):
     return batch
 
 
-#: The four faces of a tetrahedron over its corners 0..3, wound outward for a
-#: positively oriented tetrahedron (counter-clockwise seen from outside).
-TET_FACES = TET_FACES_OUTWARD
-
-
 def face_batch(n_tets: int):
     """Indexed batch of at least ``n_tets`` tetrahedra for the ROOT pass: attribute
-    ``corner_id`` = 4 m + c, the faces :data:`TET_FACES` of each m (4 vertex
-    invocations per tetrahedron).  Grown by powers of two."""
+    ``corner_id`` = 4 m + c, the faces TET_FACES_OUTWARD (core.projection) of each m
+    (4 vertex invocations per tetrahedron).  Grown by powers of two."""
     batch, capacity = _cache.get("faces", (None, 0))
     if batch is None or capacity < n_tets:
         import numpy as np
@@ -249,7 +244,7 @@ def face_batch(n_tets: int):
         fmt.attr_add(id="corner_id", comp_type="I32", len=1, fetch_mode="INT")
         vbo = gpu.types.GPUVertBuf(fmt, 4 * capacity)
         vbo.attr_fill("corner_id", np.arange(4 * capacity, dtype=np.int32))
-        tris = 4 * np.arange(capacity, dtype=np.int32)[:, None, None] + np.array(TET_FACES, dtype=np.int32)
+        tris = 4 * np.arange(capacity, dtype=np.int32)[:, None, None] + np.array(TET_FACES_OUTWARD, dtype=np.int32)
         ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=tris.reshape(-1, 3))
         batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
         _cache["faces"] = (batch, capacity)
