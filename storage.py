@@ -196,29 +196,75 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
     return _read_mesh(mesh, label)
 
 
+def _corner_vertices(mesh: bpy.types.Mesh) -> NDArray[np.int32]:
+    """The vertex of every face corner, in corner order: Blender's ``.corner_vert``
+    attribute read as one block (about 100× faster than the loops' ``vertex_index``,
+    which it falls back to where the attribute is absent)."""
+    out = np.empty(len(mesh.loops), dtype=np.int32)
+    attr = mesh.attributes.get(".corner_vert")
+    if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
+        attr.data.foreach_get("value", out)
+    else:
+        mesh.loops.foreach_get("vertex_index", out)
+    return out
+
+
+def _mesh_arrays(mesh: bpy.types.Mesh) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.float32], NDArray[np.float32]]:
+    """What a TetraQuad mesh stores per face and vertex, as read from Blender: the faces'
+    first corners (M,), every corner's vertex (4M for a valid TetraQuad), the positions
+    (N, 3) and the ``tq_quadric`` values (N, 4, 4), float32."""
+    n, m = len(mesh.vertices), len(mesh.polygons)
+    loop_start = np.empty(m, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", loop_start)
+    corner_vert = _corner_vertices(mesh)
+    co32 = np.empty(3 * n, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co32)
+    q32 = np.empty(16 * n, dtype=np.float32)
+    attr = mesh.attributes.get(QUADRIC_ATTRIBUTE)
+    if attr is not None:
+        attr.data.foreach_get("value", q32)
+    return loop_start, corner_vert, co32.reshape(n, 3), q32.reshape(n, 4, 4)
+
+
+def geometry_fingerprint(obj: Any) -> bytes:
+    """A 16-byte digest (BLAKE2b) of everything a TetraQuad is read from (faces, corners,
+    positions, quadrics, the float64 side channels): equal digests, equal TetraQuads.
+    About 0.1 s per million tets, against seconds to read and upload them again; lets
+    the viewport keep its upload when an update touched something else (a display
+    setting, an undo step)."""
+    import hashlib
+
+    mesh = _mesh_of(obj)
+    h = hashlib.blake2b(digest_size=16)
+    if mesh is None:
+        return h.digest()
+    for a in _mesh_arrays(mesh):
+        h.update(np.int64(a.size).tobytes())
+        h.update(a.tobytes())
+    for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY):
+        raw = mesh.get(key)
+        try:
+            data = bytes(memoryview(raw)) if raw is not None else b"-"
+        except TypeError:
+            data = repr(raw).encode()
+        h.update(np.int64(len(data)).tobytes())
+        h.update(data)
+    return h.digest()
+
+
 def _read_mesh(mesh: bpy.types.Mesh, label: str) -> TetraQuad:
     n, m = len(mesh.vertices), len(mesh.polygons)
     if n == 0 or m == 0:
         raise TetraQuadError(f"'{label}' is an empty TetraQuad ({n} vertices, {m} tets)")
 
-    loop_total = np.empty(m, dtype=np.int32)
-    mesh.polygons.foreach_get("loop_total", loop_total)
+    loop_start, corner_vert, co32, q32 = _mesh_arrays(mesh)
+    # a face's corners run from its loop_start to the next face's (Blender's face offsets)
+    loop_total = np.diff(np.append(loop_start, len(corner_vert)))
     if (loop_total != 4).any():
         raise TetraQuadError(
             f"'{label}': {int((loop_total != 4).sum())} faces do not have 4 corners (each face must be one tetrahedron)"
         )
-    loop_start = np.empty(m, dtype=np.int32)
-    mesh.polygons.foreach_get("loop_start", loop_start)
-    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
-    mesh.loops.foreach_get("vertex_index", corner_vert)
     tets = corner_vert[loop_start[:, None] + np.arange(4, dtype=np.int32)].astype(np.int64)
-
-    co32 = np.empty(3 * n, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co32)
-    co32 = co32.reshape(n, 3)
-    q32 = np.empty(16 * n, dtype=np.float32)
-    mesh.attributes[QUADRIC_ATTRIBUTE].data.foreach_get("value", q32)
-    q32 = q32.reshape(n, 4, 4)
 
     vertices = co32.astype(np.float64)
     quadrics = q32.astype(np.float64)

@@ -10,7 +10,9 @@ times the shared draw function offscreen at each size (N for N², or WxH such as
 the same surface (its extracted zero set, core.extract) with Blender's builtin
 SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass ray caster
 that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
-pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False).  Frames of
+pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False; ``--floor``:
+also the early-depth scheme with its math taken out, a lower bound of its frame, see
+:func:`floor_programs`).  Frames of
 the variants are taken in turns; each time is the median over the frames and each ratio
 the median of the per-round ratios to the mesh.  A frame is clear + draw + a one-pixel
 read back (which waits for the GPU).  Prints a table with the ratio and the GPU bytes per
@@ -87,6 +89,43 @@ def triangle_batch(tq, keep):
     col = np.concatenate([0.5 + 0.5 * vn, np.ones((len(vn), 1))], axis=1).astype(np.float32)
     batch = batch_for_shader(shader, "TRIS", {"pos": verts.astype(np.float32), "color": col}, indices=faces.astype(np.int32))
     return shader, batch, len(faces)
+
+
+def floor_programs():
+    """The root and resolve programs of the early-depth scheme (shaders/draw.py) with
+    their math taken out, for a lower bound of its frame on this rasteriser: the root
+    pass writes the id of every fragment (no chord, no root test, no discard, so the
+    first layer of faces wins the depth test and hides the rest) and the resolve only
+    reads that id; vertex stages, passes, targets and the composite are the real ones.
+    Returns a function that swaps them in (True) or back (False)."""
+    from tetraquads.shaders import program
+
+    def trivial_main(source: str, body: str) -> str:
+        return source[: source.index("void main()")] + "void main()\n{\n" + body + "}\n"
+
+    bodies = {
+        "tetra_root_frag.glsl": "  frag_color = vec4(float(v_tet) + 1e-9 * (v_lambda.x + v_lambda_eye.x + v_s0.x + v_s1.x"
+                                " + v_s2.x + v_s3.x + v_s4.x), 0.0, 0.0, 1.0);\n",
+        "tetra_frag.glsl": "  float m = texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r;\n"
+                           "  frag_color = vec4(params.color.rgb + 1e-9 * (m + mvp[0][0]), 0.5);\n",
+    }
+    keys = ("root", ("resolve", "PHONG", True))
+    for k in keys:
+        program._cache.pop(k, None)
+    source = program.glsl_source
+    program.glsl_source = lambda name: trivial_main(source(name), bodies[name]) if name in bodies else source(name)
+    try:
+        floor = {"root": program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
+    finally:
+        program.glsl_source = source
+        for k in keys:
+            program._cache.pop(k, None)
+    real = {"root": program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
+
+    def use(on: bool) -> None:
+        program._cache.update(floor if on else real)
+
+    return use
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -182,6 +221,8 @@ def main(argv=None) -> None:
                     help="also time these TetraQuad .npz files (e.g. from batch.py build)")
     ap.add_argument("--seed-root", action="store_true",
                     help="also time the root pass over the seed's projected triangles (shaders/draw.FACE_ROOT = False)")
+    ap.add_argument("--floor", action="store_true",
+                    help="also time the early-depth scheme without its math (trivial root and resolve shaders): a lower bound")
     args = ap.parse_args(argv)
 
     import bpy  # noqa: F401
@@ -196,6 +237,7 @@ def main(argv=None) -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     ensure_gpu()
+    use_floor = floor_programs() if args.floor else None
     print(f"# {gpu.platform.backend_type_get()} {gpu.platform.renderer_get()} {gpu.platform.version_get()}")
     cases = [("sphere 10k", lambda: sphere_case(12)), ("sphere 100k", lambda: sphere_case(26))]
     if args.big:
@@ -221,6 +263,8 @@ def main(argv=None) -> None:
             header += f"{'1-pass ms':>11}{'ratio':>7}"
         if args.seed_root:
             header += f"{'seed-root':>11}{'ratio':>7}"
+        if args.floor:
+            header += f"{'floor ms':>10}{'ratio':>7}"
     print(header)
     for label, make in cases:
         tq = make()
@@ -271,12 +315,22 @@ def main(argv=None) -> None:
                             D.FACE_ROOT = True
 
                     draws.append(draw_seed_root)
+                if args.floor:
+                    def draw_floor():
+                        use_floor(True)
+                        try:
+                            draw_tq()
+                        finally:
+                            use_floor(False)
+
+                    draws.append(draw_floor)
                 times = time_interleaved(target.framebuffer, size, args.frames, draws)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
                 w = 13 if size[0] == size[1] else 17
                 row += f"{ms_tq:>{w}.1f}{ms_mesh:>{w + 1}.1f}{ratio_median(times[0], times[1]):>7.2f}"
-                for extra in times[2:]:
-                    row += f"{statistics.median(extra):>11.1f}{ratio_median(extra, times[1]):>7.2f}"
+                for k, extra in enumerate(times[2:]):
+                    last = args.floor and k == len(times) - 3
+                    row += f"{statistics.median(extra):>{10 if last else 11}.1f}{ratio_median(extra, times[1]):>7.2f}"
             print(row, flush=True)
             if args.passes:
                 for size in args.sizes:

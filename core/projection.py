@@ -346,18 +346,25 @@ def gradient_hull(
     return out
 
 
+#: The corners of face f of a tetrahedron (the face leaving corner f out), in order.
+_FACE_CORNERS = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+
+
 def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """(m, f): the faces met by one tetrahedron only, as tet index m and the index f of
     the vertex opposite (face f of tet m leaves vertex f out).  Faces are grouped by
-    sorting their vertex triples, packed into one int64 when n³ < 2⁶³ (``int64_keys``
-    forces either way)."""
+    sorting their vertex triples (ascending within the triple), packed into one int64
+    when n³ < 2⁶³ (``int64_keys`` forces either way)."""
     t = np.asarray(tets, dtype=np.int64)
-    faces = np.stack([np.delete(t, f, axis=1) for f in range(4)], axis=1)  # (M, 4, 3)
-    key = np.sort(faces, axis=2).reshape(-1, 3)
     n = int(t.max()) + 1 if t.size else 1
+    faces = t.astype(np.int32 if n < 2**29 else np.int64)[:, _FACE_CORNERS].reshape(-1, 3)  # (4M, 3)
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    key = np.stack([lo, a + b + c - lo - hi, hi], axis=1).astype(np.int64)
     if int64_keys if int64_keys is not None else n < 2_097_152:
         code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
-        order = np.argsort(code, kind="stable")
+        order = np.argsort(code, kind="stable")  # fastest on a mesh's runs of near keys
         ranked = code[order]
         same = ranked[1:] == ranked[:-1]  # a face met twice is interior
     else:

@@ -4,9 +4,14 @@ Every visible TetraQuad object is ray cast with its world matrix through the sha
 :func:`shaders.draw.draw`, depth-tested against the scene (so it occludes and is occluded
 by ordinary objects).  GPU data is cached per mesh datablock (keyed by its
 ``session_uid``; linked duplicates share one upload and draw with their own matrices)
-and rebuilt when the data changes (``depsgraph_update_post`` geometry updates,
-``undo_post``/``redo_post``, and a persistent ``load_post``); entries whose mesh is gone
-are freed, and everything is freed on unregister.  No ``bpy`` object is held between
+with the mesh's :func:`storage.geometry_fingerprint`.  Whatever may have changed the
+data (``depsgraph_update_post`` geometry updates, ``undo_post``/``redo_post``) marks the
+entry for a check: the next draw compares the fingerprint and uploads again only when
+the data really changed (Blender reports a geometry update for every change of an
+add-on property, so a display setting or an undo step elsewhere would otherwise re-read
+and re-upload the whole TetraQuad, seconds per million tets).  A persistent
+``load_post`` frees everything, entries whose mesh is gone are freed, and everything is
+freed on unregister.  No ``bpy`` object is held between
 draws: objects are looked up afresh on every draw.  Nothing here touches ``gpu`` at
 register time or in background mode (the handler is never called there).
 """
@@ -19,7 +24,9 @@ from bpy.app.handlers import persistent
 _handle = None
 #: mesh session_uid → GPUTetraQuad
 _cache: dict[int, object] = {}
-#: mesh session_uids whose data changed since their upload
+#: mesh session_uid → storage.geometry_fingerprint of the data uploaded (or that failed)
+_fingerprints: dict[int, bytes] = {}
+#: mesh session_uids whose data may have changed since their upload (checked on draw)
 _dirty: set[int] = set()
 #: mesh session_uids whose last upload failed (not retried until the data changes)
 _failed: dict[int, str] = {}
@@ -40,30 +47,40 @@ def gpu_memory_bytes(obj) -> int:
 def cached_data(obj):
     """The GPUTetraQuad drawn for ``obj``, uploading it if needed (needs a GPU context)."""
     from .. import storage
-    from .gpu_data import upload
 
     key = _mesh_key(obj)
     if key is None:
         return None
     entry = _cache.get(key)
-    stale = entry is None or key in _dirty
-    if stale and obj.data.is_editmode:
+    if key not in _dirty and (entry is not None or key in _failed):
+        return entry
+    if obj.data.is_editmode:
         return entry  # edit-mode data is read when leaving edit mode
-    if stale:
-        if key in _failed and key not in _dirty:
-            return None
-        _dirty.discard(key)
-        if entry is not None:
-            entry.free()
-            _cache.pop(key, None)
-        try:
-            entry = upload(storage.object_to_tetraquad(obj))
-        except Exception as exc:  # one line per broken mesh, not one per redraw
-            _failed[key] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            print(f"TetraQuads: cannot draw '{obj.name}': {_failed[key]}")
-            return None
-        _failed.pop(key, None)
-        _cache[key] = entry
+    _dirty.discard(key)
+    fingerprint = storage.geometry_fingerprint(obj)
+    if _fingerprints.get(key) == fingerprint:
+        return entry  # unchanged (None: it failed before and would again)
+    return _upload(obj, key, fingerprint)
+
+
+def _upload(obj, key: int, fingerprint: bytes):
+    """Read and upload ``obj``'s TetraQuad (whose data has ``fingerprint``) into the
+    cache, replacing the entry of ``key``; None, with one line printed, when that fails."""
+    from .. import storage
+    from .gpu_data import upload
+
+    old = _cache.pop(key, None)
+    if old is not None:
+        old.free()
+    _failed.pop(key, None)
+    _fingerprints[key] = fingerprint
+    try:
+        entry = upload(storage.object_to_tetraquad(obj))
+    except Exception as exc:  # one line per broken mesh, not one per redraw
+        _failed[key] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"TetraQuads: cannot draw '{obj.name}': {_failed[key]}")
+        return None
+    _cache[key] = entry
     return entry
 
 
@@ -115,6 +132,7 @@ def free_all() -> None:
     for entry in _cache.values():
         entry.free()
     _cache.clear()
+    _fingerprints.clear()
     _dirty.clear()
     _failed.clear()
 
@@ -125,8 +143,10 @@ def _purge_deleted() -> None:
     alive = {int(m.session_uid) for m in bpy.data.meshes}
     for key in [k for k in _cache if k not in alive]:
         _cache.pop(key).free()
-    for key in [k for k in _failed if k not in alive]:
-        _failed.pop(key)
+    for table in (_failed, _fingerprints):
+        for key in [k for k in table if k not in alive]:
+            table.pop(key)
+    _dirty.intersection_update(alive)
 
 
 @persistent
@@ -135,17 +155,18 @@ def _on_depsgraph_update(scene, depsgraph) -> None:
         id_ = update.id
         if isinstance(id_, bpy.types.Mesh):
             _dirty.add(int(id_.original.session_uid))
-            _failed.pop(int(id_.original.session_uid), None)
         elif isinstance(id_, bpy.types.Object) and update.is_updated_geometry and id_.type == "MESH":
-            key = int(id_.original.data.session_uid)
-            _dirty.add(key)
-            _failed.pop(key, None)
+            _dirty.add(int(id_.original.data.session_uid))
     _purge_deleted()
 
 
 @persistent
 def _on_undo_redo(*_args) -> None:
-    free_all()
+    """Undo and redo may have restored other data into any mesh: check every entry on
+    its next draw (uploads of unchanged data are kept)."""
+    _dirty.update(_cache)
+    _dirty.update(_failed)
+    _purge_deleted()
 
 
 @persistent

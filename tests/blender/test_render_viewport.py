@@ -120,14 +120,82 @@ def test_cache_rebuilt_on_data_change_and_freed_on_delete(gpu_ready, sphere_tq):
     assert key not in viewport._cache
 
 
-def test_undo_load_and_unregister_free_everything(gpu_ready, sphere_tq):
-    storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+def test_display_settings_and_moves_keep_the_upload(gpu_ready, sphere_tq):
+    """Blender reports a geometry update for every add-on property change: the
+    fingerprint check keeps the upload (and the new settings are drawn)."""
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    bpy.context.view_layer.update()
+    first = viewport.visible_items(bpy.context)[0][0]
+    for name, value in [("color", (0.2, 0.5, 0.9, 1.0)), ("newton_iterations", 6), ("shading", "NORMAL"),
+                        ("show_wireframe", True)]:
+        setattr(obj.tetraquad_display, name, value)
+        bpy.context.view_layer.update()
+        assert viewport._dirty  # Blender did report an update of the data ...
+        data, _, settings = viewport.visible_items(bpy.context)[0]
+        assert data is first and data.nbytes > 0  # ... and the upload was kept
+        assert getattr(settings, name) == (pytest.approx(value) if name == "color" else value)
+    obj.location = (0.5, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert viewport.visible_items(bpy.context)[0][0] is first
+
+
+def test_undo_keeps_unchanged_uploads_and_rebuilds_changed_ones(gpu_ready, sphere_tq):
+    """A real undo stack: undoing a display change keeps the upload; undoing a geometry
+    change uploads the restored data."""
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
+    bpy.context.view_layer.update()
+    first = viewport.visible_items(bpy.context)[0][0]
+    window = bpy.context.window_manager.windows[0]
+    with bpy.context.temp_override(window=window, screen=window.screen):
+        bpy.ops.ed.undo_push(message="start")  # background mode: start the undo stack
+        bpy.data.objects["T"].tetraquad_display.color = (0.1, 0.9, 0.1, 1.0)
+        bpy.ops.ed.undo_push(message="colour")
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        assert tuple(bpy.data.objects["T"].tetraquad_display.color)[1] != pytest.approx(0.9)
+        assert viewport.visible_items(bpy.context)[0][0] is first
+
+        bigger = constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 0.8), n=5)
+        storage.tetraquad_to_mesh(bigger, mesh=bpy.data.objects["T"].data)
+        bpy.data.objects["T"].data.update()
+        bpy.ops.ed.undo_push(message="geometry")
+        bpy.context.view_layer.update()
+        assert viewport.visible_items(bpy.context)[0][0].n_tets == bigger.n_tets
+        assert bpy.ops.ed.undo() == {"FINISHED"}
+        restored = viewport.visible_items(bpy.context)[0][0]
+        assert restored.n_tets == sphere_tq.n_tets and restored.nbytes > 0
+        assert bpy.ops.ed.redo() == {"FINISHED"}
+        assert viewport.visible_items(bpy.context)[0][0].n_tets == bigger.n_tets
+
+
+def test_broken_data_reported_once_and_retried_when_it_changes(gpu_ready, sphere_tq, capsys):
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "Broken")
+    obj.data.vertices[0].co = (float("nan"), 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert viewport.visible_items(bpy.context) == []
+    for _ in range(3):  # redraws and display changes of the same broken data: silent
+        obj.tetraquad_display.newton_iterations += 1
+        bpy.context.view_layer.update()
+        assert viewport.visible_items(bpy.context) == []
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "cannot draw" in ln]
+    assert len(lines) == 1 and "'Broken'" in lines[0] and "NaN" in lines[0]
+    storage.tetraquad_to_mesh(sphere_tq, mesh=obj.data)  # repaired
+    obj.data.update()
+    bpy.context.view_layer.update()
+    items = viewport.visible_items(bpy.context)
+    assert len(items) == 1 and items[0][0].n_tets == sphere_tq.n_tets
+
+
+def test_undo_checks_the_data_load_and_unregister_free_everything(gpu_ready, sphere_tq):
+    obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
     bpy.context.view_layer.update()
     data = viewport.visible_items(bpy.context)[0][0]
     viewport._on_undo_redo(bpy.context.scene)
-    assert viewport._cache == {} and data.nbytes == 0
-    viewport.visible_items(bpy.context)
-    assert viewport._cache
+    assert viewport.visible_items(bpy.context)[0][0] is data  # same data: kept
+    other = constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 0.8), n=5)
+    storage.tetraquad_to_mesh(other, mesh=obj.data)  # as if an undo step restored other data
+    viewport._on_undo_redo(bpy.context.scene)
+    rebuilt = viewport.visible_items(bpy.context)[0][0]
+    assert rebuilt is not data and data.nbytes == 0 and rebuilt.n_tets == other.n_tets
     bpy.ops.wm.read_homefile(use_empty=True)  # load_post
     assert viewport._cache == {}
     storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")

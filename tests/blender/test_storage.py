@@ -137,6 +137,72 @@ def test_metadata_helpers(rng):
     assert storage.get_metadata(obj) == {}
 
 
+def test_corner_read_matches_the_loops(rng):
+    """The block read of ``.corner_vert`` gives the loops' vertex_index, and the reader
+    falls back to the loops where the attribute is absent."""
+    tq = random_tetraquad(rng)
+    mesh = storage.create_tetraquad_object(bpy.context, tq, "TQ").data
+    loops = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    assert np.array_equal(storage._corner_vertices(mesh), loops)
+
+    class NoCornerAttribute:  # a mesh without the attribute (older layouts)
+        def __init__(self, mesh):
+            self.loops, self.attributes = mesh.loops, {}
+
+    assert np.array_equal(storage._corner_vertices(NoCornerAttribute(mesh)), loops)
+
+
+def test_geometry_fingerprint_follows_the_data_only(rng):
+    """Equal for equal data (also on another mesh), different after any change of what
+    a TetraQuad is read from, unchanged by metadata and object settings."""
+    tq = random_tetraquad(rng)
+    obj = storage.create_tetraquad_object(bpy.context, tq, "TQ")
+    mesh = obj.data
+    fp = storage.geometry_fingerprint(obj)
+    assert len(fp) == 16 and storage.geometry_fingerprint(mesh) == fp
+    assert storage.geometry_fingerprint(storage.tetraquad_to_mesh(tq, "Copy")) == fp
+    storage.set_metadata(obj, {"note": "other"})
+    obj.location = (1.0, 2.0, 3.0)
+    obj.tetraquad_display.color = (0.1, 0.2, 0.3, 1.0)
+    assert storage.geometry_fingerprint(obj) == fp
+
+    def changed(edit) -> bytes:
+        copy = storage.tetraquad_to_mesh(tq, "Edited")
+        edit(copy)
+        out = storage.geometry_fingerprint(copy)
+        bpy.data.meshes.remove(copy)
+        return out
+
+    def move_vertex(m):
+        m.vertices[3].co.x += 1e-3
+
+    def edit_quadric(m):
+        value = np.empty(16 * len(m.vertices), dtype=np.float32)
+        m.attributes[storage.QUADRIC_ATTRIBUTE].data.foreach_get("value", value)
+        value[16 * 5 + 15] += 0.5
+        m.attributes[storage.QUADRIC_ATTRIBUTE].data.foreach_set("value", value)
+
+    def swap_corners(m):
+        corners = storage._corner_vertices(m)
+        corners[[0, 1]] = corners[[1, 0]]
+        m.loops.foreach_set("vertex_index", corners)
+
+    def exact_bits(m):  # below float32: only the side channel changes
+        exact = np.array(m[storage.EXACT_VERTICES_KEY])
+        exact[0] = np.nextafter(exact[0], np.inf)
+        m[storage.EXACT_VERTICES_KEY] = exact
+
+    def drop_channel(m):
+        del m[storage.EXACT_QUADRICS_KEY]
+
+    prints = {name: changed(fn) for name, fn in [
+        ("vertex", move_vertex), ("quadric", edit_quadric), ("corners", swap_corners),
+        ("exact", exact_bits), ("channel", drop_channel)]}
+    assert all(v != fp for v in prints.values()), prints
+    assert len(set(prints.values())) == len(prints)
+
+
 def test_not_a_tetraquad():
     bpy.ops.mesh.primitive_cube_add()
     cube = bpy.context.active_object
