@@ -520,7 +520,7 @@ def facing_away(
     e = np.asarray(eye, dtype=np.float64)
     if e[3] != 0.0:
         d = c - e[:3] / e[3]
-        dist = np.linalg.norm(d, axis=1)
+        dist = np.sqrt(np.einsum("md,md->m", d, d))
         inside = ~(dist > 1.0001 * np.asarray(radii, dtype=np.float64))
         sin_phi = np.clip(np.asarray(radii) / np.where(inside, 1.0, dist), 0.0, 1.0)
         d = d / np.where(dist > 0, dist, 1.0)[:, None]
@@ -529,7 +529,9 @@ def facing_away(
         inside = np.zeros(len(c), dtype=bool)
         sin_phi = np.zeros(len(c))
     hull = np.asarray(hull)
-    cos_b = np.einsum("mkd,md->mk", hull, d.astype(hull.dtype)).min(axis=1)
+    # the minimum over the 10 vectors as 10 long rows: numpy is slow at reducing short
+    # contiguous axes (per-frame work of the viewport: 3.3 -> 1.5 ms for 32k tets)
+    cos_b = np.ascontiguousarray(np.einsum("mkd,md->mk", hull, d.astype(hull.dtype)).T).min(axis=0)
     return ~inside & (cos_b > sin_phi + 1e-3)
 
 
