@@ -138,14 +138,17 @@ def size_label(size: tuple[int, int]) -> str:
     return f"{size[0]}²" if size[0] == size[1] else f"{size[0]}×{size[1]}"
 
 
-def time_interleaved(fb, size, frames, draws):
+def time_interleaved(fb, size, frames, draws, before_round=None):
     """Per-frame milliseconds of each of ``draws``, frames taken in turns (round r runs
-    draws[0], draws[1], … once each), so slow spells of a noisy machine hit all of them
-    alike; two warm-up rounds dropped.  Returns one list per draw."""
+    draws[0], draws[1], … once each, after ``before_round(r)`` when given), so slow
+    spells of a noisy machine hit all of them alike; two warm-up rounds dropped.
+    Returns one list per draw."""
     import gpu
 
     out = [[] for _ in draws]
     for i in range(frames + 2):
+        if before_round is not None:
+            before_round(i)
         for k, draw_once in enumerate(draws):
             t0 = time.perf_counter()
             with fb.bind():
@@ -156,6 +159,18 @@ def time_interleaved(fb, size, frames, draws):
             if i >= 2:  # warm-up rounds dropped
                 out[k].append(1000.0 * (time.perf_counter() - t0))
     return out
+
+
+def orbit_view(V, centre, degrees: float):
+    """The view ``V`` turned by ``degrees`` around the vertical axis of its eye space
+    through ``centre`` (an orbit around the object)."""
+    a = np.radians(degrees)
+    R = np.eye(4)
+    R[[0, 0, 2, 2], [0, 2, 0, 2]] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
+    c = (V @ np.append(centre, 1.0))[:3]
+    T, Ti = np.eye(4), np.eye(4)
+    T[:3, 3], Ti[:3, 3] = c, -c
+    return T @ R @ Ti @ V
 
 
 def ratio_median(a, b):
@@ -221,6 +236,9 @@ def main(argv=None) -> None:
                     help="also time these TetraQuad .npz files (e.g. from batch.py build)")
     ap.add_argument("--seed-root", action="store_true",
                     help="also time the root pass over the seed's projected triangles (shaders/draw.FACE_ROOT = False)")
+    ap.add_argument("--orbit", type=float, default=0.0, metavar="DEG",
+                    help="turn the camera by DEG degrees around the object before every round of frames"
+                         " (the per-frame CPU work of a moving view: culling for the new eye, re-sorting)")
     ap.add_argument("--floor", action="store_true",
                     help="also time the early-depth scheme without its math (trivial root and resolve shaders): a lower bound")
     args = ap.parse_args(argv)
@@ -279,10 +297,14 @@ def main(argv=None) -> None:
             row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{data.bytes_per_tet:>7.1f}{up_ms:>10.0f}"
             for size in args.sizes:
                 target = D.OffscreenTarget(*size)
-                V, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
+                V0, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
+                view = [V0]
+
+                def turn(r, V0=V0, centre=0.5 * np.add(*tq.bounds())):
+                    view[0] = orbit_view(V0, centre, args.orbit * r)
 
                 def draw_tq():
-                    D.draw([(data, np.eye(4), settings)], V, P, size, to_framebuffer_space=False)
+                    D.draw([(data, np.eye(4), settings)], view[0], P, size, to_framebuffer_space=False)
 
                 def draw_mesh():
                     from mathutils import Matrix
@@ -290,7 +312,7 @@ def main(argv=None) -> None:
                     gpu.state.depth_test_set("LESS_EQUAL")
                     gpu.state.depth_mask_set(True)
                     with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
-                        gpu.matrix.load_matrix(Matrix(V.tolist()))
+                        gpu.matrix.load_matrix(Matrix(view[0].tolist()))
                         gpu.matrix.load_projection_matrix(Matrix(P.tolist()))
                         tri_batch.draw(shader)
                     gpu.state.depth_test_set("NONE")
@@ -324,7 +346,7 @@ def main(argv=None) -> None:
                             use_floor(False)
 
                     draws.append(draw_floor)
-                times = time_interleaved(target.framebuffer, size, args.frames, draws)
+                times = time_interleaved(target.framebuffer, size, args.frames, draws, turn if args.orbit else None)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
                 w = 13 if size[0] == size[1] else 17
                 row += f"{ms_tq:>{w}.1f}{ms_mesh:>{w + 1}.1f}{ratio_median(times[0], times[1]):>7.2f}"

@@ -503,6 +503,42 @@ def first_entries_positive(
     return True
 
 
+class FacingAway:
+    """:func:`facing_away` for one set of tets and a changing eye (the viewport's
+    back-facing culling, run on every frame the eye moves).  With d_c = c − e, the
+    cosines are b·d_c / |d_c| = (b·c − b·e) / |d_c|, and |d_c| is one per tet: rows
+    (−b, b·c) are kept, so an eye costs one matrix-vector product with (e, 1) and a
+    minimum over 10 long rows (32k tets: 4.8 ms per eye as one einsum and a minimum
+    over the short last axis, which numpy reduces slowly; about 1 ms here)."""
+
+    def __init__(self, centres: ArrayLike, radii: ArrayLike, hull: ArrayLike) -> None:
+        self.centres = np.asarray(centres, dtype=np.float64)
+        self.radii = np.asarray(radii, dtype=np.float64)
+        h = np.ascontiguousarray(np.asarray(hull, dtype=np.float64).transpose(1, 0, 2))  # (K, M, 3)
+        #: (K·M, 4) rows (−b, b·c), k-major
+        self.rows = np.concatenate([-h, np.einsum("kmd,md->km", h, self.centres)[..., None]], axis=2).reshape(-1, 4)
+        # reused for every eye: fresh large arrays cost page faults on each call
+        self._work = np.empty(len(self.rows))
+
+    def __call__(self, eye: ArrayLike) -> NDArray[np.bool_]:
+        e = np.asarray(eye, dtype=np.float64)
+        m = len(self.centres)
+        if e[3] != 0.0:
+            p = e[:3] / e[3]
+            d = self.centres - p
+            dist = np.sqrt(np.einsum("md,md->m", d, d))
+            inside = ~(dist > 1.0001 * self.radii)
+            sin_phi = np.clip(self.radii / np.where(inside, 1.0, dist), 0.0, 1.0)
+            dot = np.matmul(self.rows, np.append(p, 1.0), out=self._work).reshape(-1, m)  # b·(c − p)
+            cos_b = dot.min(axis=0) / np.where(dist > 0, dist, 1.0)
+        else:
+            u = -e[:3] / np.linalg.norm(e[:3])
+            inside = np.zeros(m, dtype=bool)
+            sin_phi = np.zeros(m)
+            cos_b = np.matmul(self.rows, np.append(u, 0.0), out=self._work).reshape(-1, m).min(axis=0)  # b·u
+        return ~inside & (cos_b > sin_phi + 1e-3)
+
+
 def facing_away(
     centres: ArrayLike, radii: ArrayLike, hull: ArrayLike, eye: ArrayLike
 ) -> NDArray[np.bool_]:
@@ -515,24 +551,9 @@ def facing_away(
     (x, y, z, 1); for orthographic views (d, 0), the ray direction, φ = 0).  Every hull
     vector b with ∠(b, d_c) < 90° − φ has b·d > 0 for all those d, and so has every
     non-negative combination: culled when cos ∠(b, d_c) > sin φ + 10⁻³ for all of them.
+    (:class:`FacingAway` tests many eyes.)
     """
-    c = np.asarray(centres, dtype=np.float64)
-    e = np.asarray(eye, dtype=np.float64)
-    if e[3] != 0.0:
-        d = c - e[:3] / e[3]
-        dist = np.sqrt(np.einsum("md,md->m", d, d))
-        inside = ~(dist > 1.0001 * np.asarray(radii, dtype=np.float64))
-        sin_phi = np.clip(np.asarray(radii) / np.where(inside, 1.0, dist), 0.0, 1.0)
-        d = d / np.where(dist > 0, dist, 1.0)[:, None]
-    else:
-        d = np.broadcast_to(e[:3] / np.linalg.norm(e[:3]), c.shape)
-        inside = np.zeros(len(c), dtype=bool)
-        sin_phi = np.zeros(len(c))
-    hull = np.asarray(hull)
-    # the minimum over the 10 vectors as 10 long rows: numpy is slow at reducing short
-    # contiguous axes (per-frame work of the viewport: 3.3 -> 1.5 ms for 32k tets)
-    cos_b = np.ascontiguousarray(np.einsum("mkd,md->mk", hull, d.astype(hull.dtype)).T).min(axis=0)
-    return ~inside & (cos_b > sin_phi + 1e-3)
+    return FacingAway(centres, radii, hull)(eye)
 
 
 #: The eight corners of the cube [-1, 1]³ (the margin of :func:`covering_hull`).

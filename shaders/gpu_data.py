@@ -36,7 +36,7 @@ from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
-    covering_hull, facing_away, first_entries_positive, gradient_hull, may_contain_surface, packed_bernstein,
+    FacingAway, covering_hull, first_entries_positive, gradient_hull, may_contain_surface, packed_bernstein,
 )
 from .program import cover_batch
 
@@ -143,8 +143,8 @@ class GPUTetraQuad:
         cover_v, cover_f = covering_hull(vertices[used], COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
         self.cover = cover_batch(cover_v, cover_f)
         self._cover_bytes = 16 * len(cover_v) + 12 * len(cover_f)
-        self._hull = gradient_hull(vertices, tets, quadrics)
-        self._radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
+        radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
+        self._facing_away = FacingAway(self._centroids, radii, gradient_hull(vertices, tets, quadrics))
         self.nbytes = b0 + b1 + b2 + b3 + b4 + self._cover_bytes
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
@@ -171,7 +171,7 @@ class GPUTetraQuad:
 
     def cull_for_eye(self, eye: NDArray[np.float64] | None) -> int:
         """Move the tets facing away from ``eye`` (object space (x, y, z, 1), or the ray
-        direction (d, 0); :func:`core.projection.facing_away`) behind the others in the
+        direction (d, 0); :class:`core.projection.FacingAway`) behind the others in the
         ``tets`` texture, keeping the front-to-back order, and return how many come
         first (``n_front``): the root pass draws only those.  ``None``: no culling."""
         if self.n_drawn == 0:
@@ -185,7 +185,7 @@ class GPUTetraQuad:
         if eye is None:
             order, n_front = self._order, self.n_drawn
         else:
-            away = facing_away(self._centroids, self._radii, self._hull, eye)[self._order]
+            away = self._facing_away(eye)[self._order]
             order = np.concatenate([self._order[~away], self._order[away]])
             n_front = int((~away).sum())
         self._upload_order(order)
