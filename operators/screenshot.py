@@ -85,15 +85,24 @@ def render_objects(
     objects: Sequence[bpy.types.Object], view: NDArray, projection: NDArray, width: int, height: int
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Ray cast the TetraQuad objects (each with its world matrix and display settings)
-    offscreen; returns (rgba (H,W,4), window depth (H,W)), row 0 = top."""
-    from ..shaders import draw
+    offscreen; returns (rgba (H,W,4), window depth (H,W)), row 0 = top.  The uploads are
+    the viewport's (shaders/viewport.cached_data: made once, kept while the data is
+    unchanged), except for objects in edit mode, uploaded for this image only."""
+    from ..shaders import draw, viewport
+    from ..shaders.gpu_init import ensure_gpu
 
+    ensure_gpu()
     uploads = []
     try:
         items = []
         for obj in objects:
-            gpu_tq = draw.upload(storage.object_to_tetraquad(obj))
-            uploads.append(gpu_tq)
+            if obj.data.is_editmode:  # the cache holds the data from before edit mode
+                gpu_tq = draw.upload(storage.object_to_tetraquad(obj))
+                uploads.append(gpu_tq)
+            else:
+                gpu_tq = viewport.cached_data(obj, raise_errors=True)
+            if gpu_tq is None:
+                raise TetraQuadError(f"'{obj.name}' holds no TetraQuad")
             items.append(_draw_item(draw, gpu_tq, obj))
         return draw.render_offscreen(items, view, projection, width, height)
     finally:

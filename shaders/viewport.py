@@ -44,23 +44,28 @@ def gpu_memory_bytes(obj) -> int:
     return int(getattr(entry, "nbytes", 0) or 0)
 
 
-def cached_data(obj):
-    """The GPUTetraQuad drawn for ``obj``, uploading it if needed (needs a GPU context)."""
+def cached_data(obj, *, raise_errors: bool = False):
+    """The GPUTetraQuad drawn for ``obj``, uploading it if needed (needs a GPU context).
+    None where its data cannot be drawn, or with ``raise_errors`` a TetraQuadError of
+    one line (screenshots share the cache)."""
     from .. import storage
 
     key = _mesh_key(obj)
     if key is None:
         return None
     entry = _cache.get(key)
-    if key not in _dirty and (entry is not None or key in _failed):
-        return entry
-    if obj.data.is_editmode:
-        return entry  # edit-mode data is read when leaving edit mode
-    _dirty.discard(key)
-    fingerprint = storage.geometry_fingerprint(obj)
-    if _fingerprints.get(key) == fingerprint:
-        return entry  # unchanged (None: it failed before and would again)
-    return _upload(obj, key, fingerprint)
+    if key in _dirty or (entry is None and key not in _failed):
+        if obj.data.is_editmode:
+            return entry  # edit-mode data is read when leaving edit mode
+        _dirty.discard(key)
+        fingerprint = storage.geometry_fingerprint(obj)
+        if _fingerprints.get(key) != fingerprint:  # else unchanged (or failing as before)
+            entry = _upload(obj, key, fingerprint)
+    if entry is None and raise_errors and key in _failed:
+        from ..core.errors import TetraQuadError
+
+        raise TetraQuadError(_failed[key])
+    return entry
 
 
 def _upload(obj, key: int, fingerprint: bytes):

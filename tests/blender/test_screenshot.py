@@ -237,3 +237,57 @@ def test_unwritable_path_fails_with_one_line(gpu_ready, tmp_path):
         bpy.ops.tetraquad.render_screenshot(filepath=str(folder), width=W, height=H)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "folder.png"]
 
+
+
+def cut_sphere_hits(view, projection, x_lo, x_hi):
+    """Pixels whose ray meets the analytic sphere's surface within x_lo <= x <= x_hi
+    (the sphere cut by a tet grid squashed in x)."""
+    p_near, _p_far, d = pixel_rays(view, projection, W, H)
+    oc = p_near - CENTER
+    b = np.einsum("hwk,hwk->hw", oc, d)
+    disc = b * b - (np.einsum("hwk,hwk->hw", oc, oc) - RADIUS**2)
+    root = np.sqrt(np.where(disc > 0, disc, 0.0))
+    covered = np.zeros((H, W), dtype=bool)
+    for s in (-b - root, -b + root):  # the front and the back surface
+        x = p_near[..., 0] + s * d[..., 0]
+        covered |= (disc > 0) & (s > 0) & (x >= x_lo) & (x <= x_hi)
+    return covered
+
+
+def test_screenshots_share_the_viewport_upload_and_read_edit_mode(gpu_ready, tmp_path):
+    """The upload is made once and kept for the viewport and later screenshots; an
+    object in edit mode is drawn from its edit-mode data (uploaded for that image)."""
+    from tetraquads.shaders import viewport
+
+    obj = sphere_object()
+    cam = add_camera((0.3, -5.0, 0.4), CENTER)
+    view, projection = camera_matrices(bpy.context, cam, W, H)
+    out = tmp_path / "a.png"
+
+    def shot():
+        assert bpy.ops.tetraquad.render_screenshot(filepath=str(out), width=W, height=H) == {"FINISHED"}
+        return read_png(out)[..., 3]
+
+    key = int(obj.data.session_uid)
+    assert_coverage(shot(), sphere_hits(view, projection, W, H, CENTER)[0])
+    first = viewport._cache.get(key)
+    assert first is not None and first.nbytes > 0  # the upload is cached, not freed
+    shot()
+    assert viewport._cache.get(key) is first  # no second upload
+
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        import bmesh
+
+        bm = bmesh.from_edit_mesh(obj.data)
+        for v in bm.verts:  # the grid (CENTER ± 1) halved in x: the sphere is cut there
+            v.co.x *= 0.5
+        bmesh.update_edit_mesh(obj.data)
+        alpha = shot()
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    lo, hi = 0.5 * (CENTER[0] - 1.0), 0.5 * (CENTER[0] + 1.0)
+    assert_coverage(alpha, cut_sphere_hits(view, projection, lo, hi))
+    assert viewport._cache.get(key) is first  # the edit-mode image had its own upload
+    assert viewport.cached_data(obj) is not first  # leaving edit mode changed the data
