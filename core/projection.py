@@ -47,8 +47,11 @@ tetrahedra whose cubic C cannot vanish (drawn or not, the image is the same).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from math import factorial
+from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -252,6 +255,26 @@ def corner_attributes(tq, projection: Projection, tet_ids: ArrayLike | None = No
 # culling: which tetrahedra can hold a piece of the surface
 
 
+#: Tets per chunk of the culling computations (temporaries of a few MB, near the cache).
+CHUNK = 16384
+
+
+def _over_chunks(n: int, chunk: int, job: Callable[[slice], None]) -> None:
+    """Run ``job(part)`` on the consecutive slices of range(n) of ``chunk`` items, on up
+    to 8 threads when there are several (numpy releases the GIL in the batched products
+    and reductions: may_contain_surface on 1M tets, 1.3–2.4 s on one thread, 0.9–1.0 s on
+    two cores).  The jobs write disjoint slices."""
+    parts = [slice(s, min(s + chunk, n)) for s in range(0, n, max(int(chunk), 1))]
+    workers = min(len(parts), os.cpu_count() or 1, 8)
+    if workers <= 1:
+        for part in parts:
+            job(part)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(job, parts):  # re-raises a job's exception
+            pass
+
+
 def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> NDArray[np.float64]:
     """(M, 4, 4, 4) symmetric tensors S with C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k on each tet.
 
@@ -272,16 +295,18 @@ def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: Array
 BERNSTEIN_INDICES = tuple((i, j, k) for i in range(4) for j in range(i, 4) for k in range(j, 4))
 
 
-def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536) -> NDArray[np.float64]:
+def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = CHUNK) -> NDArray[np.float64]:
     """(M, 20) the distinct entries S_ijk, i ≤ j ≤ k (:data:`BERNSTEIN_INDICES`), of
     :func:`bernstein_coefficients`: C restricted to each tet as a cubic in its own
     barycentric coordinates, C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k, ready for the GPU."""
     t = np.asarray(tets)
     idx = np.array(BERNSTEIN_INDICES).T
     out = np.empty((len(t), len(BERNSTEIN_INDICES)))
-    for s in range(0, len(t), chunk):
-        S = bernstein_coefficients(vertices, t[s : s + chunk], quadrics)
-        out[s : s + chunk] = S[:, idx[0], idx[1], idx[2]]
+
+    def job(part: slice) -> None:
+        out[part] = bernstein_coefficients(vertices, t[part], quadrics)[:, idx[0], idx[1], idx[2]]
+
+    _over_chunks(len(t), chunk, job)
     return out
 
 
@@ -298,7 +323,7 @@ def bernstein_field(packed: ArrayLike, lam: ArrayLike) -> NDArray[np.float64]:
 
 
 def may_contain_surface(
-    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536
+    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = CHUNK
 ) -> NDArray[np.bool_]:
     """(M,) False where C has one strict sign over the whole tetrahedron.
 
@@ -309,9 +334,12 @@ def may_contain_surface(
     """
     t = np.asarray(tets)
     out = np.empty(len(t), dtype=bool)
-    for s in range(0, len(t), chunk):
-        S = bernstein_coefficients(vertices, t[s : s + chunk], quadrics).reshape(-1, 64)
-        out[s : s + chunk] = (S.min(axis=1) <= 0.0) & (S.max(axis=1) >= 0.0)
+
+    def job(part: slice) -> None:
+        S = bernstein_coefficients(vertices, t[part], quadrics).reshape(-1, 64)
+        out[part] = (S.min(axis=1) <= 0.0) & (S.max(axis=1) >= 0.0)
+
+    _over_chunks(len(t), chunk, job)
     return out
 
 
@@ -320,7 +348,7 @@ def may_contain_surface(
 
 
 def gradient_hull(
-    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = 65536
+    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = CHUNK
 ) -> NDArray[np.float32]:
     """(M, 10, 3) unit vectors whose conic hull holds ∇C over each whole tet.
 
@@ -334,15 +362,18 @@ def gradient_hull(
     t = np.asarray(tets)
     j, k = np.triu_indices(4)
     out = np.zeros((len(t), len(j), 3), dtype=np.float32)
-    for s in range(0, len(t), chunk):
-        tt = t[s : s + chunk]
+
+    def job(part: slice) -> None:
+        tt = t[part]
         S = bernstein_coefficients(v, tt, quadrics)
         P = v[tt]
         G = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))  # rows: ∇λ_1..3
         g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
         b = 3.0 * np.einsum("mijk,mid->mjkd", S, g)[:, j, k]  # (m, 10, 3)
         n = np.linalg.norm(b, axis=2, keepdims=True)
-        out[s : s + chunk] = np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0)
+        out[part] = np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0)
+
+    _over_chunks(len(t), chunk, job)
     return out
 
 

@@ -526,3 +526,23 @@ def test_first_entries_positive_reads_the_nesting_of_the_boundary():
     # ... and accepted with C = +1 there
     both.quadrics[len(block.vertices):, 3, 3] = 1.0
     assert pr.first_entries_positive(both.vertices, both.tets, both.quadrics)
+
+
+def test_chunked_culling_on_threads_matches_one_chunk(rng):
+    """The culling computations over many small chunks (run on threads) give the same
+    bits as one chunk on the calling thread; a failing chunk raises."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 3, jitter=0.2, seed=2)
+    Q = rng.normal(size=(len(v), 4, 4))
+    Q = Q + np.swapaxes(Q, 1, 2)
+    for fn in (pr.may_contain_surface, pr.packed_bernstein, pr.gradient_hull):
+        np.testing.assert_array_equal(fn(v, t, Q, chunk=7), fn(v, t, Q, chunk=10**9))
+    seen = []
+    pr._over_chunks(45, 10, seen.append)
+    assert sorted((p.start, p.stop) for p in seen) == [(0, 10), (10, 20), (20, 30), (30, 40), (40, 45)]
+
+    def job(part):
+        if part.start == 20:
+            raise ValueError("chunk 20")
+
+    with pytest.raises(ValueError, match="chunk 20"):
+        pr._over_chunks(45, 10, job)
