@@ -388,24 +388,37 @@ def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDA
     when n³ < 2⁶³ (``int64_keys`` forces either way)."""
     t = np.asarray(tets, dtype=np.int64)
     n = int(t.max()) + 1 if t.size else 1
+    # few and small temporaries (4M faces per million tets; fresh arrays cost page faults)
     faces = t.astype(np.int32 if n < 2**29 else np.int64)[:, _FACE_CORNERS].reshape(-1, 3)  # (4M, 3)
     a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
     lo = np.minimum(np.minimum(a, b), c)
     hi = np.maximum(np.maximum(a, b), c)
-    key = np.stack([lo, a + b + c - lo - hi, hi], axis=1).astype(np.int64)
+    mid = a + b
+    mid += c
+    mid -= lo
+    mid -= hi
+    del faces, a, b, c
     if int64_keys if int64_keys is not None else n < 2_097_152:
-        code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
+        code = lo.astype(np.int64)
+        code *= n
+        code += mid
+        code *= n
+        code += hi
+        del lo, mid, hi
         order = np.argsort(code, kind="stable")  # fastest on a mesh's runs of near keys
         ranked = code[order]
         same = ranked[1:] == ranked[:-1]  # a face met twice is interior
     else:
-        order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
-        ranked = key[order]
-        same = (ranked[1:] == ranked[:-1]).all(axis=1)
-    shared = np.zeros(len(key), dtype=bool)
+        order = np.lexsort((hi, mid, lo))
+        same = np.ones(max(len(order) - 1, 0), dtype=bool)
+        for column in (lo, mid, hi):
+            ranked = column[order]
+            same &= ranked[1:] == ranked[:-1]
+    n_faces = len(order)
+    shared = np.zeros(n_faces, dtype=bool)
     shared[1:] |= same
     shared[:-1] |= same
-    once = np.empty(len(key), dtype=bool)
+    once = np.empty(n_faces, dtype=bool)
     once[order] = ~shared
     m, f = np.nonzero(once.reshape(len(t), 4))
     return m, f
