@@ -410,7 +410,7 @@ def test_positive_on_boundary():
     assert not pr.positive_on_boundary(big.vertices, big.tets, big.quadrics)
 
 
-@pytest.mark.parametrize("eye", [(0.3, -3.0, 1.2, 1.0), (0.0, 0.6, -0.8, 0.0)])
+@pytest.mark.parametrize("eye", [(0.3, -3.0, 1.2, 1.0), (0.0, 0.6, -0.8, 0.0), (0.62, 0.05, 0.0, 1.0)])
 def test_facing_away_means_c_rises_along_every_ray(rng, eye):
     tq = constant_tetraquad(q.sphere((0.05, 0, 0), 0.6), n=8, jitter=0.2)
     ids = np.flatnonzero(pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics))
@@ -427,7 +427,11 @@ def test_facing_away_means_c_rises_along_every_ray(rng, eye):
     g = tq.gradient(p.reshape(-1, 3), np.repeat(ids, 20), mode="exact").reshape(p.shape)
     slope = np.einsum("msd,msd->ms", g, d)
     assert (slope[away] > 0).all()
-    assert (slope[~away] < 0).any(axis=1).mean() > 0.5  # the kept ones mostly face the eye somewhere
+    if np.linalg.norm(e[:3]) > 2.0 or e[3] == 0.0:
+        assert (slope[~away] < 0).any(axis=1).mean() > 0.5  # the kept ones mostly face the eye somewhere
+    else:  # an eye in the band: the tets around it are kept, farther ones still culled
+        around = np.linalg.norm(centres - e[:3], axis=1) <= radii
+        assert around.any() and not away[around].any() and away.mean() > 0.1
 
 
 @pytest.mark.parametrize("shape", ["blob", "flat", "one_tet"])
