@@ -128,6 +128,24 @@ def floor_programs():
     return use
 
 
+def with_variant(draw, switch):
+    """``draw`` run with ``switch(True)`` before and ``switch(False)`` after."""
+
+    def draw_variant():
+        switch(True)
+        try:
+            draw()
+        finally:
+            switch(False)
+
+    return draw_variant
+
+
+def flag_off(module, name: str):
+    """A switch (for :func:`with_variant`) turning the boolean ``module.name`` off."""
+    return lambda on: setattr(module, name, not on)
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """'512' → (512, 512); '1920x1080' → (1920, 1080)."""
     w, _, h = str(text).lower().partition("x")
@@ -320,32 +338,11 @@ def main(argv=None) -> None:
 
                 draws = [draw_tq, draw_mesh]
                 if args.single_pass:
-                    def draw_single():
-                        D.EARLY_DEPTH = False
-                        try:
-                            draw_tq()
-                        finally:
-                            D.EARLY_DEPTH = True
-
-                    draws.append(draw_single)
+                    draws.append(with_variant(draw_tq, flag_off(D, "EARLY_DEPTH")))
                 if args.seed_root:
-                    def draw_seed_root():
-                        D.FACE_ROOT = False
-                        try:
-                            draw_tq()
-                        finally:
-                            D.FACE_ROOT = True
-
-                    draws.append(draw_seed_root)
+                    draws.append(with_variant(draw_tq, flag_off(D, "FACE_ROOT")))
                 if args.floor:
-                    def draw_floor():
-                        use_floor(True)
-                        try:
-                            draw_tq()
-                        finally:
-                            use_floor(False)
-
-                    draws.append(draw_floor)
+                    draws.append(with_variant(draw_tq, use_floor))
                 times = time_interleaved(target.framebuffer, size, args.frames, draws, turn if args.orbit else None)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
                 w = 13 if size[0] == size[1] else 17
