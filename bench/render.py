@@ -109,18 +109,18 @@ def floor_programs():
         "tetra_frag.glsl": "  float m = texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r;\n"
                            "  frag_color = vec4(params.color.rgb + 1e-9 * (m + mvp[0][0]), 0.5);\n",
     }
-    keys = ("root", ("resolve", "PHONG", True))
+    keys = (("root", False), ("resolve", "PHONG", True))
     for k in keys:
         program._cache.pop(k, None)
     source = program.glsl_source
     program.glsl_source = lambda name: trivial_main(source(name), bodies[name]) if name in bodies else source(name)
     try:
-        floor = {"root": program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
+        floor = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
     finally:
         program.glsl_source = source
         for k in keys:
             program._cache.pop(k, None)
-    real = {"root": program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
+    real = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
 
     def use(on: bool) -> None:
         program._cache.update(floor if on else real)

@@ -332,15 +332,27 @@ def may_contain_surface(
     coefficients are all > 0 (or all < 0) holds no point of the zero set.  Conservative
     and exact: dropping such tets changes no ray-cast pixel.
     """
+    low, high = bernstein_range(vertices, tets, quadrics, chunk)
+    return (low <= 0.0) & (high >= 0.0)
+
+
+def bernstein_range(
+    vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = CHUNK
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(M,), (M,): the smallest and the largest Bernstein coefficient of C on each
+    tetrahedron, so min ≤ C ≤ max over the whole tet (convex-hull property).  A tet
+    with min > 0 has C > 0 everywhere; :func:`may_contain_surface` keeps min ≤ 0 ≤ max."""
     t = np.asarray(tets)
-    out = np.empty(len(t), dtype=bool)
+    low = np.empty(len(t))
+    high = np.empty(len(t))
 
     def job(part: slice) -> None:
         S = bernstein_coefficients(vertices, t[part], quadrics).reshape(-1, 64)
-        out[part] = (S.min(axis=1) <= 0.0) & (S.max(axis=1) >= 0.0)
+        low[part] = S.min(axis=1)
+        high[part] = S.max(axis=1)
 
     _over_chunks(len(t), chunk, job)
-    return out
+    return low, high
 
 
 # ---------------------------------------------------------------------------------------
@@ -581,6 +593,96 @@ class FacingAway:
             sin_phi = np.zeros(m)
             cos_b = np.matmul(self.rows, np.append(u, 0.0), out=self._work).reshape(-1, m).min(axis=0)  # b·u
         return ~inside & (cos_b > sin_phi + 1e-3)
+
+
+class RayStarts:
+    """Where the view rays may start inside the box of the drawn tets (the near plane
+    crossing it: the eye inside or just in front of the object) with the back-facing
+    culling still sound: every ray must then begin with C > 0 or outside the domain in
+    a region from which rays enter it with C > 0 (:func:`first_entries_positive`).
+
+    A voxel grid over the box [``lower``, ``upper``] (at most ``resolution`` voxels
+    along its longest side).  Marked: the voxels a box of ``nonpositive`` (tets where C
+    may be ≤ 0, Bernstein minimum ≤ 0, :func:`bernstein_range`) touches, closed and by a
+    hair more.  Safe: the unmarked voxels joined through faces of unmarked voxels to
+    the outside of the box.  A point of a safe voxel lies in no tet where C may be
+    ≤ 0, so it is in a tet with C > 0 or outside the domain; and a path from it to
+    outside the box meets no such tet, so no closed sheet with C < 0 (the inner
+    boundary of a band) lies between it and the outside.  Outside the box of the drawn
+    tets there is no point with C ≤ 0 and no such sheet when first_entries_positive
+    holds (leaving the box, C could only change sign in a drawn tet): rays starting
+    there are safe.  Conservative: a near plane through a positive pocket enclosed by
+    the object is refused too.
+    """
+
+    def __init__(
+        self, lower: ArrayLike, upper: ArrayLike, vertices: ArrayLike, nonpositive: ArrayLike, resolution: int = 64
+    ) -> None:
+        from scipy import ndimage
+
+        self.lower = np.asarray(lower, dtype=np.float64)
+        extent = np.asarray(upper, dtype=np.float64) - self.lower
+        longest = max(float(extent.max()), 1e-300)
+        self.shape = tuple(int(n) for n in np.maximum(np.ceil(resolution * extent / longest), 1))
+        self.voxel = np.where(extent > 0, extent / np.array(self.shape), 1.0)
+        v = np.asarray(vertices, dtype=np.float64)
+        t = np.asarray(nonpositive)
+        marked = np.zeros(self.shape, dtype=bool)
+        if len(t):
+            box_lo = v[t[:, 0]].copy()
+            box_hi = box_lo.copy()
+            for k in range(1, t.shape[1]):
+                np.minimum(box_lo, v[t[:, k]], out=box_lo)
+                np.maximum(box_hi, v[t[:, k]], out=box_hi)
+            i_lo, i_hi = self._cells(box_lo, box_hi)
+            inside = (i_lo <= i_hi).all(axis=1)
+            # paint the boxes: +1/−1 at the corners of a difference array, then prefix sums
+            n = np.array(self.shape) + 1
+            diff = np.zeros(int(np.prod(n)), dtype=np.int64)
+            for corner in range(8):
+                bits = [(corner >> k) & 1 for k in range(3)]
+                idx = np.where(bits, i_hi[inside] + 1, i_lo[inside])
+                sign = -1 if sum(bits) % 2 else 1
+                diff += sign * np.bincount(np.ravel_multi_index(idx.T, n), minlength=diff.size)
+            count = diff.reshape(n).cumsum(0).cumsum(1).cumsum(2)[:-1, :-1, :-1]
+            marked = count > 0
+        free = np.pad(~marked, 1, constant_values=True)  # with a layer of outside around it
+        label, _ = ndimage.label(free)  # faces only (the default structure)
+        #: (nx, ny, nz) the safe voxels
+        self.safe = (label == label[0, 0, 0])[1:-1, 1:-1, 1:-1]
+
+    def _cells(self, lo: NDArray, hi: NDArray, pad: float = 1e-6) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Index ranges (clipped to the grid; empty where lo > hi) of the voxels the boxes
+        [lo, hi] touch, widened by ``pad`` voxels."""
+        top = np.array(self.shape) - 1
+        i_lo = np.floor((lo - self.lower) / self.voxel - pad)
+        i_hi = np.floor((hi - self.lower) / self.voxel + pad)
+        empty = (i_hi < 0) | (i_lo > top)
+        i_lo = np.clip(i_lo, 0, top).astype(np.int64)
+        i_hi = np.where(empty, -1, np.clip(i_hi, 0, top)).astype(np.int64)
+        return i_lo, i_hi
+
+    def plane_is_safe(self, corners: ArrayLike) -> bool:
+        """True when rays may start anywhere on the convex planar polygon ``corners``
+        (K, 3) (the near-plane rectangle, object space): every voxel its plane meets
+        within its bounding box is safe."""
+        c = np.asarray(corners, dtype=np.float64)
+        if not np.isfinite(c).all():
+            return False
+        i_lo, i_hi = self._cells(c.min(axis=0)[None], c.max(axis=0)[None])
+        i_lo, i_hi = i_lo[0], i_hi[0]
+        if (i_lo > i_hi).any():
+            return True  # the polygon misses the box
+        normal = np.cross(c[1] - c[0], c[2] - c[0])
+        if not np.linalg.norm(normal) > 0:
+            return False
+        grids = np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(i_lo, i_hi)], indexing="ij")
+        cells = np.stack([g.ravel() for g in grids], axis=1)
+        centre = self.lower + (cells + 0.5) * self.voxel
+        # a voxel meets the plane when its centre is within its half-width along the normal
+        reach = 0.5 * np.abs(normal) @ self.voxel * (1.0 + 1e-6)
+        near = np.abs((centre - c[0]) @ normal) <= reach
+        return bool(self.safe[tuple(cells[near].T)].all())
 
 
 def facing_away(

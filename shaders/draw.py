@@ -20,11 +20,14 @@ the nearest tet whose chord has a root (tets are disjoint along a ray, so it hol
 first hit), testing the chord on the tet's Bernstein form of C (20 numbers per tet,
 gpu_data); tets facing away are culled there, and one pass over the object's convex
 cover solves each covered pixel once.  Also the compile-time shader variants, the exact
-Bernstein culling of tets that cannot hold the surface, and the near-plane pass only
-when the object's box crosses the near plane.  The seed's projected-tetrahedra vertex stage
+Bernstein culling of tets that cannot hold the surface, and, when the object's box
+crosses the near plane (the eye inside or just in front of the object), a root-test
+draw of only the tets crossing it, both sides of their faces (a back face stands for a
+ray that starts inside the tet).  The seed's projected-tetrahedra vertex stage
 (tetra_vert.glsl, its CPU twin core/projection.py) draws the single-pass path
-(``EARLY_DEPTH = False``), the near pass and the debug view; ``FACE_ROOT = False`` runs
-the root test over its triangles instead (bench/render.py ``--seed-root``).
+(``EARLY_DEPTH = False``, with its own near pass) and the debug view;
+``FACE_ROOT = False`` runs the root test over its triangles instead (bench/render.py
+``--seed-root``).
 """
 
 from __future__ import annotations
@@ -47,8 +50,9 @@ FRONT_TO_BACK = True
 EARLY_DEPTH = True
 #: Skip, in the root pass, tets where C only rises along the view rays (their roots
 #: are exits, never first hits), when every ray enters the domain with C > 0 before its
-#: first root (core.projection.first_entries_positive) and the near plane misses the
-#: box.
+#: first root (core.projection.first_entries_positive) and, when the near plane
+#: crosses the box, starts where C > 0 or outside the domain on the outer side of the
+#: surface (core.projection.RayStarts; GPUTetraQuad.culling_sound_from).
 BACKFACE_CULLING = True
 #: Root pass over the tetrahedra's own faces with the Bernstein form
 #: (program.root_shader); False: over the seed's projected triangles.
@@ -165,12 +169,20 @@ def mirrored(mvp: NDArray, model_view: NDArray, perspective: bool) -> bool:
 
 def crosses_near_plane(bounds: tuple[NDArray, NDArray], mvp: NDArray) -> bool:
     """True when some point of the box (object space) lies in front of the near plane
-    (clip z < −w) or behind the eye: then some tetrahedron may need the near pass.
+    (clip z < −w) or behind the eye: then some tetrahedron may cross the near plane.
     z + w is affine in the position, so the box corners decide."""
     lo, hi = bounds
     corners = np.array([[(hi if (i >> k) & 1 else lo)[k] for k in range(3)] + [1.0] for i in range(8)])
     clip = corners @ mvp.T
     return bool(((clip[:, 2] + clip[:, 3] < 0) | (clip[:, 3] <= 0)).any())
+
+
+def near_polygon(mvp: NDArray) -> NDArray[np.float64]:
+    """(4, 3) the corners of the viewport's near-plane rectangle (NDC z = −1) in the
+    space ``mvp`` maps from: where the view rays start."""
+    ndc = np.array([[x, y, -1.0, 1.0] for x, y in ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))])
+    h = ndc @ np.linalg.inv(mvp).T
+    return h[:, :3] / h[:, 3:]
 
 
 def _is_perspective(projection: NDArray) -> bool:
@@ -225,9 +237,10 @@ def draw(
                                      _pack_params(MV, MVP, settings, viewport, to_framebuffer_space, _is_perspective(P), _debug))
                 )
                 data._ubo = ubo  # keep alive until the draw is flushed
-                passes = [(False, "DIRECT")] + ([(True, "DIRECT")] if near else [])
-                for near_pass, stage in passes:
-                    _draw_tets(data, MVP, ubo, program.tetra_shader(near_pass, shading, exact, to_framebuffer_space, stage), batch)
+                _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, exact, to_framebuffer_space, "DIRECT"), batch)
+                if near and data.near_tets(MVP):
+                    _draw_tets(data, MVP, ubo, program.tetra_shader(True, shading, exact, to_framebuffer_space, "DIRECT"), batch,
+                               data.n_near, order=data.near_order)
             else:
                 _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_framebuffer_space, batch, _is_perspective(P))
             if settings.show_wireframe and not _debug:
@@ -241,10 +254,12 @@ def draw(
 
 
 def _draw_tets(
-    data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None, per_tet: int = 12, parts: int = 1
+    data: GPUTetraQuad, MVP: NDArray, ubo, shader, batch, count: int | None = None, per_tet: int = 12, parts: int = 1,
+    order=None,
 ) -> None:
-    """Draw the first ``count`` tets of the draw order (all by default) with ``shader``,
-    in ``parts`` consecutive ranges with a flush of the queued work between them."""
+    """Draw the first ``count`` tets of the draw order (all by default; ``order``: of
+    that R32F texture of upload ids instead of ``data.order``) with ``shader``, in
+    ``parts`` consecutive ranges with a flush of the queued work between them."""
     n = data.n_drawn if count is None else count
     if n <= 0:
         return  # (an element count of 0 would draw the whole batch)
@@ -252,7 +267,7 @@ def _draw_tets(
     for i, (a, b) in enumerate(zip(ends[:-1], ends[1:])):
         if i:
             _flush()
-        _bind_tet_shader(shader, data, MVP, ubo)
+        _bind_tet_shader(shader, data, MVP, ubo, order)
         batch.draw_range(shader, elem_start=per_tet * int(a), elem_count=per_tet * int(b - a))
 
 
@@ -320,14 +335,14 @@ class HitTarget:
         return target
 
 
-def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo) -> None:
+def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo, order=None) -> None:
     shader.bind()
     shader.uniform_float("mvp", _mathutils(MVP))
     shader.uniform_block("params", ubo)
     shader.uniform_sampler("positions", data.positions)
     shader.uniform_sampler("quadrics", data.quadrics)
     shader.uniform_sampler("tets", data.tets)
-    shader.uniform_sampler("order", data.order)
+    shader.uniform_sampler("order", data.order if order is None else order)
     shader.uniform_sampler("bernstein", data.bernstein)
 
 
@@ -359,8 +374,8 @@ def _draw_cover(shader, cover, near: bool) -> None:
 
 
 def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, to_fb, batch, perspective) -> None:
-    """Root test, resolve and near passes into a :class:`HitTarget`, then the composite
-    into the bound framebuffer.
+    """Root test and resolve passes into a :class:`HitTarget`, then the composite into
+    the bound framebuffer.
 
     1. ROOT: the root test only (program.root_shader: the tets' faces, back faces
        culled, the chord's cubic from the tet's Bernstein form), no gl_FragDepth (so
@@ -369,22 +384,25 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        whose chord has a root.  Tets are disjoint along the ray, so that tet holds the
        first hit.  Tets facing away from the eye are not drawn here
        (:meth:`GPUTetraQuad.cull_for_eye`) when every ray enters the domain with C > 0
-       before its first root (core.projection.first_entries_positive, and the near
-       plane misses the box): there C only rises along the rays, so their roots are
-       never first hits.  Large root passes are drawn in parts on software rasterisers
-       (:data:`ROOT_PASS_PARTS`).
+       before its first root (core.projection.first_entries_positive) and, with the
+       near plane in the box, starts where that holds too
+       (:meth:`GPUTetraQuad.culling_sound_from`): there C only rises along the rays,
+       so their roots are never first hits.  Large root passes are drawn in parts on
+       software rasterisers (:data:`ROOT_PASS_PARTS`).
+       Tets crossing the near plane are degenerate there; when the box crosses it, a
+       second draw (``root_shader(near_faces=True)``) takes only those
+       (:meth:`GPUTetraQuad.near_tets`), both sides of their faces, clipped by the
+       rasteriser at the near plane: a front face is an entry as above, a back face
+       whose ray starts inside the tet stands for the chord near plane → exit and
+       writes depth 0 (gl_FragDepth, so this small draw tests depth late).
     2. RESOLVE: one pass over the object's cover (:func:`_draw_cover`) at the far
        plane, depth test GREATER (pixels without a tet are rejected before shading):
-       the pixel's ray clipped by that tet, the root and the shading; colour and hit
-       depth (or "no hit") go to the colour target.  Each pixel is solved once, with no second vertex
-       stage.
-    3. near plane (when the box crosses it): the colour target is cleared first, then
-       the near variant with gl_FragDepth and depth test LESS_EQUAL; its hits are
-       either in front of the entry depth of pass 1's tet (and win) or behind its exit
-       (and lose).
-    4. composite: a pass over the same cover writes colour and gl_FragDepth of the
-       hits into the bound framebuffer, depth-tested against the scene (where the
-       target was not cleared, only pixels the root pass kept count).
+       the pixel's ray from the near plane clipped by that tet, the root and the
+       shading; colour and hit depth (or "no hit") go to the colour target.  Each pixel
+       is solved once, with no second vertex stage.
+    3. composite: a pass over the same cover writes colour and gl_FragDepth of the
+       hits into the bound framebuffer, depth-tested against the scene (only pixels
+       the root pass kept count).
     """
     import gpu
 
@@ -392,7 +410,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     target = HitTarget.get(w, h)
     params = _pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective)
     ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
-    cull = BACKFACE_CULLING and data.cull_ok and not near
+    cull = BACKFACE_CULLING and data.culling_sound_from(near_polygon(MVP) if near else None)
     cover = _cover(data, MVP, near)  # one per frame, for the resolve and the composite
     n_root = data.cull_for_eye(object_eye(MV, perspective) if cull else None)
     data._ubo = ubo
@@ -412,20 +430,23 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
                 gpu.state.front_facing_set(False)
         else:
             _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch, n_root)
+        if near and data.near_tets(MVP):
+            # both sides of the faces of the tets crossing the near plane, after the
+            # others (gl_FragDepth: late depth test, but few tets)
+            gpu.state.front_facing_set(mirrored(MVP, MV, perspective))
+            try:
+                _draw_tets(data, MVP, ubo, program.root_shader(near_faces=True), program.face_batch(data.n_drawn),
+                           data.n_near, order=data.near_order)
+            finally:
+                gpu.state.front_facing_set(False)
     with target.framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)
-        if near:  # the near pass writes pixels the root pass left empty
-            target.framebuffer.clear(color=(0.0, 0.0, 0.0, 1.0))
         gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
         shader = program.resolve_shader(shading, exact)
         _bind_tet_shader(shader, data, MVP, ubo)
         shader.uniform_sampler("ids", target.ids)
         _draw_cover(shader, cover, near)
-        if near:
-            gpu.state.depth_test_set("LESS_EQUAL")
-            gpu.state.depth_mask_set(True)
-            _draw_tets(data, MVP, ubo, program.tetra_shader(True, shading, exact, False, "SHADE"), batch)
     gpu.state.viewport_set(*(int(x) for x in viewport))
     gpu.state.depth_test_set("LESS_EQUAL")
     gpu.state.depth_mask_set(True)
@@ -436,7 +457,7 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
     shader.uniform_float("alpha", float(np.asarray(settings.color, dtype=np.float64).ravel()[3]))
     shader.uniform_sampler("hits", target.color)
     shader.uniform_sampler("ids", target.ids)
-    shader.uniform_int("check_ids", 0 if near else 1)
+    shader.uniform_int("check_ids", 1)
     _draw_cover(shader, cover, near)
 
 

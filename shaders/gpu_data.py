@@ -36,7 +36,7 @@ from ..core.errors import TetraQuadError
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
-    FacingAway, covering_hull, first_entries_positive, gradient_hull, may_contain_surface, packed_bernstein,
+    FacingAway, RayStarts, bernstein_range, covering_hull, first_entries_positive, gradient_hull, packed_bernstein,
 )
 from .program import cover_batch
 
@@ -99,7 +99,8 @@ class GPUTetraQuad:
         self.frame[:3, 3] = origin
         vertices = tq.vertices - origin
         quadrics = quadric_transform(tq.quadrics, np.linalg.inv(self.frame))
-        keep = may_contain_surface(vertices, tq.tets, quadrics) if cull else np.ones(tq.n_tets, bool)
+        low, high = bernstein_range(vertices, tq.tets, quadrics)
+        keep = ((low <= 0.0) & (high >= 0.0)) if cull else np.ones(tq.n_tets, bool)
         tets = tq.tets[keep]
         used, local = np.unique(tets, return_inverse=True)
         local = local.reshape(tets.shape)
@@ -119,6 +120,11 @@ class GPUTetraQuad:
         self.nbytes = 0
         self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
         self.cull_ok = False
+        self._starts = None
+        self._near_key = None
+        self._near_order = None
+        self.near_ids = np.zeros(0, dtype=np.int64)
+        self.n_near = 0
         self._order = np.arange(self.n_drawn)
         self._view_key = None
         self.n_front = self.n_drawn
@@ -137,6 +143,9 @@ class GPUTetraQuad:
         #: (core.projection.first_entries_positive), and per drawn tet the hull of ∇C
         #: and the bounding sphere (CPU side)
         self.cull_ok = first_entries_positive(vertices, tq.tets, quadrics)
+        if self.cull_ok:
+            #: where rays may start with the culling still sound (near plane in the box)
+            self._starts = RayStarts(*self.bounds, vertices, tq.tets[low <= 0.0])
         #: the cover of the screen passes (shaders/draw.py): a convex mesh around the
         #: uploaded vertices, a hair outside them (far above float32 rounding)
         lo, hi = self.bounds
@@ -193,6 +202,49 @@ class GPUTetraQuad:
         self.n_front = n_front
         return n_front
 
+    def culling_sound_from(self, near_corners: NDArray[np.float64] | None) -> bool:
+        """Whether the back-facing culling is sound for rays starting on the near-plane
+        polygon ``near_corners`` (K, 3) in the local frame (None: the near plane misses
+        the box): ``cull_ok`` and, for a near plane in the box,
+        :meth:`core.projection.RayStarts.plane_is_safe`."""
+        if not self.cull_ok:
+            return False
+        if near_corners is None:
+            return True
+        return self._starts is not None and self._starts.plane_is_safe(near_corners)
+
+    def near_tets(self, mvp: NDArray[np.float64]) -> int:
+        """Upload, as ``near_order`` (R32F, upload ids), the drawn tets that may cross the
+        near plane for the local-frame ``mvp`` (a vertex with clip z < −w or w ≤ 0, as
+        tetra_common.glsl ``project_tet`` decides in float32, here in float64 with a
+        relative margin far above float32 rounding, so the list holds every tet the
+        shaders call near); returns their number (``n_near``).  The near-plane draws
+        of shaders/draw.py take only those."""
+        if self.n_drawn == 0:
+            return 0
+        m = np.asarray(mvp, dtype=np.float64)
+        key = m.tobytes()
+        if key == self._near_key:
+            return self.n_near
+        verts, local = self._edges_src
+        h = np.concatenate([verts, np.ones((len(verts), 1))], axis=1)
+        z, w = h @ m[2], h @ m[3]
+        tol = 1e-4 * (np.abs(z) + np.abs(w))
+        vertex_near = (z + w < tol) | (w <= tol)
+        near = vertex_near[local].any(axis=1)
+        ids = np.flatnonzero(near)
+        #: upload ids of the drawn tets that may cross the near plane (near_order)
+        self.near_ids = ids
+        self.n_near = len(ids)
+        self._near_order = _texture(ids.astype(np.float32))[0] if len(ids) else None
+        self._near_key = key
+        return self.n_near
+
+    @property
+    def near_order(self):
+        """The texture of :meth:`near_tets` (None when no tet crosses)."""
+        return self._near_order
+
     @property
     def bytes_per_tet(self) -> float:
         return self.nbytes / max(self.n_tets, 1)
@@ -215,7 +267,8 @@ class GPUTetraQuad:
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
         self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
-        self._edges = self._ubo = None
+        self._edges = self._ubo = self._near_order = None
+        self._near_key = None
         self.nbytes = 0
         self.n_drawn = 0
         self._bucket = None

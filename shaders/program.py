@@ -173,30 +173,39 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     return gpu.shader.create_from_info(info)
 
 
-def root_shader():
+def root_shader(near_faces: bool = False):
     """The cached program of the ROOT pass (shaders/draw.py): the tetrahedra's faces
     (tetra_root_vert.glsl, back faces culled by the rasteriser) and the root test on
-    the tetrahedron's Bernstein form (tetra_root_frag.glsl), writing the upload id."""
-    shader = _cache.get("root")
+    the tetrahedron's Bernstein form (tetra_root_frag.glsl), writing the upload id.
+    ``near_faces``: the variant for the tetrahedra crossing the near plane (NEAR_FACES:
+    both sides of their faces, clipped by the rasteriser at the near plane; a back face
+    stands for a ray that starts inside the tet; writes gl_FragDepth)."""
+    key = ("root", bool(near_faces))
+    shader = _cache.get(key)
     if shader is None:
         import gpu
 
-        iface = gpu.types.GPUStageInterfaceInfo("tetraquad_root_interface")
+        iface = gpu.types.GPUStageInterfaceInfo("tetraquad_root_near_interface" if near_faces else "tetraquad_root_interface")
         iface.smooth("VEC4", "v_lambda")
         iface.flat("VEC4", "v_lambda_eye")
         for n in range(5):
             iface.flat("VEC4", f"v_s{n}")
         iface.flat("INT", "v_tet")
+        if near_faces:
+            iface.flat("VEC4", "v_near_d")
         info = gpu.types.GPUShaderCreateInfo()
         _declare_data(info)
         info.define("T_EPS", repr(float(ROOT_T_EPS)))
         info.define("T_ABS", repr(float(ROOT_T_ABS)))
+        if near_faces:
+            info.define("NEAR_FACES")
+            info.depth_write("ANY")
         info.vertex_in(0, "INT", "corner_id")
         info.vertex_out(iface)
         info.fragment_out(0, "VEC4", "frag_color")
         info.vertex_source(_sources("tetra_common.glsl", "tetra_bernstein.glsl", "tetra_root_vert.glsl"))
         info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_root_frag.glsl"))
-        shader = _cache["root"] = gpu.shader.create_from_info(info)
+        shader = _cache[key] = gpu.shader.create_from_info(info)
     return shader
 
 

@@ -10,17 +10,50 @@
  * whatever float32 says); its Bernstein coefficients come from blossoms
  * (tetra_bernstein.glsl): all of one sign, no root; otherwise the monotone-piece
  * bracketing of tetra_roots.glsl decides.
+ * NEAR_FACES (the tets crossing the near plane, both sides of their faces drawn): a
+ * front face is an entry as above (the rasteriser clipped away its part before the
+ * near plane); a back face counts only when the ray from it back towards the eye
+ * meets the near plane (flat v_near_d: the corners' clip z + w, linear in λ) before
+ * the entry face, i.e. the ray starts inside the tet: the chord is then near plane →
+ * exit, written at depth 0.  gl_FragDepth (front faces: their own depth).
  * Emits: frag_color.r = the upload id where the chord has a root; discards elsewhere.
  */
 
 void main()
 {
-  vec4 l_in = max(v_lambda, 0.0);
-  vec4 delta = params.eye.w * l_in - v_lambda_eye;
-  vec4 s_face = mix(vec4(1e30), -l_in / delta, lessThan(delta, vec4(0.0)));
-  float s_exit = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
-  float ext = chord_widening(s_exit, delta);
-  vec4 b = chord_bernstein(v_s0, v_s1, v_s2, v_s3, v_s4, l_in - ext * delta, l_in + (s_exit + ext) * delta);
+  vec4 l_face = max(v_lambda, 0.0);
+  vec4 delta = params.eye.w * l_face - v_lambda_eye;
+  /* the chord from l_face - back * delta (entry) to l_face + ahead * delta (exit) */
+  float ahead, back;
+#ifdef NEAR_FACES
+  if (!gl_FrontFacing) {
+    /* a back face of a tet crossing the near plane: the ray back from this exit meets
+     * the near plane (D = 0) before the entry face, so it starts inside the tet; the
+     * chord runs from the near plane to here, and depth 0 puts this tet in front of
+     * every other one on the ray (only one holds the ray's start) */
+    vec4 s_face = mix(vec4(1e30), l_face / delta, greaterThan(delta, vec4(0.0)));
+    float s_entry = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
+    float dD = dot(delta, v_near_d);
+    float s_near = (dD > 0.0) ? dot(l_face, v_near_d) / dD : 1e30;
+    if (!(s_near < s_entry)) {
+      discard; /* the ray enters through a front face, which stands for it */
+    }
+    ahead = 0.0;
+    back = s_near;
+    gl_FragDepth = 0.0;
+  }
+  else
+#endif
+  {
+    vec4 s_face = mix(vec4(1e30), -l_face / delta, lessThan(delta, vec4(0.0)));
+    ahead = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
+    back = 0.0;
+#ifdef NEAR_FACES
+    gl_FragDepth = gl_FragCoord.z;
+#endif
+  }
+  float ext = chord_widening(ahead + back, delta);
+  vec4 b = chord_bernstein(v_s0, v_s1, v_s2, v_s3, v_s4, l_face - (back + ext) * delta, l_face + (ahead + ext) * delta);
   if (all(greaterThan(b, vec4(0.0))) || all(lessThan(b, vec4(0.0)))) {
     discard;
   }

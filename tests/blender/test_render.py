@@ -601,6 +601,88 @@ def test_backface_culling_is_guarded(draw_module):
     assert (forced[both] - ref.depth[both] > 1e-3).mean() > 0.05  # behind the true first hits
 
 
+def _sphere_band():
+    """A band of tets around a sphere (C < 0 on its inner wall) with a hollow inside."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 10, jitter=0.15, seed=5)
+    r = np.linalg.norm(v[t].mean(axis=1), axis=1)
+    t = t[(r > 0.35) & (r < 0.95)]
+    used, local = np.unique(t, return_inverse=True)
+    return TetraQuad(v[used], local.reshape(t.shape), np.broadcast_to(q.sphere((0.03, 0, -0.02), 0.66), (len(used), 4, 4)).copy())
+
+
+def _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=SIZE):
+    s = draw_module.DisplaySettings(shading="NORMAL")
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
+    _, depth_1 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
+    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
+    _, depth_2 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
+    return depth_1, depth_2
+
+
+def test_backface_culling_with_the_eye_in_the_band(draw_module, monkeypatch):
+    """The eye inside the box, in the band outside the sphere, the near plane crossing
+    tets: every ray starts with C > 0 (core.projection.RayStarts), so the culling stays
+    on, is live, and changes nothing; the near pass draws only the tets that may cross
+    the near plane."""
+    from tetraquads.shaders.gpu_data import upload
+
+    band = _sphere_band()
+    data = upload(band)
+    V = camera.look_at((0.0, -0.85, 0.05), (0.2, 0.0, 0.0))
+    P = camera.perspective(np.radians(60), 1.0, 0.02, 5.0)
+    MVP = P @ V @ data.frame
+    assert draw_module.crosses_near_plane(data.bounds, MVP)
+    assert data.culling_sound_from(draw_module.near_polygon(MVP))
+    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
+    assert data.n_front < 0.75 * data.n_drawn  # the culling is live
+    assert 0 < data.n_near < 0.5 * data.n_drawn
+    np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
+    np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
+    ref = raycast(band, V, P, SIZE, SIZE)
+    assert_matches(depth_2, ref.hit, ref.depth, "eye in the band")
+
+
+@pytest.mark.parametrize("eye, target", [((0.05, 0.02, 0.0), (1.0, 0.2, 0.1)), ((0.0, -0.5, 0.0), (0.0, 1.0, 0.0))])
+def test_backface_culling_refused_where_rays_start_inside(draw_module, monkeypatch, eye, target):
+    """The eye in the band's hollow (no tet there, but the rays meet C < 0 first) or in
+    the band inside the sphere: the first hits are where C rises through 0, so the
+    culling is refused; forced on, it loses them."""
+    from tetraquads.shaders.gpu_data import upload
+
+    band = _sphere_band()
+    data = upload(band)
+    V = camera.look_at(eye, target)
+    P = camera.perspective(np.radians(60), 1.0, 0.02, 5.0)
+    assert data.cull_ok and not data.culling_sound_from(draw_module.near_polygon(P @ V @ data.frame))
+    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
+    np.testing.assert_array_equal(depth_1, depth_2)
+    ref = raycast(band, V, P, SIZE, SIZE)
+    assert_matches(depth_2, ref.hit, ref.depth, "eye inside")
+    monkeypatch.setattr(data, "culling_sound_from", lambda corners: True)
+    _, forced = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE)
+    assert ((forced < 1) != ref.hit).mean() > 0.05 or (np.abs(forced - ref.depth)[(forced < 1) & ref.hit] > 1e-3).mean() > 0.05
+
+
+@pytest.mark.parametrize("name", ["inside_box", "inside_box_corner", "ortho_cut", "inside_surface"])
+def test_near_pass_list_holds_every_near_tet(gpu_ready, general_tq, name):
+    """GPUTetraQuad.near_tets lists every drawn tet the classification calls NEAR (a
+    vertex in front of the near plane or behind the eye), and few others."""
+    from tetraquads.shaders.gpu_data import upload
+
+    data = upload(general_tq)
+    V, P = CAMERAS[name]()
+    n = data.near_tets(P @ V @ data.frame)
+    proj = pr.classify_tetraquad(general_tq, P @ V)
+    near = np.flatnonzero(proj.case == pr.NEAR)
+    drawn_near = np.intersect1d(near, data.uploaded_ids)
+    listed = data.uploaded_ids[data.near_ids]
+    assert n == len(listed) and set(drawn_near) <= set(listed)
+    assert len(listed) <= len(drawn_near) + max(2, len(drawn_near) // 20)
+    if name == "inside_box_corner":
+        return
+    assert len(drawn_near) > 0
+
+
 # ---------------------------------------------------------------------------------------
 # zero sets on the tets' shared faces: an unjittered Kuhn grid with a plane through a
 # grid plane (every root lies on a face shared by two tets, at t = 0 of one chord and
