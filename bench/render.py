@@ -12,7 +12,7 @@ SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass r
 that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
 pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False; ``--floor``:
 also the early-depth scheme with its math taken out, a lower bound of its frame, see
-:func:`floor_programs`).  Frames of
+:func:`floor_programs`; ``--inside F``: also a camera flown into the object's box).  Frames of
 the variants are taken in turns; each time is the median over the frames and each ratio
 the median of the per-round ratios to the mesh.  A frame is clear + draw + a one-pixel
 read back (which waits for the GPU).  Prints a table with the ratio and the GPU bytes per
@@ -257,6 +257,10 @@ def main(argv=None) -> None:
     ap.add_argument("--orbit", type=float, default=0.0, metavar="DEG",
                     help="turn the camera by DEG degrees around the object before every round of frames"
                          " (the per-frame CPU work of a moving view: culling for the new eye, re-sorting)")
+    ap.add_argument("--inside", type=float, default=None, metavar="F",
+                    help="also time a camera flown into the object: moved towards the box centre to F times the framing"
+                         " distance (e.g. 0.3: inside the box, the near plane crossing it), near plane at 1e-3 of the box"
+                         " diagonal, against the mesh from the same view")
     ap.add_argument("--floor", action="store_true",
                     help="also time the early-depth scheme without its math (trivial root and resolve shaders): a lower bound")
     args = ap.parse_args(argv)
@@ -301,6 +305,8 @@ def main(argv=None) -> None:
             header += f"{'seed-root':>11}{'ratio':>7}"
         if args.floor:
             header += f"{'floor ms':>10}{'ratio':>7}"
+        if args.inside is not None:
+            header += f"{'in-box ms':>11}{'mesh':>7}{'ratio':>7}"
     print(header)
     for label, make in cases:
         tq = make()
@@ -316,13 +322,13 @@ def main(argv=None) -> None:
             for size in args.sizes:
                 target = D.OffscreenTarget(*size)
                 V0, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
-                view = [V0]
+                view, proj = [V0], [P]
 
                 def turn(r, V0=V0, centre=0.5 * np.add(*tq.bounds())):
                     view[0] = orbit_view(V0, centre, args.orbit * r)
 
                 def draw_tq():
-                    D.draw([(data, np.eye(4), settings)], view[0], P, size, to_framebuffer_space=False)
+                    D.draw([(data, np.eye(4), settings)], view[0], proj[0], size, to_framebuffer_space=False)
 
                 def draw_mesh():
                     from mathutils import Matrix
@@ -331,7 +337,7 @@ def main(argv=None) -> None:
                     gpu.state.depth_mask_set(True)
                     with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
                         gpu.matrix.load_matrix(Matrix(view[0].tolist()))
-                        gpu.matrix.load_projection_matrix(Matrix(P.tolist()))
+                        gpu.matrix.load_projection_matrix(Matrix(proj[0].tolist()))
                         tri_batch.draw(shader)
                     gpu.state.depth_test_set("NONE")
                     gpu.state.depth_mask_set(False)
@@ -350,6 +356,15 @@ def main(argv=None) -> None:
                 for k, extra in enumerate(times[2:]):
                     last = args.floor and k == len(times) - 3
                     row += f"{statistics.median(extra):>{10 if last else 11}.1f}{ratio_median(extra, times[1]):>7.2f}"
+                if args.inside is not None:
+                    lo, hi = tq.bounds()
+                    centre = 0.5 * (lo + hi)
+                    diagonal = float(np.linalg.norm(hi - lo))
+                    eye = centre + args.inside * (np.linalg.inv(V0)[:3, 3] - centre)
+                    view[0] = camera.look_at(eye, centre)
+                    proj[0] = camera.perspective(np.radians(40.0), size[0] / size[1], 1e-3 * diagonal, 10.0 * diagonal)
+                    t_in, t_mesh = time_interleaved(target.framebuffer, size, args.frames, [draw_tq, draw_mesh])
+                    row += f"{statistics.median(t_in):>11.1f}{statistics.median(t_mesh):>7.1f}{ratio_median(t_in, t_mesh):>7.2f}"
             print(row, flush=True)
             if args.passes:
                 for size in args.sizes:
