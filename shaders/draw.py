@@ -344,6 +344,7 @@ def _bind_tet_shader(shader, data: GPUTetraQuad, MVP: NDArray, ubo, order=None) 
     shader.uniform_sampler("tets", data.tets)
     shader.uniform_sampler("order", data.order if order is None else order)
     shader.uniform_sampler("bernstein", data.bernstein)
+    shader.uniform_sampler("lambda_map", data.lambda_map)
 
 
 def _cover(data: GPUTetraQuad, MVP: NDArray, near: bool):

@@ -9,6 +9,9 @@ Layout (all textures 2D, at most :data:`TEXTURE_WIDTH` texels wide, element i at
   below 2²⁴ vertices), in upload order                          16 bytes / tet
 - ``bernstein``: five texels per drawn tetrahedron, the 20 entries of C's Bernstein
   form over it (core.projection.packed_bernstein), upload order 80 bytes / tet
+- ``lambda_map``: three texels per drawn tetrahedron, row k = (∇λ_k+1, v0_k): the rows
+  of the inverse edge matrix (p ↦ λ_1..3 = E⁻¹ (p − v0), inverted in float64) and
+  the first vertex, upload order                                48 bytes / tet
 - ``order`` (R32F): the current draw order, upload ids           4 bytes / tet
 - ``cover``: a batch of the convex hull around the uploaded vertices (a few hundred
   triangles), the geometry of the screen passes (shaders/draw.py)
@@ -74,6 +77,18 @@ def _texture(texels: NDArray[np.float32]):
     return gpu.types.GPUTexture((w, h), format=fmt, data=buf), data.nbytes
 
 
+def lambda_map(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> NDArray[np.float32]:
+    """(M, 3, 4) per tetrahedron the rows (∇λ_k, v0_k), k = 1..3, of its barycentric map
+    λ_1..3 = E⁻¹ (p − v0) with E = [v1 − v0, v2 − v0, v3 − v0] (λ_0 = 1 − the others),
+    inverted in float64 (the ``lambda_map`` texture: the shaders' chords and gradients
+    without a float32 inverse per pixel)."""
+    P = np.asarray(vertices, dtype=np.float64)[np.asarray(tets)]
+    out = np.empty((len(P), 3, 4), dtype=np.float32)
+    out[:, :, :3] = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))
+    out[:, :, 3] = P[:, 0]
+    return out
+
+
 class GPUTetraQuad:
     """GPU textures of one TetraQuad.
 
@@ -119,6 +134,7 @@ class GPUTetraQuad:
         self._ubo = None  # the uniform buffer of the latest draw, kept alive with the data
         self.nbytes = 0
         self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
+        self.lambda_map = None
         self.cull_ok = False
         self._starts = None
         self._near_key = None
@@ -139,6 +155,7 @@ class GPUTetraQuad:
         self.tets, b2 = _texture(local.astype(np.float32))
         self.bernstein, b3 = _texture(packed_bernstein(vertices, tets, quadrics).reshape(-1, 4))
         self.order, b4 = _texture(np.arange(self.n_drawn, dtype=np.float32))
+        self.lambda_map, b5 = _texture(lambda_map(vertices, tets).reshape(-1, 4))
         #: back-facing culling (shaders/draw.py): rays enter the domain with C > 0
         #: (core.projection.first_entries_positive), and per drawn tet the hull of ∇C
         #: and the bounding sphere (CPU side)
@@ -154,7 +171,7 @@ class GPUTetraQuad:
         self._cover_bytes = 16 * len(cover_v) + 12 * len(cover_f)
         radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
         self._facing_away = FacingAway(self._centroids, radii, gradient_hull(vertices, tets, quadrics))
-        self.nbytes = b0 + b1 + b2 + b3 + b4 + self._cover_bytes
+        self.nbytes = b0 + b1 + b2 + b3 + b4 + b5 + self._cover_bytes
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
         """Order the drawn tets front to back along ``forward`` (object-space viewing
@@ -267,6 +284,7 @@ class GPUTetraQuad:
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
         self.positions = self.quadrics = self.tets = self.bernstein = self.order = self.cover = None
+        self.lambda_map = None
         self._edges = self._ubo = self._near_order = None
         self._near_key = None
         self.nbytes = 0

@@ -7,7 +7,8 @@ portable to Blender's Vulkan and Metal back ends:
   when the framebuffer is sRGB): 68 of 128 bytes;
 - uniform buffer ``params`` (struct ``TetraParams``, std140, see :data:`PARAMS_STRUCT`);
 - samplers :data:`DATA_SAMPLERS` ``positions``, ``quadrics``, ``tets``, ``order``,
-  ``bernstein`` (RGBA32F / R32F, 2D layout, ``texelFetch``; shaders/gpu_data.py);
+  ``bernstein``, ``lambda_map`` (RGBA32F / R32F, 2D layout, ``texelFetch``;
+  shaders/gpu_data.py);
 - vertex attribute ``corner_id``: 8 m + slot for the seed's projected triangles (m the
   position in the draw order, slot 0..4: the centre corner and the silhouette ring; an
   index buffer makes the four triangles), 4 m + corner for the root pass's faces.
@@ -72,7 +73,7 @@ def glsl_source(name: str) -> str:
 
 
 #: The data textures every tetrahedron program declares (shaders/gpu_data.py).
-DATA_SAMPLERS = ("positions", "quadrics", "tets", "order", "bernstein")
+DATA_SAMPLERS = ("positions", "quadrics", "tets", "order", "bernstein", "lambda_map")
 
 
 def _declare_data(info) -> None:

@@ -5,7 +5,8 @@
  * a..j of core/quadric.py, then two zeros), `tets` (one texel per tetrahedron: its four
  * vertex indices stored as floats, in upload order), `order` (R32F: the upload id of
  * the m-th tetrahedron of the current draw order), `bernstein`
- * (tetra_bernstein.glsl); push constants `mvp` (object -> clip) and Blender's
+ * (tetra_bernstein.glsl), `lambda_map` (three texels per tetrahedron: its barycentric
+ * map, fetch_lambda_map); push constants `mvp` (object -> clip) and Blender's
  * `srgbTarget`; uniform buffer `params` (struct TetraParams).
  * Emits nothing: helper functions only.
  */
@@ -59,6 +60,17 @@ bool project_tet(int m, out int id, out vec3 V[4], out vec4 c[4])
     near = near || (c[i].z < -c[i].w) || (c[i].w <= 0.0);
   }
   return near;
+}
+
+/* Tetrahedron `id`'s barycentric map (shaders/gpu_data.lambda_map): its first vertex
+ * v0 and the inverse edge matrix Einv (rows ∇λ_1..3), so λ_1..3 = Einv (p - v0). */
+void fetch_lambda_map(int id, out vec3 v0, out mat3 Einv)
+{
+  vec4 r1 = texelFetch(lambda_map, texel_of(3 * id), 0);
+  vec4 r2 = texelFetch(lambda_map, texel_of(3 * id + 1), 0);
+  vec4 r3 = texelFetch(lambda_map, texel_of(3 * id + 2), 0);
+  Einv = transpose(mat3(r1.xyz, r2.xyz, r3.xyz));
+  v0 = vec3(r1.w, r2.w, r3.w);
 }
 
 /* The 10 packed coefficients of vertex v's quadric as (a b c d), (e f g h), (i j). */

@@ -42,16 +42,6 @@ vec4 widen_chord(vec4 F)
 }
 #endif
 
-/* Vertices and inverse edge matrix (rows: ∇λ_1..3) of the tetrahedron with vertex
- * indices `vid`. */
-void fetch_tet_geometry(ivec4 vid, out vec3 V[4], out mat3 Einv)
-{
-  for (int i = 0; i < 4; i++) {
-    V[i] = fetch_position(vid[i]);
-  }
-  Einv = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]));
-}
-
 /* The packed quadrics (tetra_common.glsl fetch_quadric) of vertices `vid`. */
 void fetch_tet_quadrics(ivec4 vid, out vec4 K0[4], out vec4 K1[4], out vec2 K2[4])
 {
@@ -162,23 +152,22 @@ void main()
 #  else
   int m = v_tet;
 #  endif
-  vec3 V[4];
+  vec3 V0;
   mat3 Einv;
   /* the ray: from its near-plane point r0 (the unprojection of window depth 0 has no
    * cancellation, unlike that of the far plane) along its direction from
    * params.ray_dir (core/camera.ray_direction_matrix, exact in float64 on the CPU);
-   * parametrised by s from o, the foot of V[0] on it, so the barycentric coordinates
+   * parametrised by s from o, the foot of the tet's v0 on it, so the barycentric coordinates
    * l(s) = l0 + s dl stay of the tet's size and carry no rounding from points far
    * along the ray */
   vec2 ndc = (gl_FragCoord.xy - params.viewport.xy) / params.viewport.zw * 2.0 - 1.0;
   vec4 h0 = params.inv_mvp * vec4(ndc, -1.0, 1.0);
   vec3 r0 = h0.xyz / h0.w;
   vec3 dir = normalize(mat3(params.ray_dir) * vec3(ndc, 1.0));
-  ivec4 vid = fetch_tet(m);
-  fetch_tet_geometry(vid, V, Einv);
-  float s_near = dot(V[0] - r0, dir);
+  fetch_lambda_map(m, V0, Einv);
+  float s_near = dot(V0 - r0, dir);
   vec3 o = r0 + s_near * dir;
-  vec4 l0 = barycentric(o, V[0], Einv);
+  vec4 l0 = barycentric(o, V0, Einv);
   vec3 dl3 = Einv * dir;
   vec4 dl = vec4(-dl3.x - dl3.y - dl3.z, dl3);
   /* the chord between the exact crossings of the faces (λ_i = 0), not before the near
@@ -187,12 +176,17 @@ void main()
    * far plane are dropped by their depth below */
   float s_enter = -s_near, s_exit = 1e30, e_enter = -s_near, e_exit = 1e30;
   vec4 s_face = -l0 / dl, e_face = s_face - CLIP_EPS / dl;
+  /* a face the ray runs along (λ_i changes by under 1e-6 across the tet: rounding
+   * decides the sign of dl_i, and -l0_i / dl_i would cut the chord anywhere) only
+   * decides, by l0_i, whether the ray is in the tet */
+  vec4 adl = abs(dl);
+  float parallel = 1e-6 * max(max(adl.x, adl.y), max(adl.z, adl.w));
   for (int i = 0; i < 4; i++) {
-    if (dl[i] > 0.0) {
+    if (dl[i] > parallel) {
       s_enter = max(s_enter, s_face[i]);
       e_enter = max(e_enter, e_face[i]);
     }
-    else if (dl[i] < 0.0) {
+    else if (dl[i] < -parallel) {
       s_exit = min(s_exit, s_face[i]);
       e_exit = min(e_exit, e_face[i]);
     }
@@ -215,13 +209,12 @@ void main()
   p_out = o + s_exit * dir;
   vec4 S0, S1, S2, S3, S4;
   fetch_bernstein(m, S0, S1, S2, S3, S4);
+  float ext = 0.0;
 #  if WIDEN_CHORD
-  {
-    /* more than the root pass, so every root it found is found again */
-    float ext = chord_widening(s_exit - s_enter, dl);
-    w_in -= ext * dl;
-    w_out += ext * dl;
-  }
+  /* more than the root pass, so every root it found is found again */
+  ext = chord_widening(s_exit - s_enter, dl);
+  w_in -= ext * dl;
+  w_out += ext * dl;
 #  endif
   F = bernstein_to_power(chord_bernstein(S0, S1, S2, S3, S4, w_in, w_out));
 #else
@@ -275,11 +268,10 @@ void main()
     t = T_EPS_A + T_EPS_B * t; /* back to the chord parameter */
 #endif
 #  if CLIPPED_RAY
-    /* the hit from its barycentric coordinates: the rounding of λ_in, λ_out lies along
-     * the ray (they come from points far along it), so this p is on the ray and
-     * consistent with the root */
+    /* the hit on the ray, at the parameter of the root on the widened chord, and its
+     * barycentric coordinates (for the gradient) from the chord's ends */
     vec4 l_hit = mix(w_out, w_in, t);
-    vec3 p = V[0] + mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0]) * l_hit.yzw;
+    vec3 p = o + mix(s_exit + ext, s_enter - ext, t) * dir;
 #  else
     vec3 p = mix(p_out, p_in, t);
 #  endif
@@ -304,7 +296,7 @@ void main()
 #    else
     vec4 K0[4], K1[4];
     vec2 K2[4];
-    fetch_tet_quadrics(vid, K0, K1, K2);
+    fetch_tet_quadrics(fetch_tet(m), K0, K1, K2);
     vec3 grad = 2.0 * (blend_quadric(l_hit, K0, K1, K2) * ph).xyz;
 #    endif
 #  else

@@ -31,7 +31,9 @@ void main()
      * the near plane (D = 0) before the entry face, so it starts inside the tet; the
      * chord runs from the near plane to here, and depth 0 puts this tet in front of
      * every other one on the ray (only one holds the ray's start) */
-    vec4 s_face = mix(vec4(1e30), l_face / delta, greaterThan(delta, vec4(0.0)));
+    vec4 adelta = abs(delta);
+    float parallel = 1e-6 * max(max(adelta.x, adelta.y), max(adelta.z, adelta.w));
+    vec4 s_face = mix(vec4(1e30), l_face / delta, greaterThan(delta, vec4(parallel)));
     float s_entry = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
     float dD = dot(delta, v_near_d);
     float s_near = (dD > 0.0) ? dot(l_face, v_near_d) / dD : 1e30;
@@ -45,7 +47,11 @@ void main()
   else
 #endif
   {
-    vec4 s_face = mix(vec4(1e30), -l_face / delta, lessThan(delta, vec4(0.0)));
+    /* exits: faces where λ_i falls along the ray, by more than rounding (a face the
+     * ray runs along would cut the chord anywhere) */
+    vec4 adelta = abs(delta);
+    float parallel = 1e-6 * max(max(adelta.x, adelta.y), max(adelta.z, adelta.w));
+    vec4 s_face = mix(vec4(1e30), -l_face / delta, lessThan(delta, vec4(-parallel)));
     ahead = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
     back = 0.0;
 #ifdef NEAR_FACES

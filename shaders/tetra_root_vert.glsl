@@ -26,7 +26,10 @@ void main()
   vec4 c[4];
   bool near = project_tet(m, id, V, c);
   vec4 e = params.eye;
-  vec3 l = inverse(mat3(V[1] - V[0], V[2] - V[0], V[3] - V[0])) * (e.xyz - e.w * V[0]);
+  vec3 v0;
+  mat3 Einv;
+  fetch_lambda_map(id, v0, Einv);
+  vec3 l = Einv * (e.xyz - e.w * v0);
   v_lambda_eye = vec4(e.w - l.x - l.y - l.z, l);
   v_lambda = vec4(equal(ivec4(0, 1, 2, 3), ivec4(corner)));
 #ifdef NEAR_FACES

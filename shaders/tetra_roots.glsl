@@ -46,8 +46,9 @@ bool bracket_first_root(vec4 F, out float lo, out float hi, out bool s_hi)
   return (s1 != sb) || (sb != sc) || (sc != s0);
 }
 
-/* Bisection of the bracket, then Newton from its secant point, kept in the bracket
- * (trip counts 0 for dead pixels, so GPUs with real branching skip the loops). */
+/* Bisection of the bracket, then Newton from its secant point, kept in the bracket,
+ * until a step moves t by at most 1e-7 (trip counts 0 for dead pixels, so GPUs with
+ * real branching skip the loops). */
 float refine_root(vec4 F, float lo, float hi, bool s_hi, int bisections, int newtons, bool live)
 {
   int n_bisect = live ? bisections : 0;
@@ -62,7 +63,13 @@ float refine_root(vec4 F, float lo, float hi, bool s_hi, int bisections, int new
   int n_newton = live ? newtons : 0;
   for (int i = 0; i < n_newton; i++) {
     float slope = cubic_slope(F, t);
-    t = (slope != 0.0) ? clamp(t - cubic(F, t) / slope, lo, hi) : t;
+    float t_next = (slope != 0.0) ? clamp(t - cubic(F, t) / slope, lo, hi) : t;
+    bool done = abs(t_next - t) <= 1e-7;
+    t = t_next;
+    if (done) {
+      break; /* converged in float32 (t is in [0, 1]); a block of pixels leaves the
+              * loop once all of them have */
+    }
   }
   return t;
 }

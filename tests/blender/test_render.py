@@ -364,17 +364,31 @@ def test_front_to_back_order(gpu_ready):
     assert np.all(np.diff(y) >= -1e-12)  # ascending along the bucket direction (0, 1, 0)
 
 
+def test_lambda_map_gives_barycentric_coordinates(rng):
+    from tetraquads.shaders.gpu_data import lambda_map
+
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 2, jitter=0.2, seed=8)
+    v = v + [40.0, -25.0, 10.0]  # away from the origin: the map carries v0
+    rows = lambda_map(v, t).astype(np.float64)
+    assert rows.shape == (len(t), 3, 4) and lambda_map(v, t).dtype == np.float32
+    lam = rng.dirichlet(np.ones(4), size=len(t))
+    p = np.einsum("mi,mid->md", lam, v[t])
+    back = np.einsum("mkd,md->mk", rows[:, :, :3], p - rows[:, :, 3])
+    np.testing.assert_allclose(back, lam[:, 1:], atol=2e-5)
+    np.testing.assert_allclose(rows[:, :, 3], v[t[:, 0]], rtol=1e-7)
+
+
 def test_upload_bytes_per_tet(gpu_ready):
     from tetraquads.shaders.gpu_data import upload
 
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=8)
     full = upload(tq, cull=False)
     culled = upload(tq)
-    # per drawn tet 16 B of indices + 80 B of Bernstein form + 4 B of draw order, per
-    # vertex 64 B (position + quadric), padded to the texture rows
-    assert full.nbytes >= 100 * tq.n_tets + 64 * tq.n_vertices
+    # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map
+    # + 4 B of draw order, per vertex 64 B (position + quadric), padded to the texture rows
+    assert full.nbytes >= 148 * tq.n_tets + 64 * tq.n_vertices
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
-    assert culled.nbytes >= 100 * culled.n_drawn + 64 * culled.n_vertices
+    assert culled.nbytes >= 148 * culled.n_drawn + 64 * culled.n_vertices
     assert culled.bytes_per_tet <= 64
     culled.free()
     assert culled.nbytes == 0
