@@ -38,7 +38,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..core.camera import ray_direction_matrix
+from ..core.camera import inverse, ray_direction_matrix
 from . import program
 from .gpu_data import GPUTetraQuad, upload
 
@@ -119,7 +119,7 @@ def _pack_params(
     """TetraParams (shaders/program.PARAMS_STRUCT) as std140 float32 (mat4 column-major);
     ``eye`` = :func:`eye_point`, ``ray_dir`` = core.camera.ray_direction_matrix."""
     normal = np.eye(4)
-    normal[:3, :3] = np.linalg.inv(model_view[:3, :3]).T
+    normal[:3, :3] = inverse(model_view)[:3, :3].T  # model_view is affine
     shading = program.SHADING_IDS["DEBUG" if debug else settings.shading if settings.shading in SHADINGS else "PHONG"]
     mode = np.array(
         [shading, program.NORMAL_IDS.get(settings.normal_mode, 0), max(int(settings.bisection_iterations), 0),
@@ -128,7 +128,7 @@ def _pack_params(
     )
     flags = np.array([int(to_fb), int(perspective), 0, 0], dtype=np.int32)
     floats = np.concatenate([
-        model_view.T.ravel(), np.linalg.inv(mvp).T.ravel(), normal.T.ravel(),
+        model_view.T.ravel(), inverse(mvp).T.ravel(), normal.T.ravel(),
         np.asarray(settings.color, dtype=np.float64).ravel()[:4], np.asarray(viewport, dtype=np.float64)[:4],
     ]).astype(np.float32)
     eye = eye_point(model_view, perspective).astype(np.float32)
@@ -141,7 +141,7 @@ def _pack_params(
 
 def object_eye(model_view: NDArray, perspective: bool) -> NDArray[np.float64]:
     """Object-space eye (x, y, z, 1), or for orthographic views the ray direction (d, 0)."""
-    inv_mv = np.linalg.inv(model_view)
+    inv_mv = inverse(model_view)
     return inv_mv[:, 3].copy() if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
 
 
@@ -157,14 +157,15 @@ def mirrored(mvp: NDArray, model_view: NDArray, perspective: bool) -> bool:
     clockwise on the screen (a mirroring model matrix or projection): the root pass's
     back-face culling then flips its front-face rule.  Decided on a small triangle
     unprojected from a counter-clockwise window triangle."""
-    inv = np.linalg.inv(mvp)
+    inv = inverse(mvp)
     pts = np.array([[0.0, 0.0, 0.0, 1.0], [0.1, 0.0, 0.0, 1.0], [0.0, 0.1, 0.0, 1.0]]) @ inv.T
     a, b, c = pts[:, :3] / pts[:, 3:]
     e = eye_point(model_view, perspective)
     toward_eye = e[:3] - e[3] * a
-    # the orientation of (b - a, c - a, toward_eye): a 3×3 determinant (np.cross is slow
-    # on single vectors)
-    return bool(np.linalg.det(np.array([b - a, c - a, toward_eye])) < 0.0)
+    # the orientation of (b - a, c - a, toward_eye): a 3×3 determinant, written out
+    # (np.cross is slow on single vectors, np.linalg.det goes through threaded LAPACK)
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = b - a, c - a, toward_eye
+    return bool(x0 * (y1 * z2 - z1 * y2) - y0 * (x1 * z2 - z1 * x2) + z0 * (x1 * y2 - y1 * x2) < 0.0)
 
 
 def crosses_near_plane(bounds: tuple[NDArray, NDArray], mvp: NDArray) -> bool:
@@ -181,7 +182,7 @@ def near_polygon(mvp: NDArray) -> NDArray[np.float64]:
     """(4, 3) the corners of the viewport's near-plane rectangle (NDC z = −1) in the
     space ``mvp`` maps from: where the view rays start."""
     ndc = np.array([[x, y, -1.0, 1.0] for x, y in ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))])
-    h = ndc @ np.linalg.inv(mvp).T
+    h = ndc @ inverse(mvp).T
     return h[:, :3] / h[:, 3:]
 
 
@@ -227,7 +228,7 @@ def draw(
             MV = V @ M
             MVP = P @ MV
             if FRONT_TO_BACK:
-                data.sort_for_view(np.linalg.inv(MV[:3, :3]) @ np.array([0.0, 0.0, -1.0]))
+                data.sort_for_view(inverse(MV)[:3, :3] @ np.array([0.0, 0.0, -1.0]))  # MV is affine
             near = crosses_near_plane(data.bounds, MVP)
             shading = "DEBUG" if _debug else settings.shading if settings.shading in SHADINGS else "PHONG"
             exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
@@ -355,7 +356,7 @@ def _cover(data: GPUTetraQuad, MVP: NDArray, near: bool):
     if not near:
         return data.cover
     ndc = np.array([[x, y, 0.0, 1.0] for x, y in program.SCREEN_QUAD_NDC])
-    return program.cover_batch(ndc @ np.linalg.inv(MVP).T)
+    return program.cover_batch(ndc @ inverse(MVP).T)
 
 
 def _draw_cover(shader, cover, near: bool) -> None:

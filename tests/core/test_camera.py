@@ -160,3 +160,15 @@ def test_ray_direction_matrix_gives_the_pixel_rays(kind):
     d_w = np.einsum("ij,hwj->hwi", M[:3, :3], d)
     d_w /= np.linalg.norm(d_w, axis=-1, keepdims=True)
     np.testing.assert_allclose(d_w, d_world, atol=1e-9)
+
+
+def test_inverse_matches_lapack(rng):
+    for _ in range(200):
+        m = rng.normal(size=(4, 4))
+        np.testing.assert_allclose(cam.inverse(m) @ m, np.eye(4), atol=1e-9)
+    V = cam.look_at((3.0, -2.0, 1.5), (0.1, 0.0, -0.2))
+    for P in (cam.perspective(0.7, 1.3, 1e-3, 1e4), cam.orthographic(2.0, 1.5, 0.1, 100.0)):
+        expected = np.linalg.inv(P @ V)
+        np.testing.assert_allclose(cam.inverse(P @ V), expected, rtol=0, atol=1e-11 * np.abs(expected).max())
+    with pytest.raises(np.linalg.LinAlgError):
+        cam.inverse(np.diag([1.0, 1.0, 0.0, 1.0]))
