@@ -57,6 +57,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
+from .tetraquad import inverse_edges
 
 #: Case ids (shared with the vertex stage, see ``shaders/tetra_common.glsl``).
 DEGENERATE = 0
@@ -281,18 +282,37 @@ def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: Array
     C = Σ_i λ_i p̂ Q_i p̂ᵀ with p̂ = Σ_j λ_j v̂_j, so C = Σ_ijk λ_i λ_j λ_k T_ijk with
     T_ijk = v̂_j Q_i v̂_k; symmetrising T (already symmetric in j, k) gives the cubic's
     Bernstein–Bézier coefficients, S_ijk = (T_ijk + T_jik + T_kij) / 3, i.e. b_α = S_ijk
-    for the multi-index α of (i, j, k).
+    for the multi-index α of (i, j, k) (the 20 distinct ones: :func:`packed_bernstein`,
+    spread here over all orders of the indices, so S is exactly symmetric).
     """
-    vh = _q.homogeneous(np.asarray(vertices, dtype=np.float64))[np.asarray(tets)]  # (M,4,4) [j, a]
-    Q = np.asarray(quadrics, dtype=np.float64)[np.asarray(tets)]  # (M,4,4,4) [i, a, b]
-    T = vh[:, None] @ (Q @ np.swapaxes(vh, 1, 2)[:, None])  # (M,4,4,4) [i, j, k]
-    return (T + T.transpose(0, 2, 1, 3) + T.transpose(0, 3, 2, 1)) / 3.0
+    return _packed_bernstein_chunk(vertices, tets, quadrics)[:, _PACKED_OF]
 
 
 #: The 20 multi-indices (i ≤ j ≤ k) of a cubic's Bernstein–Bézier coefficients over a
 #: tetrahedron, in the order of :func:`packed_bernstein` (and of the ``bernstein``
 #: texture, shaders/tetra_bernstein.glsl).
 BERNSTEIN_INDICES = tuple((i, j, k) for i in range(4) for j in range(i, 4) for k in range(j, 4))
+#: (4, 4, 4) the packed index of S_ijk (the sorted multi-index).
+_PACKED_OF = np.array([[[BERNSTEIN_INDICES.index(tuple(sorted((i, j, k)))) for k in range(4)] for j in range(4)]
+                       for i in range(4)])
+#: (3, 20) where T_ijk, T_jik and T_kij of each packed (i, j, k) sit in the flattened
+#: T'[j, i, k] = T_ijk of :func:`_packed_bernstein_chunk` (index 16 j + 4 i + k).
+_SYMMETRISED = np.array([[16 * b + 4 * a + c for (a, b, c) in ((i, j, k), (j, i, k), (k, i, j))]
+                         for (i, j, k) in BERNSTEIN_INDICES]).T
+
+
+def _packed_bernstein_chunk(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> NDArray[np.float64]:
+    """(M, 20) :func:`packed_bernstein` of one chunk: A_i = Q_i V̂ᵀ and T = V̂ A as two
+    products of 16×4 and 4×16 blocks per tet (no broadcast operand, which numpy runs
+    4× slower), then the 20 symmetrised entries."""
+    t = np.asarray(tets)
+    m = len(t)
+    vh = _q.homogeneous(np.asarray(vertices, dtype=np.float64))[t]  # (m, 4, 4) [j, a]
+    Q = np.asarray(quadrics, dtype=np.float64)[t]  # (m, 4, 4, 4) [i, a, b]
+    A = np.matmul(Q.reshape(m, 16, 4), np.swapaxes(vh, 1, 2))  # [(i, a), k]
+    A = A.reshape(m, 4, 4, 4).transpose(0, 2, 1, 3).reshape(m, 4, 16)  # [a, (i, k)]
+    T = np.matmul(vh, A).reshape(m, 64)  # [(j, i, k)] = T_ijk
+    return (T[:, _SYMMETRISED[0]] + T[:, _SYMMETRISED[1]] + T[:, _SYMMETRISED[2]]) / 3.0
 
 
 def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, chunk: int = CHUNK) -> NDArray[np.float64]:
@@ -300,11 +320,10 @@ def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, 
     :func:`bernstein_coefficients`: C restricted to each tet as a cubic in its own
     barycentric coordinates, C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k, ready for the GPU."""
     t = np.asarray(tets)
-    idx = np.array(BERNSTEIN_INDICES).T
     out = np.empty((len(t), len(BERNSTEIN_INDICES)))
 
     def job(part: slice) -> None:
-        out[part] = bernstein_coefficients(vertices, t[part], quadrics)[:, idx[0], idx[1], idx[2]]
+        out[part] = _packed_bernstein_chunk(vertices, t[part], quadrics)
 
     _over_chunks(len(t), chunk, job)
     return out
@@ -347,7 +366,7 @@ def bernstein_range(
     high = np.empty(len(t))
 
     def job(part: slice) -> None:
-        S = bernstein_coefficients(vertices, t[part], quadrics).reshape(-1, 64)
+        S = _packed_bernstein_chunk(vertices, t[part], quadrics)
         low[part] = S.min(axis=1)
         high[part] = S.max(axis=1)
 
@@ -377,11 +396,10 @@ def gradient_hull(
 
     def job(part: slice) -> None:
         tt = t[part]
-        S = bernstein_coefficients(v, tt, quadrics)
-        P = v[tt]
-        G = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))  # rows: ∇λ_1..3
+        S = _packed_bernstein_chunk(v, tt, quadrics)[:, _PACKED_OF[:, j, k]]  # (m, 4, 10): S_i,jk
+        G = inverse_edges(v, tt)  # rows: ∇λ_1..3
         g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
-        b = 3.0 * np.einsum("mijk,mid->mjkd", S, g)[:, j, k]  # (m, 10, 3)
+        b = 3.0 * np.matmul(np.swapaxes(S, 1, 2), g)  # (m, 10, 3)
         n = np.linalg.norm(b, axis=2, keepdims=True)
         out[part] = np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0)
 

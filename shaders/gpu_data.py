@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from ..core.errors import TetraQuadError
 from ..core.quadric import pack
+from ..core.tetraquad import inverse_edges
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
     FacingAway, RayStarts, bernstein_range, covering_hull, first_entries_positive, gradient_hull, packed_bernstein,
@@ -82,10 +83,11 @@ def lambda_map(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> NDArra
     λ_1..3 = E⁻¹ (p − v0) with E = [v1 − v0, v2 − v0, v3 − v0] (λ_0 = 1 − the others),
     inverted in float64 (the ``lambda_map`` texture: the shaders' chords and gradients
     without a float32 inverse per pixel)."""
-    P = np.asarray(vertices, dtype=np.float64)[np.asarray(tets)]
-    out = np.empty((len(P), 3, 4), dtype=np.float32)
-    out[:, :, :3] = np.linalg.inv(np.swapaxes(P[:, 1:] - P[:, :1], 1, 2))
-    out[:, :, 3] = P[:, 0]
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(tets)
+    out = np.empty((len(t), 3, 4), dtype=np.float32)
+    out[:, :, :3] = inverse_edges(v, t)
+    out[:, :, 3] = v[t[:, 0]]
     return out
 
 

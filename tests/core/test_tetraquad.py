@@ -329,3 +329,14 @@ def test_field_is_continuous_across_shared_faces(rng):
     b = tq.field(p, os_[pairs + 1])
     np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
     assert np.abs(a).max() > 1e-2  # not trivially zero
+
+
+def test_inverse_edges_matches_lapack(rng):
+    from tetraquads.core.tetraquad import inverse_edges
+
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 3, jitter=0.25, seed=9)
+    E = np.swapaxes(v[t][:, 1:] - v[t][:, :1], 1, 2)
+    np.testing.assert_allclose(inverse_edges(v, t), np.linalg.inv(E), rtol=1e-10, atol=1e-12)
+    flat = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_edges(flat, np.array([[0, 1, 2, 3]]))
