@@ -677,6 +677,38 @@ def test_backface_culling_refused_where_rays_start_inside(draw_module, monkeypat
     assert ((forced < 1) != ref.hit).mean() > 0.05 or (np.abs(forced - ref.depth)[(forced < 1) & ref.hit] > 1e-3).mean() > 0.05
 
 
+@pytest.mark.parametrize("shape", ["band", "general"])
+def test_backface_culling_from_random_eyes_in_the_box(draw_module, general_tq, monkeypatch, shape):
+    """Eyes anywhere in the box, looking anywhere: wherever the culling is kept
+    (GPUTetraQuad.culling_sound_from) the image is the one without it; some are kept, some
+    refused."""
+    from tetraquads.shaders.gpu_data import upload
+
+    tq = _sphere_band() if shape == "band" else general_tq
+    data = upload(tq)
+    rng = np.random.default_rng(21)
+    lo, hi = tq.bounds()
+    kept = refused = wrong_if_forced = 0
+    sound = data.culling_sound_from
+    for _ in range(14):
+        eye = rng.uniform(lo, hi)
+        target = eye + rng.normal(size=3)
+        V = camera.look_at(eye, target)
+        P = camera.perspective(np.radians(65), 1.0, 0.02, 6.0)
+        if sound(draw_module.near_polygon(P @ V @ data.frame)):
+            kept += 1
+            depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=48)
+            np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
+            np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
+        else:  # refused: forced on, the culling would (mostly) show something else
+            refused += 1
+            monkeypatch.setattr(data, "culling_sound_from", lambda corners: True)
+            depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=48)
+            monkeypatch.setattr(data, "culling_sound_from", sound)
+            wrong_if_forced += int(((depth_1 < 1) != (depth_2 < 1)).sum() > 20)
+    assert kept >= 2 and refused >= 2 and wrong_if_forced >= 1, (kept, refused, wrong_if_forced)
+
+
 @pytest.mark.parametrize("name", ["inside_box", "inside_box_corner", "ortho_cut", "inside_surface"])
 def test_near_pass_list_holds_every_near_tet(gpu_ready, general_tq, name):
     """GPUTetraQuad.near_tets lists every drawn tet the classification calls NEAR (a
