@@ -23,8 +23,8 @@ Programs:
   geometry variants: the default draws the projected tetrahedra; ``NEAR_PASS`` those
   crossing the near plane (fragment-side ray/tet clipping).  Stages: ``DIRECT`` (shade
   and write gl_FragDepth into the bound framebuffer: the single-pass path and the debug
-  view), ``ROOT`` (root test only, over the projected triangles: ``draw.FACE_ROOT =
-  False``), ``SHADE`` (colour and hit depth into a colour target; the near pass).
+  view, with the NEAR_PASS variant for the tets crossing the near plane), ``ROOT`` (root
+  test only, over the projected triangles: ``draw.FACE_ROOT = False``).
 - :func:`root_shader` — the early-depth scheme's root pass over the tets' own faces
   (tetra_root_vert.glsl, tetra_root_frag.glsl): smooth λ (4 floats), flat λ of the eye,
   the 20 Bernstein entries and the id (25 floats).
@@ -97,7 +97,7 @@ def _sources(*names: str) -> str:
 FRAGMENT_LIBRARY = ("tetra_common.glsl", "tetra_srgb.glsl", "tetra_roots.glsl", "tetra_bernstein.glsl")
 
 
-STAGES = ("DIRECT", "ROOT", "SHADE")
+STAGES = ("DIRECT", "ROOT")
 
 
 def tetra_shader(
@@ -155,13 +155,13 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     if near_pass:
         info.define("NEAR_PASS")
     root = stage == "ROOT"
-    write_depth = stage == "DIRECT" or (stage == "SHADE" and near_pass)
+    write_depth = stage == "DIRECT"
     info.define("ROOT_PASS", "1" if root else "0")
     info.define("RESOLVE_PASS", "0")
     info.define("CLIP_EPS", "0.0")
     info.define("WIDEN_CHORD", "1" if root else "0")
     info.define("T_EPS", repr(float(ROOT_T_EPS)))
-    info.define("TO_TARGET", "1" if stage == "SHADE" else "0")
+    info.define("TO_TARGET", "0")
     info.define("WRITE_DEPTH", "1" if write_depth else "0")
     info.define("SLOTS_LOG2", str(SLOTS_LOG2))
     info.vertex_in(0, "INT", "corner_id")

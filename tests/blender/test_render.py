@@ -636,8 +636,8 @@ def _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=SIZE):
 def test_backface_culling_with_the_eye_in_the_band(draw_module, monkeypatch):
     """The eye inside the box, in the band outside the sphere, the near plane crossing
     tets: every ray starts with C > 0 (core.projection.RayStarts), so the culling stays
-    on, is live, and changes nothing; the near pass draws only the tets that may cross
-    the near plane."""
+    on, is live, and changes nothing; the near-plane draw takes only the tets that may
+    cross the near plane."""
     from tetraquads.shaders.gpu_data import upload
 
     band = _sphere_band()
