@@ -387,24 +387,32 @@ def gradient_hull(
     ∇C = Σ_i (∂C/∂λ_i) ∇λ_i = Σ_jk λ_j λ_k b_jk with b_jk = 3 Σ_i S_ijk ∇λ_i; the weights
     λ_j λ_k are ≥ 0, so ∇C is a non-negative combination of the 10 distinct b_jk
     (j ≤ k), returned normalised.  A vanishing b_jk comes back as 0, which no direction
-    test passes (:func:`facing_away`).
+    test passes (:func:`facing_away`).  :func:`gradient_hull_of` does the same from the
+    packed coefficients and the inverse edge matrices when they are at hand.
     """
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(tets)
-    j, k = np.triu_indices(4)
-    out = np.zeros((len(t), len(j), 3), dtype=np.float32)
+    out = np.zeros((len(t), 10, 3), dtype=np.float32)
 
     def job(part: slice) -> None:
         tt = t[part]
-        S = _packed_bernstein_chunk(v, tt, quadrics)[:, _PACKED_OF[:, j, k]]  # (m, 4, 10): S_i,jk
-        G = inverse_edges(v, tt)  # rows: ∇λ_1..3
-        g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
-        b = 3.0 * np.matmul(np.swapaxes(S, 1, 2), g)  # (m, 10, 3)
-        n = np.linalg.norm(b, axis=2, keepdims=True)
-        out[part] = np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0)
+        out[part] = gradient_hull_of(_packed_bernstein_chunk(v, tt, quadrics), inverse_edges(v, tt))
 
     _over_chunks(len(t), chunk, job)
     return out
+
+
+def gradient_hull_of(packed: ArrayLike, inverse: ArrayLike) -> NDArray[np.float32]:
+    """:func:`gradient_hull` from the tets' packed coefficients (M, 20)
+    (:func:`packed_bernstein`) and inverse edge matrices (M, 3, 3), rows ∇λ_1..3
+    (core.tetraquad.inverse_edges)."""
+    j, k = np.triu_indices(4)
+    S = np.asarray(packed, dtype=np.float64)[:, _PACKED_OF[:, j, k]]  # (m, 4, 10): S_i,jk
+    G = np.asarray(inverse, dtype=np.float64)
+    g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
+    b = 3.0 * np.matmul(np.swapaxes(S, 1, 2), g)  # (m, 10, 3)
+    n = np.linalg.norm(b, axis=2, keepdims=True)
+    return np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0).astype(np.float32)
 
 
 #: The corners of face f of a tetrahedron (the face leaving corner f out), in order.

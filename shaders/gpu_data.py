@@ -40,7 +40,7 @@ from ..core.quadric import pack
 from ..core.tetraquad import inverse_edges
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
-    FacingAway, RayStarts, bernstein_range, covering_hull, first_entries_positive, gradient_hull, packed_bernstein,
+    FacingAway, RayStarts, bernstein_range, covering_hull, first_entries_positive, gradient_hull_of, packed_bernstein,
 )
 from .program import cover_batch
 
@@ -78,15 +78,18 @@ def _texture(texels: NDArray[np.float32]):
     return gpu.types.GPUTexture((w, h), format=fmt, data=buf), data.nbytes
 
 
-def lambda_map(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> NDArray[np.float32]:
+def lambda_map(
+    vertices: NDArray[np.float64], tets: NDArray[np.int64], inverse: NDArray[np.float64] | None = None
+) -> NDArray[np.float32]:
     """(M, 3, 4) per tetrahedron the rows (∇λ_k, v0_k), k = 1..3, of its barycentric map
     λ_1..3 = E⁻¹ (p − v0) with E = [v1 − v0, v2 − v0, v3 − v0] (λ_0 = 1 − the others),
     inverted in float64 (the ``lambda_map`` texture: the shaders' chords and gradients
-    without a float32 inverse per pixel)."""
+    without a float32 inverse per pixel); ``inverse``: E⁻¹ when already computed
+    (core.tetraquad.inverse_edges)."""
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(tets)
     out = np.empty((len(t), 3, 4), dtype=np.float32)
-    out[:, :, :3] = inverse_edges(v, t)
+    out[:, :, :3] = inverse_edges(v, t) if inverse is None else inverse
     out[:, :, 3] = v[t[:, 0]]
     return out
 
@@ -155,9 +158,11 @@ class GPUTetraQuad:
         self.positions, b0 = _texture(pos)
         self.quadrics, b1 = _texture(q.reshape(-1, 4))
         self.tets, b2 = _texture(local.astype(np.float32))
-        self.bernstein, b3 = _texture(packed_bernstein(vertices, tets, quadrics).reshape(-1, 4))
+        packed = packed_bernstein(vertices, tets, quadrics)
+        inverse = inverse_edges(vertices, tets)
+        self.bernstein, b3 = _texture(packed.reshape(-1, 4))
         self.order, b4 = _texture(np.arange(self.n_drawn, dtype=np.float32))
-        self.lambda_map, b5 = _texture(lambda_map(vertices, tets).reshape(-1, 4))
+        self.lambda_map, b5 = _texture(lambda_map(vertices, tets, inverse).reshape(-1, 4))
         #: back-facing culling (shaders/draw.py): rays enter the domain with C > 0
         #: (core.projection.first_entries_positive), and per drawn tet the hull of ∇C
         #: and the bounding sphere (CPU side)
@@ -172,7 +177,7 @@ class GPUTetraQuad:
         self.cover = cover_batch(cover_v, cover_f)
         self._cover_bytes = 16 * len(cover_v) + 12 * len(cover_f)
         radii = np.linalg.norm(vertices[tets] - self._centroids[:, None], axis=2).max(axis=1)
-        self._facing_away = FacingAway(self._centroids, radii, gradient_hull(vertices, tets, quadrics))
+        self._facing_away = FacingAway(self._centroids, radii, gradient_hull_of(packed, inverse))
         self.nbytes = b0 + b1 + b2 + b3 + b4 + b5 + self._cover_bytes
 
     def sort_for_view(self, forward: NDArray[np.float64]) -> None:
@@ -246,8 +251,8 @@ class GPUTetraQuad:
         if key == self._near_key:
             return self.n_near
         verts, local = self._edges_src
-        h = np.concatenate([verts, np.ones((len(verts), 1))], axis=1)
-        z, w = h @ m[2], h @ m[3]
+        z = verts @ m[2, :3] + m[2, 3]
+        w = verts @ m[3, :3] + m[3, 3]
         tol = 1e-4 * (np.abs(z) + np.abs(w))
         vertex_near = (z + w < tol) | (w <= tol)
         near = vertex_near[local].any(axis=1)

@@ -23,16 +23,18 @@ void main()
 {
   vec4 l_face = max(v_lambda, 0.0);
   vec4 delta = params.eye.w * l_face - v_lambda_eye;
-  /* the chord from l_face - back * delta (entry) to l_face + ahead * delta (exit) */
+  /* the chord from l_face - back * delta (entry) to l_face + ahead * delta (exit);
+   * a face the ray runs along (λ_i changes by no more than rounding: |δ_i| within 1e-6
+   * of the largest) would cut it anywhere, so it bounds nothing */
   float ahead, back;
+  vec4 adelta = abs(delta);
+  float parallel = 1e-6 * max(max(adelta.x, adelta.y), max(adelta.z, adelta.w));
 #ifdef NEAR_FACES
   if (!gl_FrontFacing) {
     /* a back face of a tet crossing the near plane: the ray back from this exit meets
      * the near plane (D = 0) before the entry face, so it starts inside the tet; the
      * chord runs from the near plane to here, and depth 0 puts this tet in front of
      * every other one on the ray (only one holds the ray's start) */
-    vec4 adelta = abs(delta);
-    float parallel = 1e-6 * max(max(adelta.x, adelta.y), max(adelta.z, adelta.w));
     vec4 s_face = mix(vec4(1e30), l_face / delta, greaterThan(delta, vec4(parallel)));
     float s_entry = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
     float dD = dot(delta, v_near_d);
@@ -47,10 +49,7 @@ void main()
   else
 #endif
   {
-    /* exits: faces where λ_i falls along the ray, by more than rounding (a face the
-     * ray runs along would cut the chord anywhere) */
-    vec4 adelta = abs(delta);
-    float parallel = 1e-6 * max(max(adelta.x, adelta.y), max(adelta.z, adelta.w));
+    /* exits: faces where λ_i falls along the ray */
     vec4 s_face = mix(vec4(1e30), -l_face / delta, lessThan(delta, vec4(-parallel)));
     ahead = min(min(s_face.x, s_face.y), min(s_face.z, s_face.w));
     back = 0.0;

@@ -575,19 +575,11 @@ def test_backface_culling_on_a_band(draw_module, name, monkeypatch):
     applies (core.projection.first_entries_positive) and changes nothing."""
     from tetraquads.shaders.gpu_data import upload
 
-    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 10, jitter=0.15, seed=5)
-    r = np.linalg.norm(v[t].mean(axis=1), axis=1)
-    t = t[(r > 0.35) & (r < 0.95)]
-    used, local = np.unique(t, return_inverse=True)
-    band = TetraQuad(v[used], local.reshape(t.shape), np.broadcast_to(q.sphere((0.03, 0, -0.02), 0.66), (len(used), 4, 4)).copy())
+    band = _sphere_band()
     data = upload(band)
     assert data.cull_ok
     V, P = CAMERAS[name]()
-    s = draw_module.DisplaySettings(shading="NORMAL")
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
-    rgba_1, depth_1 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, SIZE, SIZE)
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
-    rgba_2, depth_2 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, SIZE, SIZE)
+    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
     assert data.n_front < 0.75 * data.n_drawn  # the culling is live
     np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
     np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
