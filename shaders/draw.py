@@ -22,8 +22,9 @@ gpu_data); tets facing away are culled there, and one pass over the object's con
 cover solves each covered pixel once.  Also the compile-time shader variants, the exact
 Bernstein culling of tets that cannot hold the surface, and, when the object's box
 crosses the near plane (the eye inside or just in front of the object), a root-test
-draw of only the tets crossing it, both sides of their faces (a back face stands for a
-ray that starts inside the tet).  The seed's projected-tetrahedra vertex stage
+draw of the back faces of only the tets crossing it (a back face stands for a ray that
+starts inside the tet; their front faces, clipped by the rasteriser, are entries like
+any other).  The seed's projected-tetrahedra vertex stage
 (tetra_vert.glsl, its CPU twin core/projection.py) draws the single-pass path
 (``EARLY_DEPTH = False``, with its own near pass) and the debug view;
 ``FACE_ROOT = False`` runs the root test over its triangles instead (bench/render.py
@@ -391,12 +392,14 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
        (:meth:`GPUTetraQuad.culling_sound_from`): there C only rises along the rays,
        so their roots are never first hits.  Large root passes are drawn in parts on
        software rasterisers (:data:`ROOT_PASS_PARTS`).
-       Tets crossing the near plane are degenerate there; when the box crosses it, a
-       second draw (``root_shader(near_faces=True)``) takes only those
-       (:meth:`GPUTetraQuad.near_tets`), both sides of their faces, clipped by the
-       rasteriser at the near plane: a front face is an entry as above, a back face
-       whose ray starts inside the tet stands for the chord near plane → exit and
-       writes depth 0 (gl_FragDepth, so this small draw tests depth late).
+       The rasteriser clips faces at the near plane, so the front faces of tets
+       crossing it are entries as well.  The rays that start inside a tet meet none
+       of its front faces: when the box crosses the near plane, a second draw
+       (``root_shader(near_faces=True)``) takes the back faces of only the tets that
+       may cross it (:meth:`GPUTetraQuad.near_tets`); one whose ray starts inside the
+       tet stands for the chord near plane → exit and writes depth 0 (gl_FragDepth,
+       so this small draw tests depth late).  (After the seed's projected triangles,
+       which leave those tets out, the draw takes both sides of their faces.)
     2. RESOLVE: one pass over the object's cover (:func:`_draw_cover`) at the far
        plane, depth test GREATER (pixels without a tet are rejected before shading):
        the pixel's ray from the near plane clipped by that tet, the root and the
@@ -433,13 +436,16 @@ def _draw_early_depth(data, MV, MVP, settings, viewport, near, shading, exact, t
         else:
             _draw_tets(data, MVP, ubo, program.tetra_shader(False, shading, False, False, "ROOT"), batch, n_root)
         if near and data.near_tets(MVP):
-            # both sides of the faces of the tets crossing the near plane, after the
-            # others (gl_FragDepth: late depth test, but few tets)
+            # the back faces of the tets crossing the near plane, after the others
+            # (gl_FragDepth: late depth test, but few tets); both sides after the seed's
+            # triangles, which leave these tets out
+            gpu.state.face_culling_set("FRONT" if FACE_ROOT else "NONE")
             gpu.state.front_facing_set(mirrored(MVP, MV, perspective))
             try:
                 _draw_tets(data, MVP, ubo, program.root_shader(near_faces=True), program.face_batch(data.n_drawn),
                            data.n_near, order=data.near_order)
             finally:
+                gpu.state.face_culling_set("NONE")
                 gpu.state.front_facing_set(False)
     with target.framebuffer.bind():
         gpu.state.viewport_set(0, 0, w, h)

@@ -179,8 +179,7 @@ def root_shader(near_faces: bool = False):
     (tetra_root_vert.glsl, back faces culled by the rasteriser) and the root test on
     the tetrahedron's Bernstein form (tetra_root_frag.glsl), writing the upload id.
     ``near_faces``: the variant for the tetrahedra crossing the near plane (NEAR_FACES:
-    both sides of their faces, clipped by the rasteriser at the near plane; a back face
-    stands for a ray that starts inside the tet; writes gl_FragDepth)."""
+    a back face stands for a ray that starts inside the tet; writes gl_FragDepth)."""
     key = ("root", bool(near_faces))
     shader = _cache.get(key)
     if shader is None:

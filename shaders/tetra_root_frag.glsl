@@ -10,9 +10,11 @@
  * whatever float32 says); its Bernstein coefficients come from blossoms
  * (tetra_bernstein.glsl): all of one sign, no root; otherwise the monotone-piece
  * bracketing of tetra_roots.glsl decides.
- * NEAR_FACES (the tets crossing the near plane, both sides of their faces drawn): a
- * front face is an entry as above (the rasteriser clipped away its part before the
- * near plane); a back face counts only when the ray from it back towards the eye
+ * Front faces are entries, also on a tet crossing the near plane (the rasteriser
+ * clipped away their part before it).  NEAR_FACES (the tets crossing the near plane;
+ * shaders/draw.py draws their back faces only, or both sides after the seed's
+ * projected triangles, where those tets are left out): a front face is an entry as
+ * above; a back face counts only when the ray from it back towards the eye
  * meets the near plane (flat v_near_d: the corners' clip z + w, linear in λ) before
  * the entry face, i.e. the ray starts inside the tet: the chord is then near plane →
  * exit, written at depth 0.  gl_FragDepth (front faces: their own depth).
