@@ -24,6 +24,7 @@ void main()
   int m = corner_id >> 2;
   int corner = corner_id & 3;
   int id;
+  vec4 unit = vec4(equal(ivec4(0, 1, 2, 3), ivec4(corner))); /* the corner's λ */
 #ifdef NEAR_FACES
   vec3 V[4];
   vec4 c[4];
@@ -31,11 +32,10 @@ void main()
   gl_Position = near ? c[corner] : vec4(2.0, 2.0, 2.0, 1.0);
   v_near_d = vec4(c[0].z + c[0].w, c[1].z + c[1].w, c[2].z + c[2].w, c[3].z + c[3].w);
 #else
-  /* only this invocation's corner: its vertex index picked without indexing by a
-   * variable (3-6 % off the frame on 25k-32k drawn tets, against all four) */
+  /* only this invocation's corner (one position fetched and projected, not four),
+   * its vertex index picked without indexing by a variable */
   id = fetch_draw_id(m);
-  vec4 pick = vec4(equal(ivec4(0, 1, 2, 3), ivec4(corner)));
-  gl_Position = mvp * vec4(fetch_position(int(dot(texelFetch(tets, texel_of(id), 0), pick) + 0.5)), 1.0);
+  gl_Position = mvp * vec4(fetch_position(int(dot(texelFetch(tets, texel_of(id), 0), unit) + 0.5)), 1.0);
 #endif
   vec4 e = params.eye;
   vec3 v0;
@@ -43,7 +43,7 @@ void main()
   fetch_lambda_map(id, v0, Einv);
   vec3 l = Einv * (e.xyz - e.w * v0);
   v_lambda_eye = vec4(e.w - l.x - l.y - l.z, l);
-  v_lambda = vec4(equal(ivec4(0, 1, 2, 3), ivec4(corner)));
+  v_lambda = unit;
   fetch_bernstein(id, v_s0, v_s1, v_s2, v_s3, v_s4);
   v_tet = id;
 }
