@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from .. import storage
 from ..core.camera import frame_bounds
 from ..core.errors import TetraQuadError
+from ..properties.screenshot import BLEND_RELATIVE_PATH
 
 #: object types whose evaluated mesh takes part in the composite's depth buffer
 SCENE_GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
@@ -344,7 +345,8 @@ class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
     bl_label = "Render Screenshot"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(name="File", description="PNG file to write (default: the scene's screenshot settings)", subtype="FILE_PATH")
+    filepath: StringProperty(name="File", description="PNG file to write (default: the scene's screenshot settings)", subtype="FILE_PATH",
+                             options=BLEND_RELATIVE_PATH)
     width: IntProperty(name="Width", description="Image width in pixels", default=1280, min=16, max=16384)
     height: IntProperty(name="Height", description="Image height in pixels", default=720, min=16, max=16384)
     use_scene_camera: BoolProperty(name="Scene Camera", description="Render from the scene camera when there is one (otherwise frame the TetraQuads)", default=True)

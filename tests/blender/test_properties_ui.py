@@ -93,6 +93,10 @@ def test_screenshot_properties():
     s = bpy.context.scene.tetraquad_screenshot
     assert {p.identifier for p in s.bl_rna.properties} >= set(SCREENSHOT)
     assert rna(s, "filepath").subtype == "FILE_PATH"
+    # '//' paths (the default) are declared blend-relative where Blender has the flag
+    if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties:
+        op = bpy.ops.tetraquad.render_screenshot.get_rna_type().properties["filepath"]
+        assert rna(s, "filepath").is_path_supports_blend_relative and op.is_path_supports_blend_relative
     assert s.width > 0 and s.height > 0 and isinstance(s.use_scene_camera, bool)
 
 
