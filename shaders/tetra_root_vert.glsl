@@ -10,9 +10,8 @@
  * Emits: gl_Position = the corner's clip position (the rasteriser clips faces at the
  * near plane, so a front face of a tet crossing it still marks where the rays that
  * reach it enter the tet; the NEAR_FACES variant draws only the tets crossing the
- * near plane, the others' corners at one point, no area, and emits
- * flat the clip z + w of the four corners: the near plane is where their λ-weighted
- * sum vanishes);
+ * near plane, the others' corners at one point, no area, and emits flat the clip
+ * z + w of the four corners: the near plane is where their λ-weighted sum vanishes);
  * v_lambda = the corner's barycentric unit vector (perspective-correct interpolation
  * gives λ_in, exact on the face); flat λ of the eye (λ_in - λ_eye is the ray's
  * direction in λ; orthographic: minus the direction), the tetrahedron's 20 Bernstein
@@ -35,7 +34,7 @@ void main()
   /* only this invocation's corner (one position fetched and projected, not four),
    * its vertex index picked without indexing by a variable */
   id = fetch_draw_id(m);
-  gl_Position = mvp * vec4(fetch_position(int(dot(texelFetch(tets, texel_of(id), 0), unit) + 0.5)), 1.0);
+  gl_Position = mvp * vec4(fetch_position(int(dot(vec4(fetch_tet(id)), unit))), 1.0);
 #endif
   vec4 e = params.eye;
   vec3 v0;
