@@ -12,7 +12,9 @@ SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass r
 that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
 pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False; ``--floor``:
 also the early-depth scheme with its math taken out, a lower bound of its frame, see
-:func:`floor_programs`; ``--inside F``: also a camera flown into the object's box).  Frames of
+:func:`floor_programs`; ``--bounds``: also the frame without its root pass, the budget of
+any root test, :func:`root_pass_skipped`, and with a free root test,
+:func:`free_root_programs`; ``--inside F``: also a camera flown into the object's box).  Frames of
 the variants are taken in turns; each time is the median over the frames and each ratio
 the median of the per-round ratios to the mesh.  A frame is clear + draw + a one-pixel
 read back (which waits for the GPU).  Prints a table with the ratio and the GPU bytes per
@@ -22,6 +24,7 @@ tetrahedron (over all tets; only tets that may hold the surface are uploaded).
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import os
 import statistics
@@ -91,31 +94,36 @@ def triangle_batch(tq, keep):
     return shader, batch, len(faces)
 
 
-def floor_programs():
-    """The root and resolve programs of the early-depth scheme (shaders/draw.py) with
-    their math taken out, for a lower bound of its frame on this rasteriser: the root
-    pass writes the id of every fragment (no chord, no root test, no discard, so the
-    first layer of faces wins the depth test and hides the rest) and the resolve only
-    reads that id; vertex stages, passes, targets and the composite are the real ones.
-    Returns a function that swaps them in (True) or back (False)."""
+#: Stand-in bodies for the fragment stages (see :func:`stand_in_programs`): the root
+#: pass writes the id of every fragment it shades (no chord, no root test, no discard, so
+#: the first layer of faces wins the depth test and hides the rest); the resolve only
+#: reads that id.  Both still read every input, so nothing is compiled away before them.
+TRIVIAL_ROOT = ("tetra_root_frag.glsl",
+                "  frag_color = vec4(float(v_tet) + 1e-9 * (v_lambda.x + v_lambda_eye.x + v_s0.x + v_s1.x"
+                " + v_s2.x + v_s3.x + v_s4.x), 0.0, 0.0, 1.0);\n")
+TRIVIAL_RESOLVE = ("tetra_frag.glsl",
+                   "  float m = texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r;\n"
+                   "  frag_color = vec4(params.color.rgb + 1e-9 * (m + mvp[0][0]), 0.5);\n")
+
+
+def stand_in_programs(*bodies: tuple[str, str]):
+    """The root and resolve programs of the early-depth scheme (shaders/draw.py) with the
+    ``main`` of the named fragment stages replaced by the given bodies (``TRIVIAL_*``);
+    vertex stages, passes, targets and the composite are the real ones.  Returns a
+    switch (for :func:`with_variant`) that swaps them in (True) or back (False)."""
     from tetraquads.shaders import program
 
     def trivial_main(source: str, body: str) -> str:
         return source[: source.index("void main()")] + "void main()\n{\n" + body + "}\n"
 
-    bodies = {
-        "tetra_root_frag.glsl": "  frag_color = vec4(float(v_tet) + 1e-9 * (v_lambda.x + v_lambda_eye.x + v_s0.x + v_s1.x"
-                                " + v_s2.x + v_s3.x + v_s4.x), 0.0, 0.0, 1.0);\n",
-        "tetra_frag.glsl": "  float m = texelFetch(ids, ivec2(gl_FragCoord.xy), 0).r;\n"
-                           "  frag_color = vec4(params.color.rgb + 1e-9 * (m + mvp[0][0]), 0.5);\n",
-    }
+    replaced = dict(bodies)
     keys = (("root", False), ("resolve", "PHONG", True))
     for k in keys:
         program._cache.pop(k, None)
     source = program.glsl_source
-    program.glsl_source = lambda name: trivial_main(source(name), bodies[name]) if name in bodies else source(name)
+    program.glsl_source = lambda name: trivial_main(source(name), replaced[name]) if name in replaced else source(name)
     try:
-        floor = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
+        stand_in = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
     finally:
         program.glsl_source = source
         for k in keys:
@@ -123,7 +131,52 @@ def floor_programs():
     real = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
 
     def use(on: bool) -> None:
-        program._cache.update(floor if on else real)
+        program._cache.update(stand_in if on else real)
+
+    return use
+
+
+def floor_programs():
+    """The scheme with its math taken out (trivial root and resolve stages), a lower bound
+    of its frame on this rasteriser (``--floor``)."""
+    return stand_in_programs(TRIVIAL_ROOT, TRIVIAL_RESOLVE)
+
+
+def free_root_programs():
+    """The scheme with a root test that costs nothing but its inputs (trivial root stage,
+    real resolve): what the frame would take if the chord test were free (``--bounds``).
+    The first layer of faces then wins, so the image loses the pixels whose first tet
+    holds no root on their ray; the resolve still solves every pixel."""
+    return stand_in_programs(TRIVIAL_ROOT)
+
+
+def root_pass_skipped():
+    """A switch (for :func:`with_variant`) that leaves the root pass out of the frame:
+    its draws go nowhere and its clear goes to a scratch target, so the resolve and
+    the composite read the ids the frame drawn just before left (the real frame of the
+    same round, same view and size).  The frame is then everything but the root test:
+    the budget any root test has to fit in (``--bounds``)."""
+    import gpu
+
+    from tetraquads.shaders import draw as D
+
+    get, draw_tets = D.HitTarget.__dict__["get"], D._draw_tets
+    scratch: dict[tuple[int, int], object] = {}
+
+    def get_keeping_ids(width: int, height: int):
+        real = get.__func__(D.HitTarget, width, height)
+        key = real.size
+        if key not in scratch:
+            ids = gpu.types.GPUTexture(key, format="R32F")
+            depth = gpu.types.GPUTexture(key, format="DEPTH_COMPONENT32F")
+            scratch[key] = (ids, depth, gpu.types.GPUFrameBuffer(depth_slot=depth, color_slots=(ids,)))
+        view = copy.copy(real)
+        view.ids_framebuffer = scratch[key][2]
+        return view
+
+    def use(on: bool) -> None:
+        D.HitTarget.get = staticmethod(get_keeping_ids) if on else get
+        D._draw_tets = (lambda *a, **k: None) if on else draw_tets
 
     return use
 
@@ -263,6 +316,10 @@ def main(argv=None) -> None:
                          " diagonal, against the mesh from the same view")
     ap.add_argument("--floor", action="store_true",
                     help="also time the early-depth scheme without its math (trivial root and resolve shaders): a lower bound")
+    ap.add_argument("--bounds", action="store_true",
+                    help="also time the frame without its root pass (resolve and composite over the real frame's ids: the"
+                         " budget of any root test) and with a root test that costs nothing (trivial root shader, real"
+                         " resolve)")
     args = ap.parse_args(argv)
 
     import bpy  # noqa: F401
@@ -277,7 +334,15 @@ def main(argv=None) -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     ensure_gpu()
-    use_floor = floor_programs() if args.floor else None
+    extras = []  # (column label, switch) of the variants timed with the real frame and the mesh
+    if args.single_pass:
+        extras.append(("1-pass ms", flag_off(D, "EARLY_DEPTH")))
+    if args.seed_root:
+        extras.append(("seed-root", flag_off(D, "FACE_ROOT")))
+    if args.floor:
+        extras.append(("floor ms", floor_programs()))
+    if args.bounds:
+        extras += [("no-root ms", root_pass_skipped()), ("free-root", free_root_programs())]
     print(f"# {gpu.platform.backend_type_get()} {gpu.platform.renderer_get()} {gpu.platform.version_get()}")
     cases = [("sphere 10k", lambda: sphere_case(12)), ("sphere 100k", lambda: sphere_case(26))]
     if args.big:
@@ -299,12 +364,7 @@ def main(argv=None) -> None:
     for s in args.sizes:
         w = 13 if s[0] == s[1] else 17
         header += f"{f'TQ {size_label(s)} ms':>{w}}{f'mesh {size_label(s)} ms':>{w + 1}}{'ratio':>7}"
-        if args.single_pass:
-            header += f"{'1-pass ms':>11}{'ratio':>7}"
-        if args.seed_root:
-            header += f"{'seed-root':>11}{'ratio':>7}"
-        if args.floor:
-            header += f"{'floor ms':>10}{'ratio':>7}"
+        header += "".join(f"{extra:>11}{'ratio':>7}" for extra, _ in extras)
         if args.inside is not None:
             header += f"{'in-box ms':>11}{'mesh':>7}{'ratio':>7}"
     print(header)
@@ -342,20 +402,14 @@ def main(argv=None) -> None:
                     gpu.state.depth_test_set("NONE")
                     gpu.state.depth_mask_set(False)
 
-                draws = [draw_tq, draw_mesh]
-                if args.single_pass:
-                    draws.append(with_variant(draw_tq, flag_off(D, "EARLY_DEPTH")))
-                if args.seed_root:
-                    draws.append(with_variant(draw_tq, flag_off(D, "FACE_ROOT")))
-                if args.floor:
-                    draws.append(with_variant(draw_tq, use_floor))
+                # the real frame first in every round (root_pass_skipped reads its ids)
+                draws = [draw_tq, draw_mesh] + [with_variant(draw_tq, switch) for _, switch in extras]
                 times = time_interleaved(target.framebuffer, size, args.frames, draws, turn if args.orbit else None)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
                 w = 13 if size[0] == size[1] else 17
                 row += f"{ms_tq:>{w}.1f}{ms_mesh:>{w + 1}.1f}{ratio_median(times[0], times[1]):>7.2f}"
-                for k, extra in enumerate(times[2:]):
-                    last = args.floor and k == len(times) - 3
-                    row += f"{statistics.median(extra):>{10 if last else 11}.1f}{ratio_median(extra, times[1]):>7.2f}"
+                for extra in times[2:]:
+                    row += f"{statistics.median(extra):>11.1f}{ratio_median(extra, times[1]):>7.2f}"
                 if args.inside is not None:
                     lo, hi = tq.bounds()
                     centre = 0.5 * (lo + hi)
