@@ -334,7 +334,9 @@ def main(argv=None) -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     ensure_gpu()
-    extras = []  # (column label, switch) of the variants timed with the real frame and the mesh
+    # (column label, switch) of the variants timed with the real frame and the mesh; the
+    # frame without its root pass right after the real one, whose ids it reads
+    extras = [("no-root ms", root_pass_skipped())] if args.bounds else []
     if args.single_pass:
         extras.append(("1-pass ms", flag_off(D, "EARLY_DEPTH")))
     if args.seed_root:
@@ -342,7 +344,7 @@ def main(argv=None) -> None:
     if args.floor:
         extras.append(("floor ms", floor_programs()))
     if args.bounds:
-        extras += [("no-root ms", root_pass_skipped()), ("free-root", free_root_programs())]
+        extras.append(("free-root", free_root_programs()))
     print(f"# {gpu.platform.backend_type_get()} {gpu.platform.renderer_get()} {gpu.platform.version_get()}")
     cases = [("sphere 10k", lambda: sphere_case(12)), ("sphere 100k", lambda: sphere_case(26))]
     if args.big:
@@ -402,7 +404,7 @@ def main(argv=None) -> None:
                     gpu.state.depth_test_set("NONE")
                     gpu.state.depth_mask_set(False)
 
-                # the real frame first in every round (root_pass_skipped reads its ids)
+                # the real frame first in every round (root_pass_skipped, next, reads its ids)
                 draws = [draw_tq, draw_mesh] + [with_variant(draw_tq, switch) for _, switch in extras]
                 times = time_interleaved(target.framebuffer, size, args.frames, draws, turn if args.orbit else None)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
