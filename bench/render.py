@@ -156,26 +156,22 @@ def root_pass_skipped():
     the composite read the ids the frame drawn just before left (the real frame of the
     same round, same view and size).  The frame is then everything but the root test:
     the budget any root test has to fit in (``--bounds``)."""
-    import gpu
-
     from tetraquads.shaders import draw as D
 
-    get, draw_tets = D.HitTarget.__dict__["get"], D._draw_tets
-    scratch: dict[tuple[int, int], object] = {}
+    get_real, draw_tets = D.HitTarget.get, D._draw_tets
+    original = D.HitTarget.__dict__["get"]  # the classmethod itself, put back as it was
+    scratch: dict[tuple[int, int], D.HitTarget] = {}
 
     def get_keeping_ids(width: int, height: int):
-        real = get.__func__(D.HitTarget, width, height)
-        key = real.size
-        if key not in scratch:
-            ids = gpu.types.GPUTexture(key, format="R32F")
-            depth = gpu.types.GPUTexture(key, format="DEPTH_COMPONENT32F")
-            scratch[key] = (ids, depth, gpu.types.GPUFrameBuffer(depth_slot=depth, color_slots=(ids,)))
+        real = get_real(width, height)
+        if real.size not in scratch:
+            scratch[real.size] = D.HitTarget(*real.size)
         view = copy.copy(real)
-        view.ids_framebuffer = scratch[key][2]
+        view.ids_framebuffer = scratch[real.size].ids_framebuffer
         return view
 
     def use(on: bool) -> None:
-        D.HitTarget.get = staticmethod(get_keeping_ids) if on else get
+        D.HitTarget.get = staticmethod(get_keeping_ids) if on else original
         D._draw_tets = (lambda *a, **k: None) if on else draw_tets
 
     return use
