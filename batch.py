@@ -2,7 +2,8 @@
 
     python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
                           [--image OUT.png] [--samples N] [--resolution F]
-                          [--method local|global] [--seed N] [--max-tets N] [--up z|y]
+                          [--method local|global] [--seed N] [--max-tets N] [--max-memory GIB]
+                          [--up z|y]
     python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
                            [--resolution W H] [--camera CAMERA.npz] [--up z|y]
     python batch.py info FILE.npz
@@ -14,8 +15,12 @@ arguments after ``--``).  ``bpy`` is imported only by the commands that need it
 
 Exit status: 0 on success; 2 with one line on stderr for bad input (missing or
 unreadable file, a file that is not a mesh, NaN coordinates, a flat mesh, more
-tetrahedra than the budget...), in which case no output file is left behind.  Progress
-of the long stages is printed on stderr; results on stdout.
+tetrahedra or memory than the budget, a full disk...), in which case no output file is
+left behind; 130 after Ctrl-C and 143 after SIGTERM, also with nothing left behind.
+Outputs are written under temporary names beside their destination, read back, and
+moved into place together; a killed run's partial files are removed by the next run
+writing the same output.  Progress of the long stages is printed on stderr; results
+on stdout.
 
 Camera files (``--camera``) hold ``view_matrix`` and ``projection_matrix`` (4×4, column
 vectors, OpenGL clip space, window depth = 0.5·ndc_z + 0.5).  Depth files (``--depth``)
@@ -72,6 +77,21 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (BadInput, TetraQuadError)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that staged outputs are discarded."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _outputs(*inputs):
+    """Staged outputs of one command (``core.outputs``); ``inputs`` may not be overwritten."""
+    from tetraquads.core.outputs import StagedOutputs
+
+    return StagedOutputs(inputs)
+
+
 def _say(message: str) -> None:
     print(f"[tetraquads] {message}", file=sys.stderr, flush=True)
 
@@ -89,53 +109,6 @@ class StderrProgress:
         if key != self._last:
             self._last = key
             _say(f"{time.perf_counter() - self._t0:7.1f} s  {key[1] * 10:3d} %  {stage}")
-
-
-class Outputs:
-    """Output files written under temporary names next to their destination and moved
-    into place only when every output of the command succeeded (``commit``); on failure
-    (``discard``) nothing is left behind."""
-
-    def __init__(self) -> None:
-        self._staged: list[tuple[Path, Path]] = []
-
-    def stage(self, path: str | os.PathLike, suffixes: tuple[str, ...], what: str) -> Path:
-        """Check ``path`` (extension, writable folder, not a folder) and return the
-        temporary path to write it to."""
-        path = Path(path).expanduser().absolute()
-        if suffixes and path.suffix.lower() not in suffixes:
-            raise BadInput(f"{what} file {path.name} must end in {' or '.join(suffixes)}")
-        if path.is_dir():
-            raise BadInput(f"{what} path {path} is a folder, not a file")
-        parent = path.parent
-        if not parent.is_dir():
-            raise BadInput(f"cannot write {what} file {path}: folder {parent} does not exist")
-        if not os.access(parent, os.W_OK):
-            raise BadInput(f"cannot write {what} file {path}: folder {parent} is not writable")
-        if any(final == path for final, _ in self._staged):
-            raise BadInput(f"{path.name} is given for two outputs")
-        tmp = parent / f".{path.stem}.part{os.getpid()}{path.suffix}"
-        self._staged.append((path, tmp))
-        return tmp
-
-    def commit(self) -> list[Path]:
-        for final, tmp in self._staged:
-            if not tmp.is_file():
-                raise RuntimeError(f"internal error: {final.name} was not written")
-        for final, tmp in self._staged:
-            os.replace(tmp, final)
-        done = [final for final, _ in self._staged]
-        self._staged = []
-        return done
-
-    def discard(self) -> None:
-        for _final, tmp in self._staged:
-            for p in (tmp, tmp.with_name(tmp.name + "1")):  # Blender's .blend1 backup
-                try:
-                    p.unlink()
-                except FileNotFoundError:
-                    pass
-        self._staged = []
 
 
 # ---------------------------------------------------------------------------------------
@@ -198,6 +171,7 @@ def _build_params(args: argparse.Namespace):
         "method": args.method,
         "seed": args.seed,
         "max_tets": args.max_tets,
+        "max_memory": args.max_memory,
     }
     params = BuildParams(**{k: v for k, v in values.items() if v is not None})
     params.validate()  # one-line BuildError on a value out of range, before reading INPUT
@@ -244,14 +218,36 @@ def _write_mesh(path: Path, tq, file_type: str) -> None:
 
 
 def _save_blend(path: Path, tq, name: str) -> None:
+    """Save a .blend holding ``tq`` as object ``name`` and read it back: Blender reports
+    success even when the disk filled up mid-write (OSError then, as for any writer)."""
+    import errno
+
+    from tetraquads.core.outputs import check_written
+
     bpy = _empty_scene()
     from tetraquads import storage
 
     obj = storage.create_tetraquad_object(bpy.context.scene.collection, tq, name)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
-    with _quiet(1):
-        bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+    try:
+        with _quiet(1):
+            bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+    except RuntimeError as exc:
+        raise OSError(errno.EIO, f"Blender could not save it ({' '.join(str(exc).split())})") from None
+    check_written(path, _blend_problem(bpy, path, obj.name))
+
+
+def _blend_problem(bpy, path: Path, name: str) -> str | None:
+    """Why the .blend at ``path`` does not read back with object ``name`` (None if it does)."""
+    try:
+        with bpy.data.libraries.load(str(path), link=False) as (source, _target):
+            names = list(source.objects)
+    except (OSError, RuntimeError, ValueError) as exc:
+        return f"the saved .blend does not read back ({' '.join(str(exc).split())})"
+    if name not in names:
+        return f"the saved .blend does not hold the object {name}"
+    return None
 
 
 #: world → "Z up" rotation of a Y-up input ((x, y, z) ↦ (x, −z, y))
@@ -293,11 +289,16 @@ def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, 
     return rgba, depth, view, projection
 
 
-def cmd_build(args: argparse.Namespace) -> int:
-    from tetraquads.core.io import load_geometry, save_npz
+def _write_tetraquad(path: Path, result) -> None:
+    from tetraquads.core.io import npz_arrays, write_npz
 
-    outputs = Outputs()
-    try:
+    write_npz(path, npz_arrays(result.tetraquad, getattr(result, "samples", None), getattr(result, "normals", None)))
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from tetraquads.core.io import load_geometry
+
+    with _outputs(args.input) as outputs:
         npz_path = outputs.stage(args.tetraquad, (".npz",), "TetraQuad")
         mesh_path = outputs.stage(args.mesh, (".ply", ".obj", ".stl", ".off", ".glb"), "mesh") if args.mesh else None
         blend_path = outputs.stage(args.blend, (".blend",), "blend") if args.blend else None
@@ -307,17 +308,18 @@ def cmd_build(args: argparse.Namespace) -> int:
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(npz_path, tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        with outputs.writing(npz_path):
+            _write_tetraquad(npz_path, result)
         if mesh_path is not None:
-            _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
+            with outputs.writing(mesh_path):
+                _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
         if blend_path is not None:
-            _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
+            with outputs.writing(blend_path):
+                _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
         if image_path is not None:
-            _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
+            with outputs.writing(image_path):
+                _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
         written = outputs.commit()
-    except BaseException:
-        outputs.discard()
-        raise
     print(f"built {_summary(result)}")
     for warning in getattr(result, "warnings", None) or ():
         _say(f"warning: {warning}")
@@ -339,7 +341,7 @@ def _blend_tetraquads(path: Path):
         raise BadInput(f"{path.name}: file not found")
     try:
         with _quiet(1):
-            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False, use_scripts=False)
     except RuntimeError as exc:
         raise BadInput(f"{path.name}: not a readable .blend file ({str(exc).strip().splitlines()[-1]})") from None
     objects = [o for o in bpy.context.scene.objects if storage.is_tetraquad(o) and o.visible_get()]
@@ -360,8 +362,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     suffix = source.suffix.lower()
     if suffix not in (".npz", ".blend"):
         raise BadInput(f"{source.name}: render reads a TetraQuad .npz or a .blend file")
-    outputs = Outputs()
-    try:
+    with _outputs(args.input, args.camera) as outputs:
         image_path = outputs.stage(args.image, (".png",), "image")
         depth_path = outputs.stage(args.depth, (".npz",), "depth") if args.depth else None
         camera = load_camera(args.camera) if args.camera else None
@@ -370,7 +371,8 @@ def cmd_render(args: argparse.Namespace) -> int:
 
             tq = load_npz(source).tetraquad
             _say(f"rendering {tq.n_tets} tets at {width}x{height}")
-            _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
+            with outputs.writing(image_path):
+                _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
         else:
             objects = _blend_tetraquads(source)
             _ensure_gpu()
@@ -382,9 +384,10 @@ def cmd_render(args: argparse.Namespace) -> int:
                 view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
             rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
-            screenshot.write_png(image_path, rgba)
+            with outputs.writing(image_path):
+                screenshot.write_png(image_path, rgba)
         if depth_path is not None:
-            with open(depth_path, "wb") as fh:
+            with outputs.writing(depth_path), open(depth_path, "wb") as fh:
                 np.savez(
                     fh,
                     depth=np.ascontiguousarray(depth, dtype=np.float32),
@@ -392,9 +395,6 @@ def cmd_render(args: argparse.Namespace) -> int:
                     projection_matrix=np.asarray(projection, dtype=np.float64),
                 )
         written = outputs.commit()
-    except BaseException:
-        outputs.discard()
-        raise
     covered = int((np.asarray(depth) < 1.0).sum())
     print(f"rendered {width}x{height}, {covered} pixels on the surface")
     for path in written:
@@ -474,14 +474,15 @@ def demo_shape():
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from tetraquads.core.build import BuildParams
-    from tetraquads.core.io import save_npz
 
     outdir = Path(args.outdir).expanduser().absolute()
     if outdir.exists() and not outdir.is_dir():
         raise BadInput(f"{outdir} exists and is not a folder")
-    outdir.mkdir(parents=True, exist_ok=True)
-    outputs = Outputs()
     try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create the folder {outdir}: {exc.strerror or exc}") from None
+    with _outputs() as outputs:
         paths = {
             "npz": outputs.stage(outdir / "demo.npz", (".npz",), "TetraQuad"),
             "blend": outputs.stage(outdir / "demo.blend", (".blend",), "blend"),
@@ -493,14 +494,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         result = _run_build(vertices, faces, None, params, "the demo torus")
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(paths["npz"], tq, getattr(result, "samples", None), getattr(result, "normals", None))
-        _write_mesh(paths["ply"], tq, "ply")
-        _save_blend(paths["blend"], tq, "Demo_TetraQuad")
-        _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
+        with outputs.writing(paths["npz"]):
+            _write_tetraquad(paths["npz"], result)
+        with outputs.writing(paths["ply"]):
+            _write_mesh(paths["ply"], tq, "ply")
+        with outputs.writing(paths["blend"]):
+            _save_blend(paths["blend"], tq, "Demo_TetraQuad")
+        with outputs.writing(paths["png"]):
+            _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
         written = outputs.commit()
-    except BaseException:
-        outputs.discard()
-        raise
     print(f"demo: built {_summary(result)}")
     for path in written:
         print(f"wrote {path}")
@@ -525,6 +527,26 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _size_gib(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a size in GiB, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive size in GiB, got {text}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
     return value
 
 
@@ -559,11 +581,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
     b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")
-    b.add_argument("--resolution", type=float, metavar="F", help=f"tetrahedron edge length relative to the bounding-box diagonal, in (0, 0.5] (default {defaults['resolution']})")
+    b.add_argument("--resolution", type=_finite_float, metavar="F", help=f"tetrahedron edge length relative to the bounding-box diagonal, in (0, 0.5] (default {defaults['resolution']})")
     b.add_argument("--method", choices=("local", "global"), help=f"least-squares fit: fast per-vertex 'local' or sparse 'global' (default {defaults['method']})")
     b.add_argument("--seed", type=int, metavar="N", help=f"random seed of the sampling (default {defaults['seed']})")
     b.add_argument("--up", choices=("z", "y"), default="z", help="up axis of INPUT for the --image framing (default z, Blender's; most OBJ/glTF files are y)")
     b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help=f"tetrahedron budget; the build fails rather than exceed it (default {defaults['max_tets']})")
+    b.add_argument("--max-memory", type=_size_gib, metavar="GIB", dest="max_memory", help="memory budget in GiB, checked before anything large is allocated; the build fails rather than exceed it (default: half of this machine's memory)")
     b.set_defaults(func=cmd_build)
 
     r = sub.add_parser(
@@ -600,17 +623,54 @@ def script_arguments(argv: list[str]) -> list[str]:
     return argv[1:]
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """SIGTERM raises Terminated in the main thread (like Ctrl-C's KeyboardInterrupt), so
+    both unwind through the staged outputs, which then leave nothing behind; numpy's
+    RuntimeWarnings (overflow in a hostile file's numbers...) stay off stderr, whose
+    contract is progress lines and one error line."""
+    import signal
+    import threading
+    import warnings
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            yield
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
     load_package()
     try:
-        return args.func(args)
+        with _interruptible():
+            return args.func(args)
     except _user_errors() as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"batch.py {args.command}: error: {message}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
+    except MemoryError:
+        print(
+            f"batch.py {args.command}: error: out of memory (lower --samples or raise --resolution)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"batch.py {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr, flush=True)
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     except ModuleNotFoundError as exc:  # a dependency missing from this Python
         print(
             f"batch.py {args.command}: error: Python module '{exc.name}' is not installed for {sys.executable} "

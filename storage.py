@@ -21,7 +21,6 @@ million tets convert in about a second.
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import bpy
@@ -30,7 +29,7 @@ from numpy.typing import NDArray
 
 from .core import quadric as _q
 from .core.errors import TetraQuadError
-from .core.io import metadata_json
+from .core.io import load_metadata_json, metadata_json
 from .core.tetraquad import TetraQuad
 
 QUADRIC_ATTRIBUTE = "tq_quadric"
@@ -71,10 +70,9 @@ def get_metadata(obj: Any) -> dict[str, Any]:
     if not isinstance(raw, str):
         return {}
     try:
-        value = json.loads(raw)
-    except ValueError:
+        return load_metadata_json(raw)
+    except ValueError:  # not JSON, not an object, or nested too deeply
         return {}
-    return value if isinstance(value, dict) else {}
 
 
 def set_metadata(obj: Any, metadata: dict[str, Any]) -> None:

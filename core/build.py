@@ -33,8 +33,15 @@ from .tetraquad import TetraQuad
 
 Progress = Callable[[str, float], None]
 
-#: Fewest samples a build accepts.
+#: Fewest samples (distinct points) a build accepts.
 MIN_SAMPLES = 16
+#: Most samples a build accepts (the memory budget usually binds first).
+MAX_SAMPLES = 10_000_000
+#: Area of the zero set ÷ the input's area outside which the result gets a warning.
+AREA_RATIO_WARNING = 2.0
+#: |C| error at the vertices, ÷ the diagonal, from evaluating the returned quadrics in the
+#: input's coordinates, above which the input lies too far from the origin for them.
+PRECISION_LIMIT = 1e-3
 #: Prefix of the progress lines the child process prints.
 PROGRESS_PREFIX = "PROGRESS"
 
@@ -49,6 +56,8 @@ class BuildParams:
     method:            'global' (sparse fit of the blended field) or 'local' (per vertex).
     seed:              sampling seed.
     max_tets:          tetrahedron budget; the build fails with a message rather than exceed it.
+    max_memory:        memory budget in GiB (0: half of this machine's memory); the build
+                       fails with a message, before allocating, rather than exceed it.
     value_weight, gradient_weight, gradient_fraction, smoothness_weight, distance_weight,
     ridge, max_iterations, tolerance: the fit's, see :class:`core.fit.FitParams`.
     refinement_steps:  rounds of adaptive refinement where the residual stays high.
@@ -63,6 +72,7 @@ class BuildParams:
     method: str = "global"
     seed: int = 0
     max_tets: int = 2_000_000
+    max_memory: float = 0.0
     value_weight: float = 1.0
     gradient_weight: float = 0.003
     gradient_fraction: float = 1.0
@@ -78,15 +88,33 @@ class BuildParams:
 
     def validate(self) -> None:
         """Raise BuildError (one line) on a parameter out of range."""
-        if int(self.samples) < MIN_SAMPLES:
-            raise BuildError(f"samples must be at least {MIN_SAMPLES}, got {self.samples}")
+        for name in ("samples", "seed", "max_tets", "refinement_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise BuildError(f"{name} must be an integer, got {value!r}")
+        for name in ("resolution", "band", "max_memory"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise BuildError(f"{name} must be a number, got {value!r}")
+        if not MIN_SAMPLES <= int(self.samples) <= MAX_SAMPLES:
+            raise BuildError(f"samples must be between {MIN_SAMPLES} and {MAX_SAMPLES:,}, got {self.samples}")
+        if not 0 <= int(self.seed) < 2**63:
+            raise BuildError(f"seed must be between 0 and 2**63 - 1, got {self.seed}")
         if not (np.isfinite(self.resolution) and 0.0 < self.resolution <= 0.5):
             raise BuildError(f"resolution must be in (0, 0.5] (edge length ÷ bounding-box diagonal), got {self.resolution}")
         if not (np.isfinite(self.band) and self.band > 0):
             raise BuildError(f"band must be positive, got {self.band}")
         if int(self.max_tets) < 1:
             raise BuildError(f"max_tets must be positive, got {self.max_tets}")
+        if not (np.isfinite(self.max_memory) and self.max_memory >= 0):
+            raise BuildError(f"max_memory must be a size in GiB (0: half of this machine's memory), got {self.max_memory}")
         self.fit_params().validate()
+
+    def budget(self):
+        """The tetrahedron and memory budget (core.budget.Budget) of these parameters."""
+        from .budget import Budget
+
+        return Budget.of(int(self.max_tets), float(self.max_memory))
 
     def fit_params(self):
         from .fit import FitParams
@@ -138,9 +166,12 @@ def build_from_mesh(
     _report(progress, "sampling", 0.0)
     if faces is None:
         raise BuildError("the mesh has no faces")
+    surface = mesh_surface(vertices, faces)
+    if surface is not None:  # before drawing the samples: the whole build must fit
+        check_budget(params, int(params.samples), surface.area)
     points, normals = sample_surface(vertices, faces, int(params.samples), seed=params.seed)
     seconds = time.perf_counter() - t0
-    result = _build(points, normals, params, progress, [])
+    result = _build(points, normals, params, progress, [], surface)
     result.timings = {"sampling": seconds, **result.timings}
     result.seconds += seconds
     result.tetraquad.metadata.update(seconds=result.seconds, timings=result.timings)
@@ -160,7 +191,16 @@ def build_from_points(
     p = _as_points(points)
     if len(p) < MIN_SAMPLES:
         raise BuildError(f"need at least {MIN_SAMPLES} points to build a TetraQuad, got {len(p)}")
+    if len(p) > MAX_SAMPLES:
+        raise BuildError(f"the point cloud has {len(p):,} points; at most {MAX_SAMPLES:,} are supported (subsample it)")
+    distinct = len(np.unique(p, axis=0))
+    if distinct < MIN_SAMPLES:
+        raise BuildError(
+            f"need at least {MIN_SAMPLES} distinct points to build a TetraQuad, got {distinct} (of {len(p)} points, the others repeat them)"
+        )
     check_not_flat(p, "the point cloud")
+    surface = cloud_surface(p)
+    check_budget(params, len(p), surface.area, estimated_normals=normals is None)
     warnings: list[str] = []
     t0 = time.perf_counter()
     if normals is None:
@@ -178,7 +218,7 @@ def build_from_points(
             raise BuildError(f"{int((length <= 0).sum())} normals are zero vectors")
         n = n / length[:, None]
     seconds = time.perf_counter() - t0
-    result = _build(p, n, params, progress, warnings)
+    result = _build(p, n, params, progress, warnings, surface)
     if seconds > 0.01:
         result.timings = {"normals": seconds, **result.timings}
         result.seconds += seconds
@@ -187,8 +227,8 @@ def build_from_points(
 
 
 def _build(points: NDArray, normals: NDArray, params: BuildParams, progress: Progress | None,
-           warnings: list[str]) -> BuildResult:
-    """Normalise, band-tetrahedralize, fit (with refinement), return in input units."""
+           warnings: list[str], surface: "Surface | None" = None) -> BuildResult:
+    """Normalise, band-tetrahedralize, fit (with refinement), check, return in input units."""
     from .fit import fit
     from .sampling import Normalization
     from .tetrahedralize import band_tets
@@ -202,7 +242,7 @@ def _build(points: NDArray, normals: NDArray, params: BuildParams, progress: Pro
     v, t = band_tets(
         q, normals, resolution=float(params.resolution), max_tets=int(params.max_tets), band=float(params.band),
         progress=None if progress is None else (lambda stage, f=0.0: _report(progress, "tetrahedralize", f)),
-        info=band_info,
+        info=band_info, area=None if surface is None else surface.area, budget=params.budget(),
     )
     t_band = time.perf_counter() - t0
     _report(progress, "fit", 0.0)
@@ -233,6 +273,9 @@ def _build(points: NDArray, normals: NDArray, params: BuildParams, progress: Pro
         "samples": int(len(points)),
     }
     tq = TetraQuad.from_arrays(vertices, fitted.tets, quadrics, metadata=metadata)
+    check_precision(tq, fitted.vertices, fitted.quadrics, norm)
+    warnings.extend(check_zero_set(tq, surface, norm.scale))
+    tq.metadata["warnings"] = list(warnings)
     _report(progress, "finish", 1.0)
     return BuildResult(tq, np.asarray(points, dtype=np.float64), normals, residual, seconds, timings, warnings)
 
@@ -240,6 +283,129 @@ def _build(points: NDArray, normals: NDArray, params: BuildParams, progress: Pro
 def _report(progress: Progress | None, stage: str, fraction: float) -> None:
     if progress is not None:
         progress(stage, float(min(max(fraction, 0.0), 1.0)))
+
+
+# ---------------------------------------------------------------------------------------
+# budgets and the checks of the result
+
+
+@dataclass(frozen=True)
+class Surface:
+    """What the build knows of the input surface before fitting: its area ÷ diagonal²
+    and whether it is closed (None: unknown, for point clouds)."""
+
+    area: float
+    closed: bool | None
+
+
+def mesh_surface(vertices: ArrayLike, faces: ArrayLike) -> Surface | None:
+    """Area (÷ diagonal²) and closedness (every edge in exactly two faces) of a triangle
+    mesh; None when it cannot be measured (the sampler then names the fault)."""
+    from .sampling import bounding_diagonal, face_areas_normals
+
+    try:
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+            return None
+        f = f.astype(np.int64)
+        if len(f) == 0 or f.min() < 0 or f.max() >= len(v) or not np.isfinite(v).all():
+            return None
+    except (TypeError, ValueError):
+        return None
+    used = v[np.unique(f)]
+    diag = bounding_diagonal(used)
+    if not (np.isfinite(diag) and diag > 0):
+        return None
+    areas, _ = face_areas_normals((v - used.min(axis=0)) / diag, f)
+    edges = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return Surface(float(areas.sum()), bool((counts == 2).all()))
+
+
+def cloud_surface(points: NDArray) -> Surface:
+    """Area (÷ diagonal²) of the surface a point cloud samples: points × the area per
+    point from the k-nearest-neighbour radius (core.sampling.sample_areas)."""
+    from .sampling import Normalization, sample_areas
+
+    q = Normalization.from_points(points).forward(points)
+    return Surface(float(len(q) * sample_areas(q)), None)
+
+
+def check_budget(params: BuildParams, samples: int, area: float, estimated_normals: bool = False) -> None:
+    """BuildError (naming the budget) when the band the area implies, or the memory of
+    the whole build, exceeds the parameters' budgets."""
+    from .budget import band_tets_from_area
+
+    params.budget().check(samples, band_tets_from_area(area, float(params.resolution)), estimated_normals=estimated_normals)
+
+
+def check_precision(tq: TetraQuad, vertices: NDArray, quadrics: NDArray, norm) -> None:
+    """BuildError when the quadrics, once in the input's coordinates, no longer hold the
+    fitted field: C at each vertex, evaluated in input units, against the normalised
+    fit's value (÷ s).  Rounding grows as (distance from the origin ÷ diagonal)², so an
+    input far from the origin for its size (an offset of 1e11 on a unit object) cannot
+    keep its surface in float64."""
+    from . import quadric as _qm
+
+    with np.errstate(all="ignore"):
+        normalised = _qm.evaluate(quadrics, vertices) / norm.scale
+        in_input = _qm.evaluate(tq.quadrics, tq.vertices)
+        error = float(np.max(np.abs(in_input - normalised))) * norm.scale
+    if not (error <= PRECISION_LIMIT):
+        offset = float(np.max(np.abs(norm.c)))
+        raise BuildError(
+            f"the input lies too far from the origin for its size (offset {offset:.3g}, diagonal {1.0 / norm.scale:.3g}): "
+            f"the quadrics in its coordinates lose the surface to rounding (error {error:.2g} of the diagonal); move it nearer the origin"
+        )
+
+
+def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list[str]:
+    """Refuse a TetraQuad without a zero set; warn (returned lines) when the zero set's
+    area or openness contradicts the input's.  Measured on the zero set of the tets
+    whose corner values change sign (marching tetrahedra without subdivision: cheap,
+    and within a few per cent of the area)."""
+    from .extract import extract_zero_set
+    from .sampling import face_areas_normals
+
+    c = _corner_values(tq)
+    mixed = (c > 0).any(axis=1) & (c <= 0).any(axis=1)
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed) if mixed.any() else (None, np.zeros((0, 3)))
+    if len(faces) == 0:
+        verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
+    if len(faces) == 0:
+        lo, hi = tq.bounds()
+        raise BuildError(
+            "the fitted field has no zero set (C = 0 nowhere in the band): the surface's parts are smaller than the "
+            f"tetrahedra (resolution {tq.metadata.get('build_params', {}).get('resolution', '?')} of the diagonal "
+            f"{float(np.linalg.norm(hi - lo)):.3g}); lower the resolution value or build the parts separately"
+        )
+    warnings = []
+    if surface is not None and surface.area > 0:
+        area, _ = face_areas_normals((verts - verts.min(axis=0)) * scale, faces)
+        ratio = float(area.sum()) / surface.area
+        if not (1.0 / AREA_RATIO_WARNING <= ratio <= AREA_RATIO_WARNING):
+            warnings.append(
+                f"the fitted surface's area is {ratio:.2g} times the input's: the normals may be inconsistent or the input too "
+                "sparse for the resolution (check the result)"
+            )
+    if surface is not None and surface.closed:
+        edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        open_edges = int((counts == 1).sum())
+        if open_edges:
+            warnings.append(
+                f"the fitted surface is open ({open_edges} boundary edges) although the input mesh is closed: "
+                "it reaches the band's boundary (check the result)"
+            )
+    return warnings
+
+
+def _corner_values(tq: TetraQuad) -> NDArray[np.float64]:
+    """(M, 4) C at each tet corner, by the corner's own quadric."""
+    from . import quadric as _qm
+
+    return _qm.evaluate(tq.quadrics, tq.vertices)[tq.tets]
 
 
 # ---------------------------------------------------------------------------------------

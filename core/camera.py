@@ -183,25 +183,42 @@ def save_camera(path: str | os.PathLike, view: ArrayLike, projection: ArrayLike)
     np.savez(Path(path), view_matrix=np.asarray(view, dtype=np.float64), projection_matrix=np.asarray(projection, dtype=np.float64))
 
 
+#: Largest magnitude of a camera matrix entry: beyond it the products of a frame's
+#: matrices leave float32 (the GPU) and lose float64's precision.
+MAX_CAMERA_ENTRY = 1e15
+
+
 def load_camera(path: str | os.PathLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Read ``view_matrix`` and ``projection_matrix`` (4×4 each) from a CAMERA.npz."""
+    """Read ``view_matrix`` and ``projection_matrix`` (4×4 each) from a CAMERA.npz; any
+    fault (not an archive, missing or non-numeric matrices, NaN, entries beyond
+    MAX_CAMERA_ENTRY, a singular camera) raises a one-line FormatError."""
+    from .io import read_npz
+
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in ("view_matrix", "projection_matrix") if k not in z.files]
-            if missing:
-                raise FormatError(f"{path.name}: camera file lacks {', '.join(missing)}")
-            V = np.asarray(z["view_matrix"], dtype=np.float64)
-            P = np.asarray(z["projection_matrix"], dtype=np.float64)
-    except FormatError:
-        raise
-    except FileNotFoundError:
-        raise FormatError(f"{path.name}: file not found") from None
-    except Exception as exc:
-        raise FormatError(f"{path.name}: not a camera .npz ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-    for name, M in (("view_matrix", V), ("projection_matrix", P)):
-        if M.shape != (4, 4) or not np.isfinite(M).all():
-            raise FormatError(f"{path.name}: {name} must be a finite 4x4 matrix, got shape {M.shape}")
-    if abs(np.linalg.det(P @ V)) < 1e-300:
-        raise FormatError(f"{path.name}: camera matrices are singular")
+    data = read_npz(path, ("view_matrix", "projection_matrix"), what="camera .npz")
+    matrices = []
+    for name in ("view_matrix", "projection_matrix"):
+        M = data[name]
+        if M.shape != (4, 4):
+            raise FormatError(f"{path.name}: {name} must be a 4x4 matrix, got shape {M.shape}")
+        if not (np.issubdtype(M.dtype, np.floating) or np.issubdtype(M.dtype, np.integer)) or M.dtype == bool:
+            raise FormatError(f"{path.name}: {name} must hold real numbers, got dtype {M.dtype}")
+        M = M.astype(np.float64)
+        if not np.isfinite(M).all():
+            raise FormatError(f"{path.name}: {name} contains NaN or infinite values")
+        top = float(np.abs(M).max())
+        if top > MAX_CAMERA_ENTRY:
+            raise FormatError(
+                f"{path.name}: {name} has entries up to {top:.3g}; camera matrices need entries below {MAX_CAMERA_ENTRY:.0e}"
+            )
+        matrices.append(M)
+    V, P = matrices
+    with np.errstate(all="ignore"):
+        PV = P @ V
+        try:
+            singular = not np.isfinite(inverse(PV)).all()
+        except np.linalg.LinAlgError:
+            singular = True
+    if singular:
+        raise FormatError(f"{path.name}: camera matrices are singular (projection @ view has no inverse)")
     return V, P

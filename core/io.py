@@ -25,13 +25,14 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import quadric as _q
 from .errors import FormatError, TetraQuadError
+from .sampling import bounding_diagonal, check_coordinates
 from .tetraquad import TetraQuad
 
 NPZ_REQUIRED = ("vertices", "tets", "quadrics")
@@ -40,14 +41,10 @@ NPZ_OPTIONAL = ("samples", "normals", "metadata")
 MAX_UNPACKED_BYTES = 8 * 1024**3
 
 
-def save_npz(
-    path: str | os.PathLike,
-    tq: TetraQuad,
-    samples: NDArray | None = None,
-    normals: NDArray | None = None,
-) -> None:
-    """Write ``tq`` (and optional samples/normals) to ``path`` atomically."""
-    path = Path(path)
+def npz_arrays(
+    tq: TetraQuad, samples: NDArray | None = None, normals: NDArray | None = None
+) -> dict[str, Any]:
+    """The arrays of a TetraQuad ``.npz`` (the keys of the table above)."""
     arrays: dict[str, Any] = {
         "vertices": tq.vertices.astype(np.float64),
         "tets": tq.tets.astype(np.int64),
@@ -59,14 +56,28 @@ def save_npz(
         arrays["normals"] = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     if tq.metadata:
         arrays["metadata"] = np.array(metadata_json(tq.metadata))
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    return arrays
+
+
+def write_npz(path: str | os.PathLike, arrays: dict[str, Any]) -> None:
+    """Write ``arrays`` as a compressed ``.npz`` straight to ``path`` (no temporary name:
+    for a path already staged by ``core.outputs``)."""
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
+def save_npz(
+    path: str | os.PathLike,
+    tq: TetraQuad,
+    samples: NDArray | None = None,
+    normals: NDArray | None = None,
+) -> None:
+    """Write ``tq`` (and optional samples/normals) to ``path`` atomically: complete or
+    not at all (OutputError with one line, e.g. on a full disk)."""
+    from .outputs import atomic_output
+
+    arrays = npz_arrays(tq, samples, normals)
+    atomic_output(path, lambda tmp: write_npz(tmp, arrays), "TetraQuad")
 
 
 @dataclass
@@ -76,45 +87,94 @@ class NpzContents:
     normals: NDArray[np.float64] | None = None
 
 
-def load_npz(path: str | os.PathLike) -> NpzContents:
-    """Read a TetraQuad ``.npz``; any fault raises a one-line FormatError/TetraQuadError."""
+def read_npz(
+    path: str | os.PathLike, required: Sequence[str], optional: Sequence[str] = (), what: str = "TetraQuad .npz"
+) -> dict[str, NDArray]:
+    """The arrays ``required`` (+ those of ``optional`` present) of a numpy ``.npz``,
+    read without pickle; any fault raises a one-line FormatError.
+
+    Before any array is allocated, each member's ``.npy`` header is checked against the
+    bytes the member holds (a header may claim any shape), object dtypes are refused
+    (they would need pickle) and the whole archive must unpack to at most
+    MAX_UNPACKED_BYTES with good CRCs."""
     path = Path(path)
     name = path.name
     if not path.exists():
         raise FormatError(f"{name}: file not found")
     if not path.is_file():
         raise FormatError(f"{name}: not a file")
-    if not zipfile.is_zipfile(path):
-        with open(path, "rb") as fh:
-            if fh.read(4) == b"PK\x03\x04":  # zip members but no central directory
-                raise FormatError(f"{name}: damaged or truncated file (zip archive without its central directory)")
-        raise FormatError(f"{name}: not a TetraQuad .npz file (not a zip archive)")
+    try:
+        is_zip = zipfile.is_zipfile(path)
+        if not is_zip:
+            with open(path, "rb") as fh:
+                head = fh.read(6)
+    except OSError as exc:
+        raise FormatError(f"{name}: cannot read ({_first_line(exc)})") from None
+    if not is_zip:
+        if head.startswith(b"PK\x03\x04"):  # zip members but no central directory
+            raise FormatError(f"{name}: damaged or truncated file (zip archive without its central directory)")
+        if head.startswith(b"\x93NUMPY"):
+            raise FormatError(f"{name}: a single .npy array, not a {what} file (a zip archive of arrays)")
+        raise FormatError(f"{name}: not a {what} file (not a zip archive)")
+    data: dict[str, NDArray] = {}
     try:
         with zipfile.ZipFile(path) as zf:
-            total = sum(i.file_size for i in zf.infolist())
+            infos = zf.infolist()
+            total = sum(i.file_size for i in infos)
             if total > MAX_UNPACKED_BYTES:
                 raise FormatError(f"{name}: archive would unpack to {total} bytes, refusing")
             bad = zf.testzip()
             if bad is not None:
                 raise FormatError(f"{name}: damaged archive (bad CRC in member {bad})")
-        data: dict[str, NDArray] = {}
-        with np.load(path, allow_pickle=False) as npz:
-            keys = set(npz.files)
-            missing = [k for k in NPZ_REQUIRED if k not in keys]
+            members = {i.filename[:-4]: i for i in infos if i.filename.endswith(".npy")}
+            missing = [k for k in required if k not in members]
             if missing:
-                raise FormatError(f"{name}: missing key(s) {', '.join(missing)} (found: {', '.join(sorted(keys)) or 'none'})")
-            for k in NPZ_REQUIRED + NPZ_OPTIONAL:
-                if k in keys:
-                    data[k] = npz[k]
+                found = ", ".join(sorted(members)) or "none"
+                raise FormatError(f"{name}: missing key(s) {', '.join(missing)} (found: {found})")
+            for key in tuple(required) + tuple(optional):
+                if key in members:
+                    data[key] = _read_member(zf, members[key], name)
     except FormatError:
         raise
-    except ValueError as exc:  # object arrays need pickle
-        if "pickle" in str(exc).lower():
-            raise FormatError(f"{name}: contains object arrays (pickled data), refusing to load") from None
+    except MemoryError:
+        raise FormatError(f"{name}: too large to load into memory") from None
+    except ValueError as exc:
         raise FormatError(f"{name}: unreadable array ({_first_line(exc)})") from None
-    except (OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
+    except (OSError, zipfile.BadZipFile, EOFError, zlib.error, RuntimeError, NotImplementedError) as exc:
         raise FormatError(f"{name}: damaged or truncated file ({_first_line(exc)})") from None
+    return data
 
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, name: str) -> NDArray:
+    """One ``.npy`` member, its header checked before the array is allocated."""
+    member = info.filename
+    with zf.open(info) as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+            shape, _fortran, dtype = np.lib.format._read_array_header(fh, version)
+        except (ValueError, SyntaxError, TypeError, EOFError) as exc:
+            raise FormatError(f"{name}: member {member} has no readable array header ({_first_line(exc)})") from None
+        header_bytes = fh.tell()
+    if dtype.hasobject:
+        raise FormatError(f"{name}: contains object arrays (pickled data), refusing to load")
+    count = 1
+    for n in shape:
+        count *= int(n)
+    claimed = count * dtype.itemsize
+    held = info.file_size - header_bytes
+    if claimed > held:
+        raise FormatError(
+            f"{name}: damaged member {member}: its header claims shape {tuple(int(n) for n in shape)} "
+            f"({claimed} bytes) but it holds {held} bytes"
+        )
+    with zf.open(info) as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
+def load_npz(path: str | os.PathLike) -> NpzContents:
+    """Read a TetraQuad ``.npz``; any fault raises a one-line FormatError/TetraQuadError."""
+    name = Path(path).name
+    data = read_npz(path, NPZ_REQUIRED, NPZ_OPTIONAL)
     q = data["quadrics"]
     if q.ndim == 2 and q.shape[1] == 10:
         if not np.issubdtype(q.dtype, np.number) or np.iscomplexobj(q):
@@ -124,22 +184,43 @@ def load_npz(path: str | os.PathLike) -> NpzContents:
         raise FormatError(f"{name}: quadrics must have shape (N, 10) or (N, 4, 4), got {q.shape}")
     metadata: dict[str, Any] = {}
     if "metadata" in data:
-        m = data["metadata"]
-        try:
-            metadata = json.loads(str(m.item() if m.ndim == 0 else m.reshape(-1)[0]))
-            if not isinstance(metadata, dict):
-                raise ValueError("not an object")
-        except (ValueError, IndexError) as exc:
-            raise FormatError(f"{name}: metadata is not a JSON object ({_first_line(exc)})") from None
+        metadata = parse_metadata(data["metadata"], name)
     try:
         tq = TetraQuad(data["vertices"], data["tets"], q, metadata)
     except TetraQuadError as exc:
         raise FormatError(f"{name}: {exc}") from None
+    except MemoryError:
+        raise FormatError(f"{name}: too large to load into memory") from None
     samples = _optional_points(data, "samples", name)
     normals = _optional_points(data, "normals", name)
     if samples is not None and normals is not None and len(samples) != len(normals):
         raise FormatError(f"{name}: {len(samples)} samples but {len(normals)} normals")
     return NpzContents(tq, samples, normals)
+
+
+def parse_metadata(m: NDArray, name: str) -> dict[str, Any]:
+    """The JSON object of a ``metadata`` array (FormatError if it is anything else)."""
+    try:
+        if m.size != 1:
+            raise ValueError(f"expected one string, got shape {m.shape}")
+        value = m.reshape(-1)[0]
+        text = value.decode("utf-8") if isinstance(value, bytes) else str(value)
+        metadata = load_metadata_json(text)
+    except (ValueError, IndexError, UnicodeDecodeError) as exc:
+        raise FormatError(f"{name}: metadata is not a JSON object ({_first_line(exc)})") from None
+    return metadata
+
+
+def load_metadata_json(text: str) -> dict[str, Any]:
+    """A JSON object from ``text``; ValueError (one line) for anything else, including
+    nesting too deep for the parser."""
+    try:
+        value = json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    if not isinstance(value, dict):
+        raise ValueError("not an object")
+    return value
 
 
 def _optional_points(data: dict, key: str, name: str) -> NDArray[np.float64] | None:
@@ -161,8 +242,14 @@ def _first_line(exc: BaseException) -> str:
 
 def metadata_json(metadata: dict[str, Any]) -> str:
     """TetraQuad metadata as a JSON object string (numpy scalars and arrays converted);
-    the one serialisation used by the .npz files and the Blender storage."""
-    return json.dumps(dict(metadata or {}), default=_json_default)
+    the one serialisation used by the .npz files and the Blender storage.  Raises
+    TetraQuadError (one line) for metadata JSON cannot hold (too deeply nested, circular)."""
+    try:
+        return json.dumps(dict(metadata or {}), default=_json_default)
+    except RecursionError:
+        raise TetraQuadError("the metadata is nested too deeply to be written as JSON") from None
+    except (TypeError, ValueError) as exc:
+        raise TetraQuadError(f"the metadata cannot be written as JSON ({_first_line(exc)})") from None
 
 
 def _json_default(o: Any) -> Any:
@@ -196,8 +283,11 @@ class Geometry:
 
 def load_geometry(path: str | os.PathLike) -> Geometry:
     """Read a mesh (OBJ, PLY, STL, OFF, GLB) or point cloud (PLY without faces, XYZ/PTS
-    text: x y z [nx ny nz] per line).  Vertices split at UV seams are merged; NaN or
-    infinite coordinates are rejected.  Raises FormatError with a one-line message."""
+    text: x y z [nx ny nz] per line).  Vertices at the same position (UV seams, STL's
+    per-face corners) are merged with a tolerance relative to the bounding box, so any
+    scale and offset keeps its vertices; NaN, infinite or out-of-range coordinates and
+    PLY files whose data does not match their header are rejected.  Raises FormatError
+    with a one-line message."""
     path = Path(path)
     name = path.name
     if not path.exists():
@@ -205,22 +295,126 @@ def load_geometry(path: str | os.PathLike) -> Geometry:
     if not path.is_file():
         raise FormatError(f"{name}: not a file")
     ext = path.suffix.lower()
-    if ext in POINT_EXTENSIONS:
-        geom = _load_text_points(path)
-    elif ext in MESH_EXTENSIONS:
-        geom = _load_trimesh(path)
-    else:
-        raise FormatError(
-            f"{name}: unsupported file type '{ext}' (meshes: {' '.join(MESH_EXTENSIONS)}; point clouds: {' '.join(POINT_EXTENSIONS)})"
-        )
+    try:
+        if ext in POINT_EXTENSIONS:
+            geom = _load_text_points(path)
+        elif ext in MESH_EXTENSIONS:
+            if ext == ".ply":
+                check_ply_counts(path)
+            geom = _load_trimesh(path)
+        else:
+            raise FormatError(
+                f"{name}: unsupported file type '{ext}' (meshes: {' '.join(MESH_EXTENSIONS)}; point clouds: {' '.join(POINT_EXTENSIONS)})"
+            )
+    except MemoryError:
+        raise FormatError(f"{name}: too large to load into memory") from None
     v = geom.vertices
     if len(v) == 0:
         raise FormatError(f"{name}: contains no vertices")
     if not np.isfinite(v).all():
         raise FormatError(f"{name}: vertex coordinates contain NaN or infinite values")
+    try:
+        check_coordinates(v, "vertex coordinates")
+    except TetraQuadError as exc:
+        raise FormatError(f"{name}: {exc}") from None
     if geom.normals is not None and (geom.normals.shape != v.shape or not np.isfinite(geom.normals).all()):
         geom.normals = None
     return geom
+
+
+#: Vertices closer than this × the bounding-box diagonal (per axis) are one vertex.
+MERGE_TOLERANCE = 1e-12
+
+
+def merge_coincident_vertices(
+    vertices: NDArray[np.float64], faces: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Merge vertices at the same position, keeping the first of each in file order.
+
+    Positions are compared on a grid of MERGE_TOLERANCE × the bounding-box diagonal
+    anchored at the box's minimum, so the test is relative (the same at 1e-9 and 1e12,
+    at any offset) and the integer keys stay below 1/MERGE_TOLERANCE (no overflow)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(v) == 0:
+        return v, f
+    lo = v.min(axis=0)
+    step = MERGE_TOLERANCE * bounding_diagonal(v)
+    if not np.isfinite(step) or step <= 0.0:  # all vertices at one point
+        step = 1.0
+    key = np.floor((v - lo) / step + 0.5).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(first, kind="stable")  # merged vertices in first-seen order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return v[first[order]], rank[inverse][f]
+
+
+_PLY_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}
+
+
+def check_ply_counts(path: Path) -> None:
+    """Refuse a PLY whose data does not match its header: an ASCII file must hold one
+    line per declared element, a binary one at least the bytes its elements need (the
+    mesh reader would otherwise drop the missing faces or vertices silently)."""
+    name = path.name
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+            if not head.startswith(b"ply"):
+                return  # not a PLY at all: the reader's own message
+            end = head.find(b"end_header")
+            if end < 0:
+                raise FormatError(f"{name}: damaged PLY header (no end_header line)")
+            newline = head.find(b"\n", end)
+            if newline < 0:
+                raise FormatError(f"{name}: damaged PLY header (nothing after end_header)")
+            text = head[:end].decode("ascii", "replace").splitlines()
+            body_start = newline + 1
+            fmt, elements = None, []
+            for line in text:
+                words = line.split()
+                if not words:
+                    continue
+                if words[0] == "format" and len(words) >= 2:
+                    fmt = words[1]
+                elif words[0] == "element" and len(words) >= 3:
+                    try:
+                        count = int(words[2])
+                    except ValueError:
+                        raise FormatError(f"{name}: damaged PLY header (element count '{words[2]}')") from None
+                    if count < 0:
+                        raise FormatError(f"{name}: damaged PLY header (negative element count {count})")
+                    elements.append([words[1], count, 0, 0])  # name, count, fixed bytes, list count bytes
+                elif words[0] == "property" and elements and len(words) >= 3:
+                    if words[1] == "list" and len(words) >= 5:
+                        elements[-1][3] += _PLY_SIZES.get(words[2], 1)
+                    else:
+                        elements[-1][2] += _PLY_SIZES.get(words[1], 0)
+            if fmt is None:
+                raise FormatError(f"{name}: damaged PLY header (no format line)")
+            declared = ", ".join(f"{count} {kind}" for kind, count, _f, _l in elements)
+            if fmt == "ascii":
+                fh.seek(body_start)
+                lines = sum(1 for line in fh if line.strip())
+                wanted = sum(count for _kind, count, _f, _l in elements)
+                if lines != wanted:
+                    raise FormatError(
+                        f"{name}: the PLY header declares {declared} ({wanted} lines) but the file holds {lines} data lines"
+                    )
+            else:
+                held = os.path.getsize(path) - body_start
+                least = sum(count * (fixed + lists) for _kind, count, fixed, lists in elements)
+                if held < least:
+                    raise FormatError(
+                        f"{name}: truncated PLY: the header declares {declared} (at least {least} bytes) but the file holds {held} bytes"
+                    )
+    except OSError as exc:
+        raise FormatError(f"{name}: cannot read ({_first_line(exc)})") from None
 
 
 def _load_text_points(path: Path) -> Geometry:
@@ -277,10 +471,15 @@ def _load_trimesh(path: Path) -> Geometry:
             return Geometry(v, None, _vertex_normals_attr(loaded))
         if not np.isfinite(v).all():
             raise FormatError(f"{name}: vertex coordinates contain NaN or infinite values")
+        if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= len(v):
+            raise FormatError(f"{name}: face vertex indices out of range (the file has {len(v)} vertices)")
+        try:
+            check_coordinates(v, "vertex coordinates")
+        except TetraQuadError as exc:
+            raise FormatError(f"{name}: {exc}") from None
         # merge vertices split at UV seams / normals (geometry only)
-        mesh = trimesh.Trimesh(v, f, process=False)
-        mesh.merge_vertices(merge_tex=True, merge_norm=True)
-        return Geometry(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), None)
+        v, f = merge_coincident_vertices(v, f)
+        return Geometry(v, f, None)
     if isinstance(loaded, trimesh.PointCloud):
         v = np.asarray(loaded.vertices, dtype=np.float64)
         return Geometry(v, None, _ply_normals(loaded, len(v)))

@@ -22,6 +22,31 @@ from .errors import BuildError
 #: Relative thickness (smallest principal extent ÷ bounding-box diagonal) below which an
 #: input counts as flat: it encloses no volume, so it cannot become a watertight TetraQuad.
 FLAT_TOLERANCE = 1e-6
+#: Largest coordinate magnitude accepted: a 1e12-sized object 1e12 from the origin with
+#: room to spare, while squares and cubes of lengths (areas, volumes, quadric
+#: coefficients) stay far from float64's overflow.
+MAX_COORDINATE = 1e15
+#: Smallest bounding-box diagonal accepted (cubes of lengths stay normal float64 numbers).
+MIN_SIZE = 1e-30
+
+
+def check_coordinates(points: NDArray[np.float64], name: str = "coordinates") -> None:
+    """Raise BuildError when a coordinate's magnitude exceeds MAX_COORDINATE."""
+    if points.size:
+        top = float(np.abs(points).max())
+        if top > MAX_COORDINATE:
+            raise BuildError(
+                f"{name} reach {top:.3g}; coordinates up to {MAX_COORDINATE:.0e} in magnitude are supported (scale or move the input)"
+            )
+
+
+def bounding_diagonal(points: NDArray[np.float64]) -> float:
+    """Length of the bounding-box diagonal, computed without overflow or underflow."""
+    extent = points.max(axis=0) - points.min(axis=0)
+    top = float(extent.max())
+    if top == 0.0 or not np.isfinite(top):
+        return top
+    return top * float(np.sqrt(np.sum((extent / top) ** 2)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -42,19 +67,25 @@ def _as_points(points: ArrayLike, name: str = "points") -> NDArray[np.float64]:
         raise BuildError(
             f"{name} contain NaN or infinite coordinates ({int(bad.sum())} of {len(p)}, first at index {int(np.argmax(bad))})"
         )
+    check_coordinates(p, name)
     return np.ascontiguousarray(p)
 
 
 def _thickness(points: NDArray[np.float64]) -> tuple[float, float]:
     """(smallest principal extent, bounding-box diagonal) of a point set."""
-    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    diag = bounding_diagonal(points)
     if diag == 0.0 or len(points) < 4:
         return 0.0, diag
-    centred = points - points.mean(axis=0)
+    centred = (points - points.mean(axis=0)) / diag
+    thick = _normalised_thickness(centred)
+    return thick * diag, diag
+
+
+def _normalised_thickness(centred: NDArray[np.float64]) -> float:
     # the smallest singular direction of the centred points is the plane normal
-    _, _, vt = np.linalg.svd(centred[:: max(1, len(points) // 20000)], full_matrices=False)
+    _, _, vt = np.linalg.svd(centred[:: max(1, len(centred) // 20000)], full_matrices=False)
     proj = centred @ vt[-1]
-    return float(proj.max() - proj.min()), diag
+    return float(proj.max() - proj.min())
 
 
 def check_not_flat(points: ArrayLike, what: str = "the input") -> None:
@@ -120,11 +151,15 @@ def sample_surface(
     count = int(count)
     if count < 1:
         raise BuildError(f"the sample count must be at least 1, got {count}")
-    areas, normals = face_areas_normals(v, f)
-    total = float(areas.sum())
     used = v[np.unique(f)]
-    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
-    if not np.isfinite(total) or total <= (1e-12 * diag * diag if diag > 0 else 0.0) or total == 0.0:
+    diag = bounding_diagonal(used)
+    if diag < MIN_SIZE:
+        raise BuildError(f"the mesh has zero size (bounding-box diagonal {diag:.3g})" if diag > 0 else "the mesh has zero size: all its vertices coincide")
+    # areas and normals of the mesh scaled to unit diagonal: relative tests, no
+    # underflow or overflow of the squares at any scale
+    areas, normals = face_areas_normals((v - used.min(axis=0)) / diag, f)
+    total = float(areas.sum())
+    if not np.isfinite(total) or total <= 1e-12:
         raise BuildError(f"the mesh has zero surface area ({len(f)} degenerate faces)")
     if int((areas > 0).sum()) == 1 and not allow_flat:
         raise BuildError("the mesh is a single triangle, so it encloses no volume")
@@ -305,9 +340,11 @@ class Normalization:
         """Centre of the bounding box and s = 1 / its diagonal (BuildError if zero size)."""
         p = _as_points(points)
         lo, hi = p.min(axis=0), p.max(axis=0)
-        diag = float(np.linalg.norm(hi - lo))
+        diag = bounding_diagonal(p)
         if not np.isfinite(diag) or diag <= 0.0:
             raise BuildError(f"the input has zero size: all {len(p)} points coincide")
+        if diag < MIN_SIZE:
+            raise BuildError(f"the input is too small: bounding-box diagonal {diag:.3g}, at least {MIN_SIZE:.0e} is supported (scale it up)")
         c = 0.5 * (lo + hi)
         return cls(center=(float(c[0]), float(c[1]), float(c[2])), scale=1.0 / diag)
 

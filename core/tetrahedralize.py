@@ -42,9 +42,12 @@ indices, so "longest" is one global order and neighbours agree.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from typing import Callable
 
@@ -346,7 +349,7 @@ def tetrahedralize_box(
     corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
     # run it from a temporary one so the user's folder (or Blender's) stays clean.
-    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch:
+    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch, _python_signal_handlers():
         previous = os.getcwd()
         os.chdir(scratch)
         try:
@@ -362,6 +365,23 @@ def tetrahedralize_box(
             os.chdir(previous)
     v = np.asarray(v, dtype=np.float64)
     return v, orient_tets(v, np.asarray(t, dtype=np.int64))
+
+
+@contextlib.contextmanager
+def _python_signal_handlers():
+    """Reinstall Python's SIGINT/SIGTERM handlers after the block: fTetWild resets the
+    process's SIGINT action to the default, after which Ctrl-C would kill the process
+    without unwinding (and without removing its partial output files)."""
+    names = ("SIGINT", "SIGTERM")
+    saved = []
+    if threading.current_thread() is threading.main_thread():
+        saved = [(getattr(signal, n), signal.getsignal(getattr(signal, n))) for n in names if hasattr(signal, n)]
+    try:
+        yield
+    finally:
+        for signum, handler in saved:
+            if handler is not None:
+                signal.signal(signum, handler)
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
@@ -411,12 +431,24 @@ def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     return int(len(np.unique(cells, axis=0)))
 
 
-def estimate_band_tets(points: ArrayLike, resolution: float = 0.03, band: float = 1.5) -> int:
-    """A-priori size of :func:`band_tets`' result (before any meshing): the number of
-    occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
+def estimate_band_tets(points: ArrayLike, resolution: float = 0.03, band: float = 1.5, area: float | None = None) -> float:
+    """A-priori size of :func:`band_tets`' result (before any meshing): the larger of the
+    number of occupied voxels of edge h × the band thickness in h (dense samples) and the
+    surface's normalised area ÷ h² (core.budget; samples sparser than h leave voxels
+    empty that the band and its closure still fill).  ``area`` defaults to the samples'
+    own estimate (core.sampling.sample_areas)."""
+    from .budget import band_tets_from_area
+    from .sampling import sample_areas
+
     p = _as_points(points)
     q = Normalization.from_points(p).forward(p)
-    return int(TETS_PER_VOXEL * (2.0 * band + BALL_THICKNESS) * occupied_voxels(q, resolution))
+    h = float(resolution)
+    if area is None:
+        area = len(q) * sample_areas(q)
+    estimate = band_tets_from_area(area, h)
+    if h >= 1e-6:  # voxel keys stay well inside int64
+        estimate = max(estimate, TETS_PER_VOXEL * (2.0 * band + BALL_THICKNESS) * occupied_voxels(q, h))
+    return float(estimate)
 
 
 class _VoxelField:
@@ -522,16 +554,23 @@ class _NearestSamples:
         return self.representatives[np.asarray(self.coarse.query(x, workers=-1)[1], dtype=np.int64)]
 
 
-def _budget_error(estimate: int, max_tets: int) -> BuildError:
-    if estimate >= 1_000_000:
-        est = f"{estimate / 1e6:.1f}M"
-    elif estimate >= 10_000:
-        est = f"{estimate / 1e3:.0f}k"
-    else:
-        est = str(estimate)
-    return BuildError(
-        f"the band tetrahedralization would need about {est} tets, more than the budget of {max_tets:,}; raise the resolution value or the budget"
-    )
+#: Most voxels along an axis of the closure grid (its memory is counted in the budget).
+MAX_GRID_CELLS = 256
+#: Voxels along an axis of the coarse grid that bounds a large closure from below.
+COARSE_GRID_CELLS = 64
+
+
+def _grid_voxel(q: NDArray[np.float64], R: float, h: float) -> float:
+    """Voxel edge of the closure grid: h/2, coarser where the grid (box + 2·(R + 3 voxels)
+    of padding) would exceed MAX_GRID_CELLS along an axis."""
+    extent = float((q.max(axis=0) - q.min(axis=0)).max()) + 2.0 * R
+    return max(h / 2.0, (R + 1.0) / 256.0, extent / (MAX_GRID_CELLS - 8))
+
+
+def _grid_voxels(q: NDArray[np.float64], R: float, voxel: float) -> float:
+    pad = R + 3 * voxel
+    dims = np.ceil((q.max(axis=0) - q.min(axis=0) + 2 * pad) / voxel) + 1
+    return float(np.prod(dims))
 
 
 def band_tets(
@@ -543,6 +582,8 @@ def band_tets(
     progress: Progress | None = None,
     close: float = DEFAULT_CLOSE,
     info: dict | None = None,
+    area: float | None = None,
+    budget=None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Tets of a band around the samples whose interiors the surface crosses.
 
@@ -552,8 +593,11 @@ def band_tets(
     band × resolution of a sample.  close: radius (÷ diagonal) of the largest hole in the
     samples that the band must still span.  max_tets: BuildError (naming the budget and
     the estimate) when the band would be larger — checked before meshing, and again on
-    the way.  progress(stage, fraction) is called per stage.  ``info``, if given, is
-    filled with timings and counts.
+    the way.  ``budget`` (core.budget.Budget; default: ``max_tets`` and half of the
+    machine's memory) is checked against the estimates before each large allocation;
+    ``area`` is the surface's area ÷ diagonal² when known (a mesh's), else estimated
+    from the samples.  progress(stage, fraction) is called per stage.  ``info``, if
+    given, is filled with timings and counts.
 
     Returns (vertices (N,3) float64 in the coordinates of ``points``, tets (M,4) int64,
     positively oriented, conforming, only vertices that tets use).
@@ -574,21 +618,48 @@ def band_tets(
         nrm = np.asarray(normals, dtype=np.float64)
         if nrm.shape != p.shape or not np.isfinite(nrm).all():
             raise BuildError(f"normals must be finite and have the shape of points {p.shape}, got {nrm.shape}")
+    from .budget import BYTES_PER_CHILD, Budget, build_bytes, closure_tets, shell_volume
+    from .sampling import sample_areas
+
     report = progress or (lambda stage, fraction=0.0: None)
     norm = Normalization.from_points(p)
     q = norm.forward(p)
     r = band * h
+    budget = Budget(max_tets, budget.max_bytes, budget.automatic_memory) if budget is not None else Budget.of(max_tets)
+    samples = len(q)
+    if area is None:
+        area = samples * sample_areas(q)
 
-    estimate = estimate_band_tets(q, h, band)
-    if estimate > max_tets:
-        raise _budget_error(estimate, max_tets)
+    estimate = estimate_band_tets(q, h, band, area)
+    budget.check(samples, estimate)
 
     # closure radius: a hole of radius a stays spanned when a² < 2Rr − r²
     a = max(float(close), 0.0)
     R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
-    voxel = max(h / 2.0, (R + 1.0) / 256.0)
+    voxel = _grid_voxel(q, R, h)
+    voxels = _grid_voxels(q, R, voxel)
+    budget.check(samples, estimate, voxels)
     report("band: distance field", 0.0)
+    if voxels > 8 * COARSE_GRID_CELLS**3:
+        # a closure that fills a volume (fine resolutions widen it) can need far more tets
+        # than the shell: a lower bound of it from a coarse grid refuses those in a
+        # fraction of the fine grid's time
+        coarse_voxel = max(voxel, float((q.max(axis=0) - q.min(axis=0)).max() + 2.0 * R) / (COARSE_GRID_CELLS - 8))
+        coarse = _VoxelField(q, r, R, coarse_voxel)
+        if coarse.closes:
+            from scipy import ndimage
+
+            inner = float(np.count_nonzero(ndimage.binary_erosion(coarse.keep))) * coarse_voxel**3
+            lower = estimate + closure_tets(max(inner - shell_volume(area, h), 0.0), h)
+            budget.check(samples, lower, voxels, what="the band and its closure")
+        del coarse
     field = _VoxelField(q, r, R, voxel)
+    if field.closes:
+        # tets fill the closure beyond the band's own shell (the volume of the tets the
+        # area estimate counts) too
+        extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
+        estimate += closure_tets(max(extra, 0.0), h)
+        budget.check(samples, estimate, voxels, what="the band and its closure")
 
     # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L
     levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
@@ -619,9 +690,9 @@ def band_tets(
             t = t[keep]
             if level == levels - 1:
                 # about half of the last subdivision's children survive the final cull
-                predicted = int(SURVIVING_CHILDREN * 8 * len(t))
-                if predicted > max_tets:
-                    raise _budget_error(predicted, max_tets)
+                predicted = SURVIVING_CHILDREN * 8 * len(t)
+                budget.check(samples, predicted, voxels)
+            budget.check_memory(build_bytes(samples, 0, voxels) + BYTES_PER_CHILD * 8 * len(t), "refining the band")
             v, t, _ = red_refine(v, t)
             report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
         else:
@@ -635,8 +706,7 @@ def band_tets(
             keep = in_band.copy()
             keep |= field.contains(c)
             t = t[keep]
-    if len(t) > max_tets:
-        raise _budget_error(len(t), max_tets)
+    budget.check_tets(len(t))
     if len(t) == 0:
         raise BuildError("the band is empty: no tets near the samples")
     used, inverse = np.unique(t, return_inverse=True)

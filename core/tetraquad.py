@@ -154,7 +154,7 @@ class TetraQuad:
         inv = vol < 0
         if inv.any():
             raise TetraQuadError(
-                f"{int(inv.sum())} tets are inverted (negative volume; first: tet {int(np.argmax(inv))}); use TetraQuad.from_arrays(..., orient=True) to flip them"
+                f"{int(inv.sum())} tets are inverted (negative volume; first: tet {int(np.argmax(inv))}): each tet must list its corners in positive orientation"
             )
 
     # -- basic properties -----------------------------------------------------------

@@ -219,17 +219,19 @@ def _active_tetraquad_poll(cls, context) -> bool:
     return True
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename onto ``path`` (no partial file on failure)."""
-    if not path.parent.is_dir():
-        raise TetraQuadError(f"{path.name}: folder {path.parent} does not exist")
-    tmp = path.with_name(path.name + ".part" + path.suffix)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+def _export_path(filepath: str, extension: str | None = None) -> Path:
+    """The file an export writes: ``filepath`` made absolute, ``extension`` appended
+    when it lacks it; a path naming a folder is refused (it would become a sibling file)."""
+    if not filepath:
+        raise TetraQuadError("no output file path given")
+    if filepath.endswith(("/", "\\", os.sep)):
+        raise TetraQuadError(f"cannot write {filepath}: it is a folder, not a file name")
+    path = Path(bpy.path.abspath(filepath))
+    if path.is_dir():
+        raise TetraQuadError(f"cannot write {path}: it is a folder")
+    if extension is not None and path.suffix.lower() != extension:
+        path = path.with_name(path.name + extension)
+    return path
 
 
 class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
@@ -249,18 +251,16 @@ class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         from ..core.io import save_npz
 
-        path = Path(bpy.path.abspath(self.filepath))
-        if path.suffix.lower() != ".npz":
-            path = path.with_name(path.name + ".npz")
         obj = context.active_object
         try:
+            path = _export_path(self.filepath, ".npz")
             tq = storage.object_to_tetraquad(obj)
-            _atomic_write(path, lambda tmp: save_npz(tmp, tq))
+            save_npz(path, tq)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        except OSError as exc:
-            self.report({"ERROR"}, f"{path.name}: cannot write ({_one_line(exc)})")
+        except MemoryError:
+            self.report({"ERROR"}, f"'{obj.name}': out of memory while exporting")
             return {"CANCELLED"}
         self.report({"INFO"}, f"Exported {obj.name}: {tq.n_tets} tets, {tq.n_vertices} vertices to {path.name}")
         return {"FINISHED"}
@@ -312,7 +312,13 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         import trimesh
 
-        path = Path(bpy.path.abspath(self.filepath))
+        from ..core.outputs import atomic_output
+
+        try:
+            path = _export_path(self.filepath)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
         ext = path.suffix.lower()
         if ext not in MESH_EXPORT_EXTENSIONS:
             self.report({"ERROR"}, f"{path.name}: mesh export writes {' or '.join(MESH_EXPORT_EXTENSIONS)}, not '{ext or 'no extension'}'")
@@ -324,7 +330,7 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
                 m = np.array(obj.matrix_world, dtype=np.float64)
                 verts = verts @ m[:3, :3].T + m[:3, 3]
             mesh = trimesh.Trimesh(verts, faces, process=False)
-            _atomic_write(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]))
+            atomic_output(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]), "mesh", MESH_EXPORT_EXTENSIONS)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

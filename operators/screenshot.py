@@ -16,6 +16,7 @@ are also used by ``batch.py render``.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -72,6 +73,8 @@ def camera_matrices(
     """(view, projection) of a Blender camera object for a width×height image."""
     render = context.scene.render
     depsgraph = context.evaluated_depsgraph_get()
+    if not _invertible(np.array(camera.matrix_world, dtype=np.float64)):
+        raise TetraQuadError(f"the camera '{camera.name}' has zero scale (its transform cannot be inverted)")
     view = np.array(camera.matrix_world.inverted(), dtype=np.float64)
     projection = np.array(
         camera.calc_matrix_camera(
@@ -116,7 +119,11 @@ def _draw_item(draw, gpu_tq, obj: bpy.types.Object):
 
 
 def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
-    """Write an (H, W, 4) float image (row 0 = top, values in [0, 1]) as an 8-bit RGBA PNG."""
+    """Write an (H, W, 4) float image (row 0 = top, values in [0, 1]) as an 8-bit RGBA PNG,
+    read back to check it is complete (``Image.save`` does not report a short write):
+    OSError (ENOSPC on a full disk) when it is not."""
+    from ..core.outputs import check_written, verify_png
+
     rgba = np.clip(np.asarray(rgba, dtype=np.float32), 0.0, 1.0)
     height, width = rgba.shape[:2]
     image = bpy.data.images.new("tetraquad_screenshot", width=width, height=height, alpha=True, float_buffer=False)
@@ -125,9 +132,13 @@ def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
         image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).ravel())
         image.filepath_raw = str(path)
         image.file_format = "PNG"
-        image.save()
+        try:
+            image.save()
+        except RuntimeError as exc:
+            raise OSError(errno.EIO, f"Blender could not save it ({' '.join(str(exc).split())})") from None
     finally:
         bpy.data.images.remove(image)
+    check_written(path, verify_png(path, width, height))
 
 
 def read_png(path: str | os.PathLike) -> NDArray[np.float32]:
@@ -322,20 +333,41 @@ def _remove_camera(cam: bpy.types.Object) -> None:
 def _check_output_path(filepath: str) -> Path:
     if not filepath:
         raise TetraQuadError("no output file path set for the screenshot")
+    if filepath.endswith(("/", "\\", os.sep)):
+        raise TetraQuadError(f"cannot write screenshot: {filepath} is a folder, not a file name")
     if filepath.startswith("//") and not bpy.data.filepath:
         # '//' means "next to the .blend"; an unsaved file has none: use the temp folder
         path = Path(tempfile.gettempdir()) / filepath[2:]
     else:
         path = Path(bpy.path.abspath(filepath)).expanduser()
+    if path.is_dir():
+        raise TetraQuadError(f"cannot write screenshot: {path} is a folder")
+    if path.exists() and not path.is_file():
+        raise TetraQuadError(f"cannot write screenshot: {path} is not a regular file")
     if path.suffix.lower() != ".png":
         path = path.with_name(path.name + ".png")
     if path.is_dir():
         raise TetraQuadError(f"cannot write screenshot: {path} is a folder")
+    if path.exists() and not path.is_file():
+        raise TetraQuadError(f"cannot write screenshot: {path} is not a regular file")
     if not path.parent.is_dir():
         raise TetraQuadError(f"cannot write screenshot {path}: folder {path.parent} does not exist")
     if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise TetraQuadError(f"cannot write screenshot {path}: permission denied")
     return path
+
+
+def _invertible(matrix: NDArray) -> bool:
+    """Whether a 4×4 matrix has a finite inverse (an object or camera of zero scale has none)."""
+    from ..core.camera import inverse
+
+    m = np.asarray(matrix, dtype=np.float64)
+    if not np.isfinite(m).all():
+        return False
+    try:
+        return bool(np.isfinite(inverse(m)).all())
+    except np.linalg.LinAlgError:
+        return False
 
 
 class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
@@ -380,10 +412,17 @@ class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
         except (TetraQuadError, RuntimeError) as exc:
             self.report({"ERROR"}, " ".join(str(exc).split()))
             return {"CANCELLED"}
+        except Exception as exc:  # a bug or a library failure: one line here, details on the console
+            import traceback
+
+            traceback.print_exc()
+            self.report({"ERROR"}, f"Screenshot failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
+            return {"CANCELLED"}
         self.report({"INFO"}, f"Saved {width}x{height} screenshot to {path}")
         return {"FINISHED"}
 
     def _render(self, context: bpy.types.Context) -> tuple[Path, int, int]:
+        from ..core.outputs import atomic_output
         from ..shaders.gpu_init import ensure_gpu
 
         s = self._settings(context)
@@ -391,6 +430,10 @@ class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
         objects = tetraquad_objects(context)
         if not objects:
             raise TetraQuadError("no visible TetraQuad objects to render")
+        # an object scaled to zero shows nothing (and has no inverse to draw it with)
+        objects = [o for o in objects if _invertible(np.array(o.matrix_world, dtype=np.float64))]
+        if not objects:
+            raise TetraQuadError("every visible TetraQuad object has zero scale: nothing to render")
         path = _check_output_path(s["filepath"])
         ensure_gpu()
         camera = context.scene.camera if s["use_scene_camera"] else None
@@ -410,7 +453,7 @@ class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
         finally:
             if temporary is not None:
                 _remove_camera(temporary)
-        write_png(path, rgba)
+        atomic_output(path, lambda tmp: write_png(tmp, rgba), "screenshot", (".png",))
         return path, width, height
 
 

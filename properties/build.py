@@ -1,6 +1,6 @@
 """``Object.tetraquad_build``: parameters of the reconstruction (brief §5): band
 resolution, surface samples, local or global least squares with value, gradient and
-smoothness weights, adaptive refinement steps and the tetrahedron budget."""
+smoothness weights, adaptive refinement steps, the tetrahedron and the memory budgets."""
 
 
 import bpy
@@ -54,6 +54,11 @@ BUILD_FIELDS = {
     "max_tets": dict(
         kind="INT", name="Max Tets", default=_CORE.max_tets, min=1_000, max=100_000_000,
         description="Tetrahedron budget: the build stops with an error rather than exceed it",
+    ),
+    "max_memory": dict(
+        kind="FLOAT", name="Max Memory (GiB)", default=_CORE.max_memory, min=0.0, max=1_000_000.0, precision=1,
+        description="Memory budget of the build in GiB, checked before anything large is allocated "
+        "(0: half of this machine's memory)",
     ),
 }
 

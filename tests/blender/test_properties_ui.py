@@ -22,7 +22,7 @@ DISPLAY = {
 }
 BUILD = (
     "resolution", "samples", "method", "seed", "value_weight", "gradient_weight",
-    "smoothness_weight", "refinement_steps", "max_tets",
+    "smoothness_weight", "refinement_steps", "max_tets", "max_memory",
 )
 SCREENSHOT = ("filepath", "width", "height", "use_scene_camera", "composite_scene")
 

@@ -143,7 +143,7 @@ def test_inverted_tets_are_rejected_and_from_arrays_flips_them():
     v, t = two_tets()
     bad = t.copy()
     bad[1, [2, 3]] = bad[1, [3, 2]]
-    with raises("1 tets are inverted (negative volume; first: tet 1); use TetraQuad.from_arrays(..., orient=True)"):
+    with raises("1 tets are inverted (negative volume; first: tet 1): each tet must list its corners in positive orientation"):
         TetraQuad(v, bad, sphere_quadrics(5))
     tq = TetraQuad.from_arrays(v, bad, sphere_quadrics(5))
     assert (tq.volumes() > 0).all()
