@@ -387,13 +387,14 @@ def cmd_render(args: argparse.Namespace) -> int:
             with outputs.writing(image_path):
                 screenshot.write_png(image_path, rgba)
         if depth_path is not None:
-            with outputs.writing(depth_path), open(depth_path, "wb") as fh:
-                np.savez(
-                    fh,
-                    depth=np.ascontiguousarray(depth, dtype=np.float32),
-                    view_matrix=np.asarray(view, dtype=np.float64),
-                    projection_matrix=np.asarray(projection, dtype=np.float64),
-                )
+            from tetraquads.core.io import write_npz
+
+            with outputs.writing(depth_path):
+                write_npz(depth_path, {
+                    "depth": np.ascontiguousarray(depth, dtype=np.float32),
+                    "view_matrix": np.asarray(view, dtype=np.float64),
+                    "projection_matrix": np.asarray(projection, dtype=np.float64),
+                })
         written = outputs.commit()
     covered = int((np.asarray(depth) < 1.0).sum())
     print(f"rendered {width}x{height}, {covered} pixels on the surface")
@@ -472,16 +473,10 @@ def demo_shape():
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
+def _demo_outputs(outdir: Path):
+    """Build the demo torus and write its four files into ``outdir``."""
     from tetraquads.core.build import BuildParams
 
-    outdir = Path(args.outdir).expanduser().absolute()
-    if outdir.exists() and not outdir.is_dir():
-        raise BadInput(f"{outdir} exists and is not a folder")
-    try:
-        outdir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BadInput(f"cannot create the folder {outdir}: {exc.strerror or exc}") from None
     with _outputs() as outputs:
         paths = {
             "npz": outputs.stage(outdir / "demo.npz", (".npz",), "TetraQuad"),
@@ -502,7 +497,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
             _save_blend(paths["blend"], tq, "Demo_TetraQuad")
         with outputs.writing(paths["png"]):
             _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
-        written = outputs.commit()
+        return result, outputs.commit()
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    outdir = Path(args.outdir).expanduser().absolute()
+    if outdir.exists() and not outdir.is_dir():
+        raise BadInput(f"{outdir} exists and is not a folder")
+    created = not outdir.exists()
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create the folder {outdir}: {exc.strerror or exc}") from None
+    try:
+        result, written = _demo_outputs(outdir)
+    except BaseException:
+        if created:  # leave no empty folder behind either
+            with contextlib.suppress(OSError):
+                outdir.rmdir()
+        raise
     print(f"demo: built {_summary(result)}")
     for path in written:
         print(f"wrote {path}")

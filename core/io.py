@@ -60,10 +60,14 @@ def npz_arrays(
 
 
 def write_npz(path: str | os.PathLike, arrays: dict[str, Any]) -> None:
-    """Write ``arrays`` as a compressed ``.npz`` straight to ``path`` (no temporary name:
-    for a path already staged by ``core.outputs``)."""
-    with open(path, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
+    """Write ``arrays`` as a compressed ``.npz`` (the layout of ``numpy.savez_compressed``)
+    straight to ``path`` — no temporary name: for a path already staged by
+    ``core.outputs``.  Unlike numpy's writer it closes the archive when a write fails
+    (a full disk), so the error surfaces once, here."""
+    with open(path, "wb") as fh, zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def save_npz(

@@ -38,3 +38,30 @@ def gpu_ready():
             pytest.fail(f"GPU initialisation failed in CI: {exc}")
         pytest.skip(f"no GPU backend: {exc}")
     return True
+
+
+@pytest.fixture(scope="session")
+def batch_many():
+    """``batch_many(cases, cwd) -> [result]``: run many ``batch.py`` command lines in one
+    subprocess (tests/blender/batch_driver.py); each result has argv, status, stdout
+    and stderr, as the separate processes would have had them."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    driver = Path(__file__).resolve().parent / "batch_driver.py"
+
+    def run(cases, cwd, timeout=600.0):
+        cases = [[str(a) for a in argv] for argv in cases]
+        proc = subprocess.run(
+            [sys.executable, str(driver), str(root)], input=json.dumps(cases), capture_output=True, text=True,
+            cwd=str(cwd), timeout=timeout,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+        assert len(results) == len(cases), proc.stderr[-3000:]
+        return results
+
+    return run
