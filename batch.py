@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib.util
 import os
 import sys
@@ -115,6 +116,23 @@ class StderrProgress:
 # Blender access (lazy)
 
 
+def _signals_held(function):
+    """Run ``function`` with SIGINT/SIGTERM held back until it returns: Blender's C code
+    cannot be unwound by an exception raised in the middle of it (``import bpy`` cut
+    short that way crashes the process at exit, past any clean-up), so an interrupt
+    waits for the Blender call and then unwinds in Python."""
+
+    @functools.wraps(function)
+    def held(*args, **kwargs):
+        from tetraquads.core.outputs import signals_held
+
+        with signals_held():
+            return function(*args, **kwargs)
+
+    return held
+
+
+@_signals_held
 def _blender():
     """Import bpy and register the add-on (once); return (bpy, package)."""
     import bpy
@@ -125,6 +143,7 @@ def _blender():
     return bpy, pkg
 
 
+@_signals_held
 def _empty_scene():
     bpy, _pkg = _blender()
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -148,6 +167,7 @@ def _quiet(fd: int):
         os.close(saved)
 
 
+@_signals_held
 def _ensure_gpu() -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
@@ -217,6 +237,7 @@ def _write_mesh(path: Path, tq, file_type: str) -> None:
     trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
 
 
+@_signals_held
 def _save_blend(path: Path, tq, name: str) -> None:
     """Save a .blend holding ``tq`` as object ``name`` and read it back: Blender reports
     success even when the disk filled up mid-write (OSError then, as for any writer)."""
@@ -272,6 +293,7 @@ def auto_framing(lower, upper, aspect: float, up: str = "z"):
     return view @ R, projection
 
 
+@_signals_held
 def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, up: str = "z"):
     """Render ``tq`` (auto-framed unless ``camera`` = (view, projection)) to ``path``;
     return (rgba, depth, view, projection)."""
@@ -332,6 +354,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 # render
 
 
+@_signals_held
 def _blend_tetraquads(path: Path):
     """Open a .blend; return its visible TetraQuad objects (raises BadInput if none)."""
     bpy, _pkg = _blender()
@@ -348,6 +371,21 @@ def _blend_tetraquads(path: Path):
     if not objects:
         raise BadInput(f"{path.name}: contains no visible TetraQuad object")
     return objects
+
+
+@_signals_held
+def _render_blend_png(path: Path, objects, width: int, height: int, camera=None, up: str = "z"):
+    """Render the TetraQuad objects of an opened .blend to ``path``; (depth, view, projection)."""
+    _ensure_gpu()
+    from tetraquads.operators import screenshot
+
+    if camera is None:
+        view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, up)
+    else:
+        view, projection = camera
+    rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
+    screenshot.write_png(path, rgba)
+    return depth, view, projection
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -375,17 +413,9 @@ def cmd_render(args: argparse.Namespace) -> int:
                 _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
         else:
             objects = _blend_tetraquads(source)
-            _ensure_gpu()
-            from tetraquads.operators import screenshot
-
-            if camera is None:
-                view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, args.up)
-            else:
-                view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
-            rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
             with outputs.writing(image_path):
-                screenshot.write_png(image_path, rgba)
+                depth, view, projection = _render_blend_png(image_path, objects, width, height, camera, args.up)
         if depth_path is not None:
             from tetraquads.core.io import write_npz
 
@@ -661,8 +691,31 @@ def _interruptible():
             signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
+def _start_libraries_with_signals_held() -> None:
+    """Import numpy and scipy (which start their worker threads) with SIGINT/SIGTERM held
+    back, so those threads never take the signals: they reach the main thread, where
+    Python turns them into exceptions — also while pytetwild runs, which resets SIGINT's
+    action and holds the signals back in the main thread meanwhile (core.tetrahedralize)."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        import numpy  # noqa: F401
+        import scipy.sparse  # noqa: F401
+        import scipy.spatial  # noqa: F401
+    except ImportError:  # reported where the command needs them
+        pass
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
+    _start_libraries_with_signals_held()
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
     load_package()

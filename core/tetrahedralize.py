@@ -369,19 +369,27 @@ def tetrahedralize_box(
 
 @contextlib.contextmanager
 def _python_signal_handlers():
-    """Reinstall Python's SIGINT/SIGTERM handlers after the block: fTetWild resets the
-    process's SIGINT action to the default, after which Ctrl-C would kill the process
-    without unwinding (and without removing its partial output files)."""
+    """Hold SIGINT/SIGTERM back during the block and reinstall Python's handlers after
+    it: pytetwild sets SIGINT's action to the default (terminate) while it runs and leaves
+    it there, so Ctrl-C would end the process without unwinding (and without removing
+    partial output files).  Held back, a signal that arrives meanwhile is handled by
+    Python once the block is over.  (Threads that do not hold it back could still take
+    it in the block: batch.py starts numpy's threads with the signals held back.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
     names = ("SIGINT", "SIGTERM")
-    saved = []
-    if threading.current_thread() is threading.main_thread():
-        saved = [(getattr(signal, n), signal.getsignal(getattr(signal, n))) for n in names if hasattr(signal, n)]
+    held = [getattr(signal, n) for n in names if hasattr(signal, n)]
+    saved = [(signum, signal.getsignal(signum)) for signum in held]
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
     try:
         yield
     finally:
         for signum, handler in saved:
             if handler is not None:
                 signal.signal(signum, handler)
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
