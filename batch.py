@@ -46,12 +46,16 @@ DEMO_RESOLUTION = 0.06
 
 
 def load_package():
-    """Import this folder as the package ``tetraquads`` (whatever the folder is called)."""
+    """The package ``tetraquads`` of this folder: imported by name where the environment
+    provides it (``scripts/setup.sh`` links the checkout into its venv), else, as when
+    Blender runs this script itself (``blender -b -P batch.py``), loaded from this folder
+    by path under that name: the one place that turns the folder into the package."""
     if PACKAGE in sys.modules:
         return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(
-        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-    )
+    found = importlib.util.find_spec(PACKAGE)
+    if found is not None and found.origin and Path(found.origin).resolve() == ROOT / "__init__.py":
+        return importlib.import_module(PACKAGE)
+    spec = importlib.util.spec_from_file_location(PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[PACKAGE] = module
     spec.loader.exec_module(module)

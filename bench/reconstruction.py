@@ -26,7 +26,6 @@ Not a test: it prints a table, the ratios to Poisson and which targets are met.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -51,12 +50,6 @@ EXTRACT_SUBDIVISIONS = 4
 #: the TetraQuad crop: faces farther than this × resolution × diagonal from every sample
 CROP = 0.5
 
-
-def _load_package():
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch.load_package()
 
 
 def procedural(name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -175,7 +168,6 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="any other BuildParams field, e.g. --set gradient_fraction=1")
     args = ap.parse_args(argv)
-    _load_package()
     from tetraquads.core.build import BuildParams
     from tetraquads.core.sampling import sample_surface
 

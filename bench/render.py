@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
 import os
 import statistics
 import sys
@@ -37,12 +36,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
-
-def load_package():
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch.load_package()
 
 
 def sphere_case(n: int):
@@ -320,7 +313,6 @@ def main(argv=None) -> None:
 
     import bpy  # noqa: F401
 
-    load_package()
     import gpu
 
     from tetraquads.core import camera

@@ -12,7 +12,6 @@ round trip of ``core.io``.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import statistics
 import sys
 import tempfile
@@ -23,12 +22,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def load_package():
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch.load_package()
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:
@@ -46,7 +39,6 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="runs per measurement (median is printed)")
     args = parser.parse_args(argv)
 
-    load_package()
     import bpy
 
     from tetraquads import storage

@@ -342,3 +342,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"warning: {w}", flush=True)
     print(f"built {result.tetraquad.n_tets} tets, {result.tetraquad.n_vertices} vertices in {result.seconds:.1f} s", flush=True)
     return 0
+
+
+if __name__ == "__main__":  # the child process of the Blender operator
+    sys.exit(main())

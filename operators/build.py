@@ -8,9 +8,9 @@ is.  A point cloud (a mesh without faces) uses its vertices and the POINT
 ``tetraquad_build`` settings.
 
 In the UI the heavy stages (pytetwild holds the GIL, so a thread would freeze Blender)
-run in a child Python process (``sys.executable``, the parent's ``sys.path`` as
-``PYTHONPATH``) that loads the package's bpy-free core by path and exchanges ``.npz``
-files in a temporary folder.  A modal timer polls it and mirrors its progress into
+run in a child Python process (``python -m tetraquads.core.build`` with the parent's
+``sys.path``) that runs the package's bpy-free build job and exchanges ``.npz`` files in
+a temporary folder.  A modal timer polls it and mirrors its progress into
 ``WindowManager.tetraquad_progress`` / ``tetraquad_progress_text``; Esc kills it and
 leaves the scene as it was.  In background mode (``bpy.app.background``) the build runs
 synchronously in ``execute()``.  Both operators register an undo step.
@@ -36,10 +36,13 @@ from numpy.typing import NDArray
 from .. import storage
 from ..core.errors import TetraQuadError
 
-#: the package root (``__init__.py`` with no bpy import), loaded by path in the child
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
 ADDON_PACKAGE = __package__.rpartition(".")[0]
+#: the package folder as imported (not resolved: an installed extension's folder is
+#: named by its id, ``tetraquads``, whatever a link behind it is called)
+PACKAGE_ROOT = Path(__file__).parents[1]
+#: the module the child process runs (``python -m``): the bpy-free build job
+CHILD_MODULE = "tetraquads.core.build"
 NORMAL_ATTRIBUTE = "tq_normal"
 #: which entry of the core's residual dict is "the residual" (rms |C| ÷ diagonal first)
 RESIDUAL_KEYS = ("rms_value_rel", "rms_value", "rms")
@@ -281,11 +284,11 @@ class BuildJob:
         self.errors = self.folder / "stderr.log"
         core_build.write_job(self.input, geometry.vertices, geometry.faces, geometry.normals, build_params(settings))
         env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p and os.path.isdir(p))
+        env["PYTHONPATH"] = os.pathsep.join(_child_path())
         env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - 1)))
         with open(self.log, "wb") as out, open(self.errors, "wb") as err:
             self.process = subprocess.Popen(
-                [sys.executable, "-c", CHILD_SCRIPT, str(PACKAGE_ROOT), str(self.input), str(self.output)],
+                [sys.executable, "-m", CHILD_MODULE, str(self.input), str(self.output)],
                 stdout=out,
                 stderr=err,
                 stdin=subprocess.DEVNULL,
@@ -341,6 +344,17 @@ class BuildJob:
     def cleanup(self) -> None:
         self.kill()
         shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _child_path() -> list[str]:
+    """``sys.path`` of the child: this process's, after the folder that holds this
+    package as ``tetraquads`` (an installed extension's repository folder), so the
+    child imports the same package by name; in a development checkout the package is
+    importable by name already (``scripts/setup.sh``)."""
+    path = [p for p in sys.path if p and os.path.isdir(p)]
+    if PACKAGE_ROOT.name == CHILD_MODULE.partition(".")[0]:
+        path.insert(0, str(PACKAGE_ROOT.parent))
+    return path
 
 
 def _jobs_folder() -> str | None:

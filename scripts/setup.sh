@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Idempotent developer setup: Debian libraries for headless EGL/Mesa (where missing) and
 # a .venv/ in the repository root with bpy 5.0.1 (Python 3.11, numpy 1.26.4), trimesh,
-# pytetwild 0.2.3, scipy and pytest.  Re-running it reuses what is already there.
+# pytetwild 0.2.3, scipy and pytest, in which this checkout is importable as the package
+# ``tetraquads`` (a link in the venv's site-packages, pointed at the checkout that runs
+# this script).  Re-running it reuses what is already there.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -46,4 +48,17 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 else
   log ".venv is up to date"
+fi
+
+# --- this checkout as the package ``tetraquads`` (tests, benchmarks, the build child) ---
+site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+link="$site/tetraquads"
+here=$(pwd -P)
+if [ -e "$link" ] && [ ! -L "$link" ]; then
+  echo "setup: $link exists and is not a link; remove it so this checkout can be linked there" >&2
+  exit 1
+fi
+if [ "$(readlink "$link" 2>/dev/null || true)" != "$here" ]; then
+  log "linking $link -> $here"
+  ln -sfn "$here" "$link"
 fi

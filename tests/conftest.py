@@ -1,28 +1,23 @@
-"""Load the repository root as the package ``tetraquads``, whatever the checkout folder
-is called, so tests import it exactly as Blender does (``bl_ext.<repo>.tetraquads``
-uses the same relative imports)."""
+"""The package under test is ``tetraquads``, imported by name exactly as Blender imports
+an extension (``bl_ext.<repo>.tetraquads`` uses the same relative imports);
+``scripts/setup.sh`` makes this checkout importable under that name."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
 
-
-def _load_package():
-    """Use batch.py's loader: one place that knows how the folder becomes the package."""
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch.load_package()
-
-
-_load_package()
+try:
+    import tetraquads
+except ModuleNotFoundError:  # pragma: no cover - depends on the environment
+    raise pytest.UsageError("the package 'tetraquads' is not importable: run bash scripts/setup.sh") from None
+if Path(tetraquads.__file__).resolve().parent != ROOT:  # pragma: no cover
+    raise pytest.UsageError(
+        f"'tetraquads' is {Path(tetraquads.__file__).resolve().parent}, not this checkout {ROOT}: run bash scripts/setup.sh here"
+    )
 
 
 @pytest.fixture

@@ -5,14 +5,12 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import bpy
 
 import tetraquads
 from tetraquads import addon
 
-ROOT = Path(__file__).resolve().parents[2]
 PREFIX = "tetraquads"
 
 
@@ -85,12 +83,10 @@ def test_register_is_cheap_and_makes_no_gpu_call():
     """In a fresh background interpreter (no GPU initialised, where any gpu call raises),
     registering must work and must not import the heavy dependencies."""
     code = textwrap.dedent(
-        f"""
-        import importlib.util, sys
+        """
+        import sys
         import bpy
-        spec = importlib.util.spec_from_file_location("batch", {str(ROOT / "batch.py")!r})
-        batch = importlib.util.module_from_spec(spec); spec.loader.exec_module(batch)
-        pkg = batch.load_package()
+        import tetraquads as pkg
         pkg.register()
         heavy = sorted(m for m in ("scipy", "pytetwild", "trimesh") if m in sys.modules)
         print("HEAVY", ",".join(heavy) or "-")
