@@ -194,7 +194,7 @@ def _ensure_gpu() -> None:
 
 
 def _build_params(args: argparse.Namespace):
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     values = {
         "samples": args.samples,
@@ -203,7 +203,7 @@ def _build_params(args: argparse.Namespace):
         "seed": args.seed,
         "max_tets": args.max_tets,
     }
-    params = BuildParams(**{k: v for k, v in values.items() if v is not None})
+    params = BuildParams.from_dict({k: v for k, v in values.items() if v is not None})
     params.validate()  # one-line BuildError on a value out of range, before reading INPUT
     return params
 
@@ -217,23 +217,6 @@ def _run_build(vertices, faces, normals, params, label: str):
     if faces is not None and len(faces):
         return core_build.build_from_mesh(vertices, faces, params, progress=progress)
     return core_build.build_from_points(vertices, normals, params, progress=progress)
-
-
-def _summary(result) -> str:
-    tq = result.tetraquad
-    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
-    residual = getattr(result, "residual", None)
-    if isinstance(residual, dict):
-        for key in ("rms_value_rel", "rms_value", "rms"):
-            if isinstance(residual.get(key), (int, float)):
-                parts.append(f"residual ({key}) {float(residual[key]):.3g}")
-                break
-    elif residual is not None:
-        parts.append(f"residual {float(residual):.3g}")
-    seconds = getattr(result, "seconds", None)
-    if seconds is not None:
-        parts.append(f"{float(seconds):.1f} s")
-    return ", ".join(parts)
 
 
 def _write_mesh(path: Path, tq, file_type: str) -> None:
@@ -311,7 +294,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(npz_path, tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        save_npz(npz_path, tq, result.samples, result.normals)
         if mesh_path is not None:
             _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
         if blend_path is not None:
@@ -322,8 +305,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     except BaseException:
         outputs.discard()
         raise
-    print(f"built {_summary(result)}")
-    for warning in getattr(result, "warnings", None) or ():
+    print(f"built {result.summary}")
+    for warning in result.warnings:
         _say(f"warning: {warning}")
     for path in written:
         print(f"wrote {path}")
@@ -477,8 +460,8 @@ def demo_shape():
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from tetraquads.core.build import BuildParams
     from tetraquads.core.io import save_npz
+    from tetraquads.core.params import BuildParams
 
     outdir = Path(args.outdir).expanduser().absolute()
     if outdir.exists() and not outdir.is_dir():
@@ -493,11 +476,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
             "ply": outputs.stage(outdir / "demo_mesh.ply", (".ply",), "mesh"),
         }
         vertices, faces = demo_shape()
-        params = BuildParams(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0)
+        params = BuildParams.from_dict(dict(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0))
         result = _run_build(vertices, faces, None, params, "the demo torus")
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(paths["npz"], tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        save_npz(paths["npz"], tq, result.samples, result.normals)
         _write_mesh(paths["ply"], tq, "ply")
         _save_blend(paths["blend"], tq, "Demo_TetraQuad")
         _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
@@ -505,7 +488,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except BaseException:
         outputs.discard()
         raise
-    print(f"demo: built {_summary(result)}")
+    print(f"demo: built {result.summary}")
     for path in written:
         print(f"wrote {path}")
     return EXIT_OK
@@ -534,12 +517,10 @@ def _positive_int(text: str) -> int:
 
 def _build_defaults() -> dict:
     """Default build parameters of the core (for --help)."""
-    from dataclasses import fields
-
     load_package()
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
-    return {f.name: f.default for f in fields(BuildParams)}
+    return BuildParams().as_dict()
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -168,7 +168,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="any other BuildParams field, e.g. --set gradient_fraction=1")
     args = ap.parse_args(argv)
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
     from tetraquads.core.sampling import sample_surface
 
     try:
@@ -186,10 +186,11 @@ def main(argv=None) -> int:
         points, normals = sample_surface(v, f, args.samples, seed=0)
         ref_points, _ = sample_surface(v, f, METRIC_POINTS, seed=7)
         kw = {k: getattr(args, k) for k in ("resolution", "method", "refinement_steps", "band") if getattr(args, k) is not None}
+        defaults = BuildParams().as_dict()
         for item in args.set:
             key, _, value = item.partition("=")
-            kw[key] = type(getattr(BuildParams, key))(value)
-        params = BuildParams(samples=args.samples, **kw)
+            kw[key] = type(defaults[key])(value)
+        params = BuildParams.from_dict(dict(samples=args.samples, **kw))
         result, seconds, (mv, mf), t_extract = run_tetraquad(v, f, points, normals, params)
         tq = result.tetraquad
         m = metrics(mv, mf, v, f, ref_points, diag)

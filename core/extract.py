@@ -33,8 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .errors import TetraQuadError
-from .raycast import TET_EDGES, nearest_root
-from .tetraquad import TetraQuad
+from .raycast import nearest_root
+from .tetraquad import TET_EDGES, TetraQuad
 
 #: Largest accepted ``subdivisions`` (n³ sub-tets per tet).
 MAX_SUBDIVISIONS = 16

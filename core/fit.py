@@ -35,7 +35,7 @@ are split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -45,75 +45,12 @@ from scipy.spatial import cKDTree
 
 from . import quadric as _q
 from .errors import BuildError
-from .tetraquad import TetraQuad, orient_tets
+from .params import FitParams
+from .sampling import Samples
+from .tetrahedralize import refine_tets
+from .tetraquad import TET_EDGES, TetraQuad
 
 Progress = Callable[[str, float], None]
-
-#: The 6 edges of a tetrahedron as pairs of local corner indices.
-TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
-
-
-@dataclass
-class FitParams:
-    """Weights and switches of the quadric fit (all weights are dimensionless).
-
-    method:             'local' (per-vertex fits) or 'global' (sparse fit of the blended field).
-    value_weight:       weight of the rows C(p_s)/h = 0.
-    gradient_weight:    weight of the rows ∇C(p_s) = n_s.
-    gradient_fraction:  share of the samples that get gradient rows in the global fit (every
-                        k-th sample, weighted up by k; fewer rows, faster products).
-    smoothness_weight:  weight of the per-edge rows making neighbouring quadrics agree
-                        (value, gradient, Hessian at the edge midpoint); global fit only.
-    distance_weight:    weight of the rows C(v_i) = signed distance to the nearest tangent
-                        planes, for vertices ≥ ``far_distance`` edge lengths from the data
-                        (ramped quadratically below that); 0 turns them off.
-    far_distance:       distance (in local edge lengths) from which a vertex counts as far.
-    ridge:              weight pulling each quadric towards its tangent-plane prior; keeps
-                        vertices with few samples determined.
-    distance_neighbours: nearest samples averaged for the distance estimate.
-    refinement_steps:   rounds of adaptive refinement (0 = none).
-    refine_fraction:    at most this share of the tets (the worst) is split per round.
-    refine_threshold:   tets whose residual (rms |C|/h + rms normal error) is below this are
-                        never split.
-    max_iterations:     conjugate-gradient iterations of the global fit.
-    tolerance:          relative residual at which conjugate gradients stop.
-    max_tets:           refinement stops before the mesh would exceed this many tets.
-    """
-
-    method: str = "global"
-    value_weight: float = 1.0
-    gradient_weight: float = 0.003
-    gradient_fraction: float = 1.0
-    smoothness_weight: float = 0.0
-    distance_weight: float = 0.1
-    far_distance: float = 1.5
-    ridge: float = 1e-3
-    distance_neighbours: int = 4
-    refinement_steps: int = 0
-    refine_fraction: float = 0.1
-    refine_threshold: float = 0.02
-    max_iterations: int = 60
-    tolerance: float = 1e-6
-    max_tets: int = 2_000_000
-
-    def validate(self) -> None:
-        if self.method not in ("local", "global"):
-            raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
-        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise BuildError(f"{name} must be a finite number ≥ 0, got {v!r}")
-        if self.value_weight + self.gradient_weight <= 0:
-            raise BuildError("value_weight and gradient_weight cannot both be 0")
-        if not 0 < self.gradient_fraction <= 1:
-            raise BuildError(f"gradient_fraction must be in (0, 1], got {self.gradient_fraction!r}")
-        if not 0 < self.refine_fraction <= 1:
-            raise BuildError(f"refine_fraction must be in (0, 1], got {self.refine_fraction!r}")
-        if self.refinement_steps < 0:
-            raise BuildError(f"refinement_steps must be ≥ 0, got {self.refinement_steps!r}")
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass
@@ -311,19 +248,15 @@ def _plane_prior(
     return c0, dist, r[:, 0]
 
 
-def _check_inputs(vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike):
+def _mesh_and_samples(vertices: ArrayLike, tets: ArrayLike, samples: Samples):
+    """The band as contiguous float64 / int64 arrays (tets positively oriented, as
+    core.tetrahedralize makes them) and the samples' arrays (validated by
+    :meth:`core.sampling.Samples.of`, with normals)."""
+    if samples.normals is None:
+        raise BuildError("the fit needs the samples' normals")
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     t = np.ascontiguousarray(tets, dtype=np.int64)
-    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    n = np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3)
-    if len(p) == 0:
-        raise BuildError("no surface samples to fit")
-    if len(n) != len(p):
-        raise BuildError(f"{len(n)} normals for {len(p)} samples")
-    if not (np.isfinite(p).all() and np.isfinite(n).all()):
-        raise BuildError("samples or normals contain NaN or infinite values")
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    return v, orient_tets(v, t), p, n
+    return v, t, samples.points, samples.normals
 
 
 # ---------------------------------------------------------------------------------------
@@ -395,11 +328,11 @@ def _local_system(
 
 
 def fit_local(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike, params: FitParams | None = None
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples, params: FitParams | None = None
 ) -> NDArray[np.float64]:
     """Quadrics (N,4,4) from independent per-vertex least-squares fits (see module doc)."""
     params = params or FitParams(method="local")
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     h = vertex_scales(v, tet_edges(t), len(v))
     s = _locate(v, t, p, nrm)
     c0, _, _ = _plane_prior(v, h, p, nrm, params.distance_neighbours)
@@ -630,12 +563,12 @@ def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: Fi
 
 
 def fit_global(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike,
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples,
     params: FitParams | None = None, progress: Progress | None = None,
 ) -> NDArray[np.float64]:
     """Quadrics (N,4,4) from the sparse least-squares fit of the blended field (module doc)."""
     params = params or FitParams()
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     return _fit_once(v, t, p, nrm, params, "global", progress)[0]
 
 
@@ -719,14 +652,15 @@ def fit_residual(tq: TetraQuad, points: ArrayLike, normals: ArrayLike) -> dict[s
 
 
 def fit(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike,
-    params: FitParams | None = None, progress: Progress | None = None,
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples,
+    params: FitParams | None = None, progress: Progress | None = None, max_tets: int | None = None,
 ) -> FitResult:
     """Fit quadrics with ``params.method``, then refine the worst tets and refit
-    ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``)."""
+    ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``); the
+    refinement stops before the mesh would exceed ``max_tets`` (the build's budget)."""
     params = params or FitParams()
     params.validate()
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     history: list[dict[str, float]] = []
     timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
@@ -750,11 +684,9 @@ def fit(
         marked = np.zeros(len(t), dtype=bool)
         marked[bad] = True
         t0 = time.perf_counter()
-        from .tetrahedralize import refine_tets  # part of the band builder
-
         v2, t2, _parent = refine_tets(v, t, marked)
         timings["refine"] += time.perf_counter() - t0
-        if len(t2) > params.max_tets:
+        if max_tets is not None and len(t2) > max_tets:
             break
-        v, t = np.asarray(v2, dtype=np.float64), orient_tets(v2, t2)
+        v, t = v2, t2  # refine_tets keeps the tets positively oriented
     return FitResult(v, t, Q, history[-1], history, timings)

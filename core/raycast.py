@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import quadric as _q
 from .camera import pixel_rays, window_depth
 from .errors import TetraQuadError
-from .tetraquad import TetraQuad
+from .tetraquad import TET_EDGES, TetraQuad
 
 #: Pixel × tetrahedron pairs processed per vectorised chunk (memory ~ 1 kB per pair).
 CHUNK_PAIRS = 1 << 17
@@ -53,8 +53,6 @@ CHUNK_PAIRS = 1 << 17
 BBOX_MARGIN = 1e-3
 #: |F(t_c)| ≤ this × Σ|F_k| at a critical point t_c of F counts as a tangent root.
 TANGENT_TOLERANCE = 64 * np.finfo(np.float64).eps
-#: The six edges of a tetrahedron, as local vertex pairs.
-TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 
 
 @dataclass

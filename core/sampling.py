@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -22,6 +23,33 @@ from .errors import BuildError
 #: Relative thickness (smallest principal extent ÷ bounding-box diagonal) below which an
 #: input counts as flat: it encloses no volume, so it cannot become a watertight TetraQuad.
 FLAT_TOLERANCE = 1e-6
+class Samples(NamedTuple):
+    """Oriented surface samples, validated once (:meth:`of`) and trusted by every later
+    stage: points (S, 3) finite float64, normals (S, 3) of unit length (or None before
+    they are estimated).  Unpacks as ``points, normals``."""
+
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64] | None
+
+    @classmethod
+    def of(cls, points: ArrayLike, normals: ArrayLike | None = None) -> "Samples":
+        """Checked samples: BuildError (one line) on an empty or non-(S, 3) array, NaN or
+        infinite values, normals of another shape or of zero length; normals come back
+        normalised."""
+        p = _as_points(points, "surface samples")
+        if normals is None:
+            return cls(p, None)
+        n = np.asarray(normals, dtype=np.float64)
+        if n.shape != p.shape:
+            raise BuildError(
+                f"{len(n) if n.ndim else 0} normals for {len(p)} samples: normals must have the shape of the points {p.shape}, got {n.shape}"
+            )
+        if not np.isfinite(n).all():
+            raise BuildError("normals contain NaN or infinite values")
+        length = np.linalg.norm(n, axis=1)
+        if (length <= 0).any():
+            raise BuildError(f"{int((length <= 0).sum())} normals are zero vectors")
+        return cls(p, n / length[:, None])
 
 
 # ---------------------------------------------------------------------------------------
@@ -92,7 +120,7 @@ def sample_surface(
     count: int = 100_000,
     seed: int | None = 0,
     allow_flat: bool = False,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+) -> Samples:
     """Area-uniform random points on a triangle mesh and their unit face normals.
 
     Faces are drawn with probability area / total area; within a face the point is
@@ -104,7 +132,7 @@ def sample_surface(
     face indices out of range, zero total area, a single triangle, or — unless
     ``allow_flat`` — a flat mesh (all vertices in one plane: it encloses no volume).
 
-    Returns (points (count, 3), normals (count, 3)), float64.
+    Returns :class:`Samples` (points (count, 3), unit normals (count, 3), float64).
     """
     v = _as_points(vertices, "vertices")
     if faces is None:
@@ -140,7 +168,7 @@ def sample_surface(
     uv[flip] = 1.0 - uv[flip]
     tri = v[f[face]]
     points = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
-    return points, normals[face].copy()
+    return Samples(points, normals[face])
 
 
 # ---------------------------------------------------------------------------------------

@@ -52,13 +52,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
-from .sampling import Normalization, _as_points
-from .tetraquad import orient_tets, tet_volumes
+from .params import BandParams
+from .sampling import Normalization, Samples, _as_points
+from .tetraquad import TET_EDGES, orient_tets
 
 Progress = Callable[[str, float], None]
-
-#: The 6 edges of a tetrahedron as pairs of local corner indices.
-TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
 #: red refinement.
 COARSE_EDGE = 0.15
@@ -70,10 +68,10 @@ TETS_PER_VOXEL = 7.0
 BALL_THICKNESS = 1.5
 #: Share of the last subdivision's children that the final cull keeps (measured ~0.5).
 SURVIVING_CHILDREN = 0.5
-#: Largest hole radius (× diagonal) the band closure spans by default.
-DEFAULT_CLOSE = 0.05
 #: Threads for fTetWild (0 = all cores).
 NUM_THREADS = 0
+
+
 
 _SHIFT = np.int64(32)
 _MASK = np.int64((1 << 32) - 1)
@@ -411,12 +409,16 @@ def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     return int(len(np.unique(cells, axis=0)))
 
 
-def estimate_band_tets(points: ArrayLike, resolution: float = 0.03, band: float = 1.5) -> int:
+def estimate_band_tets(points: ArrayLike, params: BandParams) -> int:
     """A-priori size of :func:`band_tets`' result (before any meshing): the number of
     occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
     p = _as_points(points)
-    q = Normalization.from_points(p).forward(p)
-    return int(TETS_PER_VOXEL * (2.0 * band + BALL_THICKNESS) * occupied_voxels(q, resolution))
+    return _estimate(Normalization.from_points(p).forward(p), params)
+
+
+def _estimate(q: NDArray[np.float64], params: BandParams) -> int:
+    """:func:`estimate_band_tets` of samples ``q`` in the unit-diagonal frame."""
+    return int(TETS_PER_VOXEL * (2.0 * params.band + BALL_THICKNESS) * occupied_voxels(q, params.resolution))
 
 
 class _VoxelField:
@@ -535,56 +537,46 @@ def _budget_error(estimate: int, max_tets: int) -> BuildError:
 
 
 def band_tets(
-    points: ArrayLike,
-    normals: ArrayLike | None = None,
-    resolution: float = 0.03,
-    max_tets: int = 2_000_000,
-    band: float = 1.5,
-    progress: Progress | None = None,
-    close: float = DEFAULT_CLOSE,
-    info: dict | None = None,
+    samples: Samples, params: BandParams, progress: Progress | None = None, info: dict | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Tets of a band around the samples whose interiors the surface crosses.
+    """Tets of a band around the samples (any units) whose interiors the surface
+    crosses: :func:`unit_band_tets` of the samples normalised to a unit diagonal
+    (:class:`core.sampling.Normalization`), returned in the samples' coordinates."""
+    if len(samples.points) < 4:
+        raise BuildError(f"need at least 4 samples to build a band, got {len(samples.points)}")
+    norm = Normalization.from_points(samples.points)
+    v, t = unit_band_tets(norm.forward(samples.points), params, progress, info)
+    return norm.inverse(v), t  # a similarity keeps the orientation
 
-    points (S,3): surface samples, any units; normals (S,3) optional: their unit normals
-    (checked; the band itself is defined by distances only).  resolution: target edge
-    length ÷ bounding-box diagonal.  band: keep tets whose bounding ball comes within
-    band × resolution of a sample.  close: radius (÷ diagonal) of the largest hole in the
-    samples that the band must still span.  max_tets: BuildError (naming the budget and
-    the estimate) when the band would be larger — checked before meshing, and again on
-    the way.  progress(stage, fraction) is called per stage.  ``info``, if given, is
-    filled with timings and counts.
 
-    Returns (vertices (N,3) float64 in the coordinates of ``points``, tets (M,4) int64,
+def unit_band_tets(
+    q: NDArray[np.float64], params: BandParams, progress: Progress | None = None, info: dict | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Tets of a band around samples ``q`` (S ≥ 4, 3) given in the unit-diagonal frame
+    (validated, :class:`core.sampling.Samples`), whose interiors the surface crosses.
+
+    Keeps tets whose bounding ball comes within ``params.band`` × ``params.resolution``
+    of a sample, and spans holes up to ``params.close`` (module doc).  BuildError
+    (naming the budget and the estimate) when the band would hold more than
+    ``params.max_tets`` tets — checked before meshing, and again on the way.
+    progress(stage, fraction) is called per stage.  ``info``, if given, is filled with
+    timings and counts.
+
+    Returns (vertices (N,3) float64 in the frame of ``q``, tets (M,4) int64,
     positively oriented, conforming, only vertices that tets use).
     """
+    params.validate()
     t_start = time.perf_counter()
-    p = _as_points(points)
-    if len(p) < 4:
-        raise BuildError(f"need at least 4 samples to build a band, got {len(p)}")
-    h = float(resolution)
-    if not (np.isfinite(h) and 0.0 < h <= 0.5):
-        raise BuildError(f"resolution must be in (0, 0.5] (edge length ÷ bounding-box diagonal), got {resolution}")
-    band = float(band)
-    if not (np.isfinite(band) and band > 0):
-        raise BuildError(f"band must be positive, got {band}")
-    max_tets = int(max_tets)
-    nrm = None
-    if normals is not None:
-        nrm = np.asarray(normals, dtype=np.float64)
-        if nrm.shape != p.shape or not np.isfinite(nrm).all():
-            raise BuildError(f"normals must be finite and have the shape of points {p.shape}, got {nrm.shape}")
+    h, band, max_tets = float(params.resolution), float(params.band), int(params.max_tets)
     report = progress or (lambda stage, fraction=0.0: None)
-    norm = Normalization.from_points(p)
-    q = norm.forward(p)
     r = band * h
 
-    estimate = estimate_band_tets(q, h, band)
+    estimate = _estimate(q, params)
     if estimate > max_tets:
         raise _budget_error(estimate, max_tets)
 
     # closure radius: a hole of radius a stays spanned when a² < 2Rr − r²
-    a = max(float(close), 0.0)
+    a = float(params.close)
     R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
     voxel = max(h / 2.0, (R + 1.0) / 256.0)
     report("band: distance field", 0.0)
@@ -656,8 +648,7 @@ def band_tets(
             vertices=int(len(v)),
             closure_radius=R,
         )
-    vi = norm.inverse(v)
-    return vi, orient_tets(vi, t)
+    return v, t
 
 
 # ---------------------------------------------------------------------------------------

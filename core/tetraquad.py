@@ -23,6 +23,8 @@ from numpy.typing import ArrayLike, NDArray
 from . import quadric as _q
 from .errors import TetraQuadError
 
+#: The 6 edges of a tetrahedron as pairs of local corner indices.
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: Relative volume below which a tetrahedron counts as degenerate (× diagonal³).
 ZERO_VOLUME_TOLERANCE = 1e-12
 #: Relative asymmetry |Q − Qᵀ| / max|Q| above which a quadric is rejected.

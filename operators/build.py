@@ -8,7 +8,7 @@ is.  A point cloud (a mesh without faces) uses its vertices and the POINT
 ``tetraquad_build`` settings.
 
 In the UI the heavy stages (pytetwild holds the GIL, so a thread would freeze Blender)
-run in a child Python process (``python -m tetraquads.core.build`` with the parent's
+run in a child Python process (``python -m tetraquads.core.job`` with the parent's
 ``sys.path``) that runs the package's bpy-free build job and exchanges ``.npz`` files in
 a temporary folder.  A modal timer polls it and mirrors its progress into
 ``WindowManager.tetraquad_progress`` / ``tetraquad_progress_text``; Esc kills it and
@@ -42,10 +42,8 @@ ADDON_PACKAGE = __package__.rpartition(".")[0]
 #: named by its id, ``tetraquads``, whatever a link behind it is called)
 PACKAGE_ROOT = Path(__file__).parents[1]
 #: the module the child process runs (``python -m``): the bpy-free build job
-CHILD_MODULE = "tetraquads.core.build"
+CHILD_MODULE = "tetraquads.core.job"
 NORMAL_ATTRIBUTE = "tq_normal"
-#: which entry of the core's residual dict is "the residual" (rms |C| ÷ diagonal first)
-RESIDUAL_KEYS = ("rms_value_rel", "rms_value", "rms")
 TIMER_SECONDS = 0.1
 
 #: the child process: load the package by path under a private name, run the core's job
@@ -126,23 +124,21 @@ def _point_normals(attributes: Any, n: int) -> NDArray[np.float64] | None:
 
 
 def build_settings(obj: bpy.types.Object) -> dict[str, Any]:
-    """The object's build settings as the core's keyword arguments (method lower-case)."""
+    """The object's build settings, with the method in the core's lower case: the
+    ``build_settings`` stored in the result's metadata and the source of its parameters."""
     settings = getattr(obj, "tetraquad_build", None)
     if settings is None:
         return {}
     values = settings.as_dict()
-    values["method"] = str(values.get("method", "LOCAL")).lower()
+    values["method"] = values["method"].lower()
     return values
 
 
 def build_params(settings: dict[str, Any]):
-    """``core.build.BuildParams`` from the settings (unknown keys are ignored)."""
-    from dataclasses import fields
+    """``core.build.BuildParams`` from the settings (flat names)."""
+    from ..core.params import BuildParams
 
-    from ..core.build import BuildParams
-
-    names = {f.name for f in fields(BuildParams)}
-    return BuildParams(**{k: v for k, v in settings.items() if k in names})
+    return BuildParams.from_dict(settings)
 
 
 # ---------------------------------------------------------------------------------------
@@ -151,54 +147,16 @@ def build_params(settings: dict[str, Any]):
 
 def result_metadata(result: Any, source_name: str, settings: dict[str, Any]) -> dict[str, Any]:
     """Metadata stored on the TetraQuad object: the core's, plus the source object, the
-    build settings, the residual (a number) and the build seconds."""
+    build settings, the residual (a number: rms |C| ÷ diagonal, its details beside it)
+    and the build seconds (core.build.BuildSummary)."""
+    summary = result.summary
     meta = dict(result.tetraquad.metadata or {})
     meta[storage.SOURCE_KEY] = source_name
     meta["build_settings"] = settings
-    details = getattr(result, "residual", None)
-    if isinstance(details, dict):
-        meta["residual_details"] = details
-    residual = _residual_value(details)
-    if residual is not None:
-        meta["residual"] = residual
-    else:
-        meta.pop("residual", None)
-    seconds = _seconds(result)
-    if seconds is not None:
-        meta["build_seconds"] = seconds
+    meta["residual_details"] = dict(result.residual)
+    meta["residual"] = summary.residual
+    meta["build_seconds"] = summary.seconds
     return meta
-
-
-def _residual_value(residual: Any) -> float | None:
-    if isinstance(residual, dict):
-        for key in RESIDUAL_KEYS:
-            if isinstance(residual.get(key), (int, float)):
-                return float(residual[key])
-        return None
-    if isinstance(residual, (int, float, np.floating)):
-        return float(residual)
-    return None
-
-
-def _seconds(result: Any) -> float | None:
-    seconds = getattr(result, "seconds", None)
-    if isinstance(seconds, (int, float)):
-        return float(seconds)
-    timings = getattr(result, "timings", None)
-    if isinstance(timings, dict) and timings:
-        return float(sum(v for v in timings.values() if isinstance(v, (int, float))))
-    return None
-
-
-def summary(tq: Any, meta: dict[str, Any]) -> str:
-    residual = meta.get("residual")
-    seconds = meta.get("build_seconds")
-    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
-    if isinstance(residual, (int, float)):
-        parts.append(f"residual {residual:.3g}")
-    if isinstance(seconds, (int, float)):
-        parts.append(f"{seconds:.1f} s")
-    return ", ".join(parts)
 
 
 def create_result_object(
@@ -274,15 +232,15 @@ class BuildJob:
     """One build in a child process: input written, process started, output read back."""
 
     def __init__(self, geometry: SourceGeometry, settings: dict[str, Any]) -> None:
-        from ..core import build as core_build
+        from ..core import job
 
-        self._core = core_build
+        self._job = job
         self.folder = Path(tempfile.mkdtemp(prefix="build_", dir=_jobs_folder()))
         self.input = self.folder / "input.npz"
         self.output = self.folder / "output.npz"
         self.log = self.folder / "progress.log"
         self.errors = self.folder / "stderr.log"
-        core_build.write_job(self.input, geometry.vertices, geometry.faces, geometry.normals, build_params(settings))
+        job.write_job(self.input, geometry.vertices, geometry.faces, geometry.normals, build_params(settings))
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(_child_path())
         env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - 1)))
@@ -305,7 +263,7 @@ class BuildJob:
         except OSError:
             return None
         for line in reversed(lines):
-            parsed = self._core.parse_progress_line(line)
+            parsed = self._job.parse_progress_line(line)
             if parsed is not None:
                 return parsed
         return None
@@ -318,7 +276,7 @@ class BuildJob:
         when it failed."""
         code = self.process.poll()
         if code == 0 and self.output.is_file():
-            return self._core.read_job_result(self.output)
+            return self._job.read_job_result(self.output)
         raise TetraQuadError(self._failure_message(code))
 
     def _failure_message(self, code: int | None) -> str:
@@ -389,7 +347,6 @@ class _BuildBase:
     def execute(self, context: bpy.types.Context) -> set[str]:
         from ..core import build as core_build
 
-        t0 = time.perf_counter()
         try:
             source, settings = self._source_and_settings(context)
             geometry = read_source(context, source)
@@ -403,8 +360,6 @@ class _BuildBase:
                 result = core_build.build_from_points(geometry.vertices, geometry.normals, params, progress=progress)
             else:
                 result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
-            if _seconds(result) is None:
-                result.seconds = time.perf_counter() - t0
             message = self._store(context, source, result, settings)
         except TetraQuadError as exc:
             self.report({"ERROR"}, " ".join(str(exc).split()))
@@ -421,7 +376,7 @@ class _BuildBase:
         return {"FINISHED"}
 
     def _report_result(self, message: str, result: Any) -> None:
-        for warning in getattr(result, "warnings", None) or ():
+        for warning in result.warnings:
             self.report({"WARNING"}, " ".join(str(warning).split()))
         self.report({"INFO"}, message)
 
@@ -438,7 +393,6 @@ class _BuildBase:
         except TetraQuadError as exc:
             self.report({"ERROR"}, " ".join(str(exc).split()))
             return {"CANCELLED"}
-        self._t0 = time.perf_counter()
         set_progress(context, 0.0, "starting")
         wm = context.window_manager
         self._timer = wm.event_timer_add(TIMER_SECONDS, window=context.window)
@@ -460,8 +414,6 @@ class _BuildBase:
             return {"PASS_THROUGH"}
         try:
             result = job.result()
-            if _seconds(result) is None:
-                result.seconds = time.perf_counter() - self._t0
             source = bpy.data.objects.get(self._source_name)
             message = self._store(context, source, result, self._settings)
         except TetraQuadError as exc:
@@ -514,7 +466,7 @@ class TETRAQUAD_OT_build(_BuildBase, bpy.types.Operator):
         name = f"{self._source_name_of(source)}_TetraQuad"
         meta = result_metadata(result, self._source_name_of(source), settings)
         obj = create_result_object(context, source, result.tetraquad, meta, name)
-        return f"Built '{obj.name}': {summary(result.tetraquad, meta)}"
+        return f"Built '{obj.name}': {result.summary}"
 
     def _source_name_of(self, source) -> str:
         return source.name if source is not None else getattr(self, "_source_name", "TetraQuad")
@@ -565,7 +517,7 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
         source_name = source.name if source is not None else storage.source_object_name(target)
         meta = result_metadata(result, source_name, settings)
         replace_tetraquad(target, result.tetraquad, meta)
-        return f"Rebuilt '{target.name}': {summary(result.tetraquad, meta)}"
+        return f"Rebuilt '{target.name}': {result.summary}"
 
 
 CLASSES = (TETRAQUAD_OT_build, TETRAQUAD_OT_rebuild)

@@ -6,7 +6,11 @@ normal Q(p)[0:3,:]·p̂, root finding = bisection then Newton on the chord cubic
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty
 
+from ..shaders.settings import DisplaySettings
 from ._redraw import tag_view3d_redraw
+
+#: the one set of display defaults (shaders/settings.py)
+_DEFAULT = DisplaySettings()
 
 
 class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
@@ -17,7 +21,7 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
         size=4,
         min=0.0,
         max=1.0,
-        default=(0.8, 0.76, 0.7, 1.0),
+        default=_DEFAULT.color,
         update=tag_view3d_redraw,
     )
     shading: EnumProperty(
@@ -28,7 +32,7 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
             ("NORMAL", "Normal", "Show the surface normal as colour"),
             ("FIELD", "Field", "Colour by the field along the ray (debugging)"),
         ),
-        default="PHONG",
+        default=_DEFAULT.shading,
         update=tag_view3d_redraw,
     )
     normal_mode: EnumProperty(
@@ -38,13 +42,13 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
             ("GRADIENT", "Exact Gradient", "Exact gradient of the field C, smooth across tets"),
             ("BLENDED", "Blended Quadrics", "Gradient of the barycentrically blended quadric, as in the original method"),
         ),
-        default="GRADIENT",
+        default=_DEFAULT.normal_mode,
         update=tag_view3d_redraw,
     )
     show_wireframe: BoolProperty(
         name="Wireframe",
         description="Draw the tetrahedra edges over the surface",
-        default=False,
+        default=_DEFAULT.show_wireframe,
         update=tag_view3d_redraw,
     )
     wire_color: FloatVectorProperty(
@@ -54,13 +58,13 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
         size=4,
         min=0.0,
         max=1.0,
-        default=(0.1, 0.1, 0.1, 0.6),
+        default=_DEFAULT.wire_color,
         update=tag_view3d_redraw,
     )
     newton_iterations: IntProperty(
         name="Newton Steps",
         description="Newton iterations refining the root of the chord cubic",
-        default=4,
+        default=_DEFAULT.newton_iterations,
         min=0,
         max=16,
         update=tag_view3d_redraw,
@@ -68,7 +72,7 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
     bisection_iterations: IntProperty(
         name="Bisection Steps",
         description="Bisection steps bracketing the first sign change along the ray",
-        default=8,
+        default=_DEFAULT.bisection_iterations,
         min=1,
         max=32,
         update=tag_view3d_redraw,

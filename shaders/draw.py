@@ -41,9 +41,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.camera import inverse, ray_direction_matrix
 from . import program
+from .settings import SHADINGS, DisplaySettings
 from .gpu_data import GPUTetraQuad, upload
 
-SHADINGS = ("PHONG", "NORMAL", "FIELD")
 #: Draw tetrahedra roughly front to back (early depth rejection in the root pass).
 FRONT_TO_BACK = True
 #: Root-test pass with early depth, full solve only for the nearest tet with a root
@@ -58,7 +58,6 @@ BACKFACE_CULLING = True
 #: Root pass over the tetrahedra's own faces with the Bernstein form
 #: (program.root_shader); False: over the seed's projected triangles.
 FACE_ROOT = True
-NORMAL_MODES = ("GRADIENT", "BLENDED")
 #: On a software rasteriser (llvmpipe: vertex work and triangle setup on the calling
 #: thread, rasterisation on worker threads), the root pass of at least
 #: SPLIT_ROOT_MIN_TETS tets is drawn in ROOT_PASS_PARTS parts with a flush between them,
@@ -67,37 +66,6 @@ NORMAL_MODES = ("GRADIENT", "BLENDED")
 #: GPUs get one draw (a framebuffer switch would break their render pass).
 ROOT_PASS_PARTS = 2
 SPLIT_ROOT_MIN_TETS = 10_000
-
-
-@dataclass
-class DisplaySettings:
-    """How one TetraQuad is drawn (mirrors ``Object.tetraquad_display``)."""
-
-    color: tuple[float, float, float, float] = (0.8, 0.76, 0.7, 1.0)
-    shading: str = "PHONG"  # 'PHONG' | 'NORMAL' | 'FIELD'
-    normal_mode: str = "GRADIENT"  # 'GRADIENT' (exact ∇C) | 'BLENDED' (seed's 2Q(p)[0:3,:]p̂)
-    show_wireframe: bool = False
-    wire_color: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.6)
-    newton_iterations: int = 4
-    bisection_iterations: int = 8
-
-    _FIELDS = ("color", "shading", "normal_mode", "show_wireframe", "wire_color", "newton_iterations", "bisection_iterations")
-
-    @classmethod
-    def from_object(cls, obj: Any) -> "DisplaySettings":
-        """Read ``obj.tetraquad_display``; defaults for whatever is missing."""
-        props = getattr(obj, "tetraquad_display", None)
-        s = cls()
-        if props is None:
-            return s
-        for name in cls._FIELDS:
-            value = getattr(props, name, None)
-            if value is None:
-                continue
-            if name in ("color", "wire_color"):
-                value = tuple(float(x) for x in value)
-            setattr(s, name, value)
-        return s
 
 
 Item = tuple  # (GPUTetraQuad, model_matrix 4×4, DisplaySettings)

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from ..core.errors import TetraQuadError
 from ..core.quadric import pack
-from ..core.tetraquad import inverse_edges
+from ..core.tetraquad import TET_EDGES, inverse_edges
 from ..core.quadric import transform as quadric_transform
 from ..core.projection import (
     FacingAway, RayStarts, bernstein_range, covering_hull, first_entries_positive, gradient_hull_of, packed_bernstein,
@@ -279,8 +279,7 @@ class GPUTetraQuad:
             from gpu_extras.batch import batch_for_shader
 
             verts, local = self._edges_src
-            pairs = np.concatenate([local[:, [a, b]] for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))])
-            pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+            pairs = np.unique(np.sort(local[:, TET_EDGES].reshape(-1, 2), axis=1), axis=0)
             self._edges = batch_for_shader(
                 shader, "LINES", {"pos": verts.astype(np.float32)}, indices=pairs.astype(np.int32)
             )

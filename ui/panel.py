@@ -15,6 +15,7 @@ import bpy
 
 from .. import storage
 from ..properties import BUILD_FIELDS
+from ..shaders.settings import DISPLAY_FIELDS
 
 #: (operator idname, button text, icon)
 BUTTONS = (
@@ -24,15 +25,6 @@ BUTTONS = (
     ("tetraquad.render_screenshot", "Render Screenshot", "RENDER_STILL"),
 )
 
-DISPLAY_FIELDS = (
-    "color",
-    "shading",
-    "normal_mode",
-    "show_wireframe",
-    "wire_color",
-    "newton_iterations",
-    "bisection_iterations",
-)
 
 
 class Button(NamedTuple):

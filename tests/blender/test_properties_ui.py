@@ -58,6 +58,24 @@ def test_display_properties():
     assert (bisect.default, bisect.hard_min, bisect.hard_max) == (8, 1, 32)
 
 
+def test_display_properties_are_the_draws_settings():
+    """One list of display settings: the property group has DisplaySettings' fields, in
+    its order, with its defaults and its enum values."""
+    from tetraquads.shaders.settings import DISPLAY_FIELDS, NORMAL_MODES, SHADINGS, DisplaySettings
+
+    group = rna(bpy.types.Object, "tetraquad_display").fixed_type
+    names = [p.identifier for p in group.properties if p.identifier not in ("rna_type", "name")]
+    assert tuple(names) == DISPLAY_FIELDS
+    default = DisplaySettings()
+    for name in DISPLAY_FIELDS:
+        prop = group.properties[name]
+        value = tuple(prop.default_array) if getattr(prop, "is_array", False) else prop.default
+        expected = getattr(default, name)
+        assert value == pytest.approx(expected) if isinstance(expected, tuple) else value == expected, name
+    assert tuple(i.identifier for i in group.properties["shading"].enum_items) == SHADINGS
+    assert tuple(i.identifier for i in group.properties["normal_mode"].enum_items) == NORMAL_MODES
+
+
 def test_display_values_clamp_and_redraw_callback_runs():
     obj = sphere_object()
     d = obj.tetraquad_display
@@ -76,14 +94,14 @@ def test_build_properties_defaults():
     obj = bpy.data.objects.new("Holder", None)
     b = obj.tetraquad_build
     # the panel's defaults are the core's (batch.py builds with the same ones)
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     core = BuildParams()
-    assert b.resolution == pytest.approx(core.resolution)
-    assert b.samples == core.samples == 100_000
-    assert b.method == core.method.upper()
-    assert b.gradient_weight == pytest.approx(core.gradient_weight)
-    assert b.refinement_steps == core.refinement_steps
+    assert b.resolution == pytest.approx(core.tets.resolution)
+    assert b.samples == core.sampling.samples == 100_000
+    assert b.method == core.fit.method.upper()
+    assert b.gradient_weight == pytest.approx(core.fit.gradient_weight)
+    assert b.refinement_steps == core.fit.refinement_steps
     assert {i.identifier for i in rna(b, "method").enum_items} == {"LOCAL", "GLOBAL"}
     assert set(b.as_dict()) == set(BUILD)
     assert set(properties.BUILD_FIELDS) == set(BUILD)

@@ -196,10 +196,11 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
     unprojection cancels, the resolve lost 11-16 of ~39k pixels here.)"""
     import trimesh
 
-    from tetraquads.core.build import BuildParams, build_from_mesh
+    from tetraquads.core.build import build_from_mesh
+    from tetraquads.core.params import BuildParams
 
     mesh = trimesh.creation.torus(major_radius=1.0, minor_radius=0.42, major_sections=96, minor_sections=48)
-    tq = build_from_mesh(mesh.vertices, mesh.faces, BuildParams(samples=20_000, resolution=0.06, seed=0)).tetraquad
+    tq = build_from_mesh(mesh.vertices, mesh.faces, BuildParams.from_dict(dict(samples=20_000, resolution=0.06, seed=0))).tetraquad
     W, H = 256, 192
     V, P = camera.frame_bounds(*tq.bounds(), W / H, margin=0.3)
     _, depth = draw_module.render_tetraquad(tq, V, P, W, H)

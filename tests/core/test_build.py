@@ -10,6 +10,7 @@ import trimesh
 
 from tetraquads.core import build as B
 from tetraquads.core import io as tio
+from tetraquads.core import job as J
 from tetraquads.core.errors import BuildError
 
 #: small and coarse: each build takes about a second
@@ -30,7 +31,7 @@ def sphere_build():
     center, radius = (120.0, -40.0, 7.5), 25.0
     v, f = icosphere(center, radius)
     stages = []
-    result = B.build_from_mesh(v, f, B.BuildParams(**FAST), progress=lambda s, x: stages.append((s, x)))
+    result = B.build_from_mesh(v, f, B.BuildParams.from_dict(FAST), progress=lambda s, x: stages.append((s, x)))
     return center, radius, result, stages
 
 
@@ -89,7 +90,7 @@ def test_tiny_and_huge_units_give_the_same_relative_result():
     v, f = icosphere(subdivisions=3)
     out = []
     for scale in (1e-4, 1e4):
-        r = B.build_from_mesh(v * scale, f, B.BuildParams(**FAST))
+        r = B.build_from_mesh(v * scale, f, B.BuildParams.from_dict(FAST))
         assert 1.0 < r.tetraquad.bounds()[1].max() / scale < 2.0
         out.append(r.residual["rms_value_rel"])
         # C is in the input's units: at the centre it is about −radius
@@ -106,13 +107,13 @@ def test_point_cloud_without_normals_estimates_them_with_a_warning():
     d = rng.normal(size=(5000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     pts = np.array([1.0, 2.0, 3.0]) + 2.0 * d
-    r = B.build_from_points(pts, None, B.BuildParams(**FAST))
+    r = B.build_from_points(pts, None, B.BuildParams.from_dict(FAST))
     assert any("estimated" in w for w in r.warnings)
     assert r.tetraquad.metadata["warnings"] == r.warnings
     on = np.array([1.0, 2.0, 3.0]) + 2.0 * d[:200]
     assert np.nanmax(np.abs(r.tetraquad.field(on))) < 0.01 * 2.0
     # with the true normals: no warning, and the local method works too
-    r2 = B.build_from_points(pts, d, B.BuildParams(method="local", **FAST))
+    r2 = B.build_from_points(pts, d, B.BuildParams.from_dict(dict(method="local", **FAST)))
     assert r2.warnings == []
     assert np.abs(r2.tetraquad.field(on)).max() < 0.02 * 2.0
 
@@ -123,7 +124,7 @@ def test_torus_two_components_and_open_mesh():
     s = trimesh.creation.icosphere(subdivisions=3)
     s.apply_translation([3.0, 0, 0])
     both = trimesh.util.concatenate([t, s])
-    r = B.build_from_mesh(both.vertices, both.faces, B.BuildParams(**FAST))
+    r = B.build_from_mesh(both.vertices, both.faces, B.BuildParams.from_dict(FAST))
     tq = r.tetraquad
     assert tq.field(np.array([[3.0, 0, 0]]))[0] < 0 or np.isnan(tq.field(np.array([[3.0, 0, 0]]))[0])
     assert tq.field(np.array([[1.0, 0, 0]]))[0] < 0  # inside the tube
@@ -131,7 +132,7 @@ def test_torus_two_components_and_open_mesh():
     # open: a sphere with its top cap removed
     v, f = icosphere(subdivisions=3)
     keep = v[f].mean(axis=1)[:, 2] < 0.8
-    r = B.build_from_mesh(v, f[keep], B.BuildParams(**FAST))
+    r = B.build_from_mesh(v, f[keep], B.BuildParams.from_dict(FAST))
     assert r.tetraquad.n_tets > 0 and r.residual["rms_value_rel"] < 2e-3
 
 
@@ -142,13 +143,13 @@ def test_torus_two_components_and_open_mesh():
 def test_job_round_trip(tmp_path, capsys):
     v, f = icosphere(subdivisions=3)
     job, out = tmp_path / "in.npz", tmp_path / "out.npz"
-    B.write_job(job, v, f, None, B.BuildParams(**FAST))
-    assert B.main([str(job), str(out)]) == 0
+    J.write_job(job, v, f, None, B.BuildParams.from_dict(FAST))
+    assert J.main([str(job), str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    progress = [B.parse_progress_line(ln) for ln in lines]
+    progress = [J.parse_progress_line(ln) for ln in lines]
     progress = [p for p in progress if p is not None]
     assert progress and progress[-1] == (1.0, "finish")
-    res = B.read_job_result(out)
+    res = J.read_job_result(out)
     # what came back is what was built: the stored residual is that of the stored field
     from tetraquads.core.fit import fit_residual
 
@@ -166,20 +167,20 @@ def test_job_failure_exits_2_with_one_line_and_no_output(tmp_path, capsys):
     v, f = icosphere(subdivisions=2)
     v[:, 2] = 0.0  # flat
     job, out = tmp_path / "in.npz", tmp_path / "out.npz"
-    B.write_job(job, v, f, None, B.BuildParams(**FAST))
-    assert B.main([str(job), str(out)]) == 2
+    J.write_job(job, v, f, None, B.BuildParams.from_dict(FAST))
+    assert J.main([str(job), str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: ") and "flat" in err[-1]
     assert not out.exists()
-    assert B.main([str(tmp_path / "missing.npz"), str(out)]) == 2
+    assert J.main([str(tmp_path / "missing.npz"), str(out)]) == 2
     assert "cannot read the build job" in capsys.readouterr().err
-    assert B.main([]) == 2
+    assert J.main([]) == 2
 
 
 def test_parse_progress_line():
-    assert B.parse_progress_line(B.format_progress_line("fit", 0.25)) == (0.25, "fit")
-    assert B.parse_progress_line("warning: something") is None
-    assert B.parse_progress_line("PROGRESS x fit") is None
+    assert J.parse_progress_line(J.format_progress_line("fit", 0.25)) == (0.25, "fit")
+    assert J.parse_progress_line("warning: something") is None
+    assert J.parse_progress_line("PROGRESS x fit") is None
 
 
 # ---------------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ def _one_line(exc) -> str:
 
 def test_bad_meshes():
     v, f = icosphere(subdivisions=2)
-    p = B.BuildParams(**FAST)
+    p = B.BuildParams.from_dict(FAST)
     cases = [
         ((np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)), "empty"),
         ((v, None), "no faces"),
@@ -213,7 +214,7 @@ def test_bad_meshes():
 def test_over_the_tet_budget_names_the_budget():
     v, f = icosphere(subdivisions=2)
     with pytest.raises(BuildError) as exc:
-        B.build_from_mesh(v, f, B.BuildParams(samples=2000, resolution=0.01, max_tets=5000))
+        B.build_from_mesh(v, f, B.BuildParams.from_dict(dict(samples=2000, resolution=0.01, max_tets=5000)))
     assert "5,000" in _one_line(exc) and "budget" in str(exc.value)
 
 
@@ -221,16 +222,16 @@ def test_bad_point_clouds_and_parameters():
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(200, 3))
     with pytest.raises(BuildError) as exc:
-        B.build_from_points(pts[:5], None, B.BuildParams(**FAST))
+        B.build_from_points(pts[:5], None, B.BuildParams.from_dict(FAST))
     assert "at least" in _one_line(exc)
     with pytest.raises(BuildError) as exc:
-        B.build_from_points(pts * [1, 1, 0], None, B.BuildParams(**FAST))
+        B.build_from_points(pts * [1, 1, 0], None, B.BuildParams.from_dict(FAST))
     assert "flat" in _one_line(exc)
     with pytest.raises(BuildError) as exc:
-        B.build_from_points(pts, np.zeros_like(pts), B.BuildParams(**FAST))
+        B.build_from_points(pts, np.zeros_like(pts), B.BuildParams.from_dict(FAST))
     assert "zero vectors" in _one_line(exc)
     with pytest.raises(BuildError) as exc:
-        B.build_from_points(pts, pts[:10], B.BuildParams(**FAST))
+        B.build_from_points(pts, pts[:10], B.BuildParams.from_dict(FAST))
     assert "shape" in _one_line(exc)
     for change, message in [
         (dict(method="poisson"), "fit method"),
@@ -241,7 +242,7 @@ def test_bad_point_clouds_and_parameters():
         (dict(band=-1.0), "band"),
     ]:
         with pytest.raises(BuildError) as exc:
-            B.build_from_points(pts, None, B.BuildParams(**{**FAST, **change}))
+            B.build_from_points(pts, None, B.BuildParams.from_dict({**FAST, **change}))
         assert message in _one_line(exc)
     with pytest.raises(BuildError, match="unknown build parameters: colour"):
         B.BuildParams.from_dict({"colour": 1})

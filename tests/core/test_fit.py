@@ -9,6 +9,7 @@ from scipy.spatial import cKDTree
 from tetraquads.core import fit as F
 from tetraquads.core import quadric as Qm
 from tetraquads.core.errors import BuildError
+from tetraquads.core.sampling import Samples
 from tetraquads.core.tetraquad import TetraQuad, tet_grid
 
 #: parameters under which an exactly representable field must be recovered exactly:
@@ -106,7 +107,6 @@ def test_normal_equations_equal_those_of_the_stacked_rows(extra):
     p, nrm = sphere_samples(3000, radius=0.5, seed=3)
     v, t = band(p, n=8)
     params = dataclasses.replace(F.FitParams(), distance_weight=0.3, **extra)
-    v, t, p, nrm = F._check_inputs(v, t, p, nrm)
     h = F.vertex_scales(v, F.tet_edges(t), len(v))
     s = F._locate(v, t, p, nrm)
     _, dist, near = F._plane_prior(v, h, p, nrm, params.distance_neighbours)
@@ -132,7 +132,7 @@ def test_sphere_is_recovered_to_machine_precision(method):
     p, n = sphere_samples(3000, center, radius)
     v, t = band(p)
     Qs = Qm.sphere(center, radius)
-    res = F.fit(v, t, p, n, F.FitParams(method=method, **EXACT))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method=method, **EXACT))
     # every vertex the samples determine carries the sphere's quadric (a local fit needs
     # a dozen samples in the star to pin all 10 coefficients down well)
     seen = samples_per_vertex(v, t, p) >= (12 if method == "local" else 1)
@@ -153,7 +153,7 @@ def test_local_fit_uses_each_vertex_star_only():
     p2, n2 = sphere_samples(2000, (0.5, 0, 0), 0.25, seed=2)
     p, n = np.concatenate([p1, p2]), np.concatenate([n1, n2])
     v, t = band(p, n=16)
-    Q = F.fit_local(v, t, p, n, F.FitParams(method="local", **EXACT))
+    Q = F.fit_local(v, t, Samples.of(p, n), F.FitParams(method="local", **EXACT))
     seen = samples_per_vertex(v, t, p) >= 12
     left = v[:, 0] < 0
     assert np.abs(Q[seen & left] - Qm.sphere((-0.5, 0, 0), 0.3)).max() < 1e-7
@@ -163,7 +163,7 @@ def test_local_fit_uses_each_vertex_star_only():
 def test_default_parameters_stay_close_on_the_sphere():
     p, n = sphere_samples(3000)
     v, t = band(p)
-    tq = TetraQuad(v, t, F.fit_global(v, t, p, n))
+    tq = TetraQuad(v, t, F.fit_global(v, t, Samples.of(p, n)))
     r = F.fit_residual(tq, p, n)
     assert r["rms_value"] < 1e-3 * 0.6
     assert r["rms_normal_error"] < 0.02
@@ -183,7 +183,7 @@ def test_ellipsoid_zero_set_is_close():
     n = p / radii**2
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     v, t = band(p, n=14)
-    res = F.fit(v, t, p, n, F.FitParams(method="global"))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method="global"))
     tq = TetraQuad(res.vertices, res.tets, res.quadrics)
     verts, faces = extract_zero_set(tq, subdivisions=2)
     assert len(faces) > 100
@@ -203,7 +203,7 @@ def test_torus_within_stated_error(method, mean_tol, max_tol):
 
     p, n = torus_samples(8000)
     v, t = band(p, n=14)
-    res = F.fit(v, t, p, n, F.FitParams(method=method))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method=method))
     tq = TetraQuad(res.vertices, res.tets, res.quadrics)
     verts, faces = extract_zero_set(tq, subdivisions=2)
     diag = np.linalg.norm([1.7, 1.7, 0.5])
@@ -225,7 +225,7 @@ def test_no_spurious_sheets_away_from_the_data():
 
     p, n = torus_samples(6000, seed=4)
     v, t = band(p, n=14, width=2.5)
-    res = F.fit(v, t, p, n, F.FitParams(method="global"))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method="global"))
     tq = TetraQuad(res.vertices, res.tets, res.quadrics)
     verts, faces = extract_zero_set(tq, subdivisions=2)
     cell = 2.0 / 14
@@ -243,7 +243,7 @@ def test_refinement_reduces_the_residual():
     """A torus on a too-coarse band: each round of refinement lowers the residual."""
     p, n = torus_samples(6000, seed=5)
     v, t = band(p, n=8)
-    res = F.fit(v, t, p, n, F.FitParams(method="global", refinement_steps=2, refine_fraction=0.3, refine_threshold=0.0))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method="global", refinement_steps=2, refine_fraction=0.3, refine_threshold=0.0))
     h = res.history
     assert len(h) == 3
     assert h[1]["tets"] > h[0]["tets"] and h[2]["tets"] > h[1]["tets"]
@@ -261,7 +261,7 @@ def test_reported_residual_matches_the_fitted_tetraquad(method):
     """The residual the fit reports (from its rows) equals fit_residual on the result."""
     p, n = torus_samples(4000, seed=2)
     v, t = band(p, n=10)
-    res = F.fit(v, t, p, n, F.FitParams(method=method))
+    res = F.fit(v, t, Samples.of(p, n), F.FitParams(method=method))
     direct = F.fit_residual(TetraQuad(res.vertices, res.tets, res.quadrics), p, n)
     assert direct["outside_samples"] == res.residual["outside_samples"] == 0
     for key in ("rms_value", "max_value", "rms_value_rel", "rms_normal_error", "mean_gradient_norm"):
@@ -300,7 +300,7 @@ def test_bad_parameters_are_refused_in_one_line(change, message):
     p, n = sphere_samples(200)
     v, t = band(p)
     with pytest.raises(BuildError, match=message) as exc:
-        F.fit(v, t, p, n, F.FitParams(**change))
+        F.fit(v, t, Samples.of(p, n), F.FitParams(**change))
     assert "\n" not in str(exc.value)
 
 
@@ -308,12 +308,12 @@ def test_bad_samples_are_refused():
     p, n = sphere_samples(200)
     v, t = band(p)
     with pytest.raises(BuildError, match="no surface samples"):
-        F.fit(v, t, np.zeros((0, 3)), np.zeros((0, 3)))
+        F.fit(v, t, Samples.of(np.zeros((0, 3)), np.zeros((0, 3))))
     with pytest.raises(BuildError, match="199 normals for 200 samples"):
-        F.fit(v, t, p, n[:-1])
+        F.fit(v, t, Samples.of(p, n[:-1]))
     bad = p.copy()
     bad[3, 1] = np.nan
     with pytest.raises(BuildError, match="NaN or infinite"):
-        F.fit(v, t, bad, n)
+        F.fit(v, t, Samples.of(bad, n))
     with pytest.raises(BuildError, match="no surface sample lies inside the band"):
-        F.fit(v, t, p + 10.0, n)
+        F.fit(v, t, Samples.of(p + 10.0, n))

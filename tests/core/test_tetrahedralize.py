@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from tetraquads.core import tetrahedralize as T
 from tetraquads.core.errors import BuildError
-from tetraquads.core.sampling import sample_surface
+from tetraquads.core.sampling import Samples, sample_surface
 from tetraquads.core.tetraquad import TetraQuad, tet_grid, tet_volumes
 
 
@@ -148,7 +148,7 @@ def test_red_refine_is_conforming_with_eight_children(grid):
 def sphere_band():
     p, n = _sphere_samples(20_000, radius=1.0, center=(0.3, -0.2, 0.1))
     info: dict = {}
-    v, t = T.band_tets(p, n, resolution=0.08, info=info)
+    v, t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.08, band=1.5), info=info)
     return p, n, v, t, info
 
 
@@ -194,8 +194,8 @@ def test_band_closes_holes_in_the_input():
     rng = np.random.default_rng(2)
     cone = np.array([0.0, 0.0, 1.0]) + 0.15 * rng.normal(size=(80, 3))
     cone /= np.linalg.norm(cone, axis=1, keepdims=True)
-    open_v, open_t = T.band_tets(p, n, resolution=0.05, band=1.0, close=0.0)
-    closed_v, closed_t = T.band_tets(p, n, resolution=0.05, band=1.0, close=0.2)
+    open_v, open_t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.05, band=1.0, close=0.0))
+    closed_v, closed_t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.05, band=1.0, close=0.2))
     # without closing, rays leave through the hole; with it every ray hits the band
     assert not _rays_blocked(open_v, open_t, np.zeros(3), cone, 2.0).all()
     assert _rays_blocked(closed_v, closed_t, np.zeros(3), cone, 2.0).all()
@@ -211,7 +211,7 @@ def test_band_on_an_open_sheet_and_several_components():
     a, _ = _sphere_samples(6000, radius=1.0, center=(4.0, 0.0, 0.0), seed=3)
     b, _ = _sphere_samples(6000, radius=1.2, center=(4.0, 3.5, 1.0), seed=4)
     pts = np.vstack([sheet, a, b])
-    v, t = T.band_tets(pts, None, resolution=0.03)
+    v, t = T.band_tets(Samples.of(pts), T.BandParams(resolution=0.03, band=1.5))
     ids, lam = T.locate_samples(v, t, pts[::5])
     assert (ids >= 0).all()
     assert np.mean(lam > 1e-9) > 0.999
@@ -223,7 +223,7 @@ def test_band_on_an_open_sheet_and_several_components():
 def test_band_works_in_tiny_and_huge_units(unit, offset):
     p, n = _sphere_samples(8000, seed=5)
     q = p * unit + offset
-    v, t = T.band_tets(q, n, resolution=0.1)
+    v, t = T.band_tets(Samples.of(q, n), T.BandParams(resolution=0.1, band=1.5))
     assert (tet_volumes(v, t) > 0).all()
     # results are in the input's own coordinates: around the unit sphere, out to the
     # band's outer layer (measured 1.88-2.09 units over runs: pytetwild's mesh of the
@@ -237,11 +237,11 @@ def test_band_works_in_tiny_and_huge_units(unit, offset):
 
 def test_budget_is_checked_before_meshing_with_a_clear_message():
     p, n = _sphere_samples(5000, seed=6)
-    estimate = T.estimate_band_tets(p, resolution=0.01)
+    estimate = T.estimate_band_tets(p, T.BandParams(resolution=0.01, band=1.5))
     assert estimate > 100_000
     stages: list[str] = []
     with pytest.raises(BuildError) as err:
-        T.band_tets(p, n, resolution=0.01, max_tets=100_000, progress=lambda s, f=0.0: stages.append(s))
+        T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.01, band=1.5, max_tets=100_000), progress=lambda s, f=0.0: stages.append(s))
     assert not any("pytetwild" in s for s in stages), stages  # refused before meshing
     msg = str(err.value)
     assert "budget of 100,000" in msg and "tets" in msg and "\n" not in msg
@@ -251,7 +251,7 @@ def test_budget_is_checked_before_meshing_with_a_clear_message():
 def test_progress_reports_stages_in_order():
     p, n = _sphere_samples(4000, seed=7)
     calls: list[tuple[str, float]] = []
-    T.band_tets(p, n, resolution=0.1, progress=lambda s, f=0.0: calls.append((s, f)))
+    T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.1, band=1.5), progress=lambda s, f=0.0: calls.append((s, f)))
     fractions = [f for _, f in calls]
     assert all(0.0 <= f <= 1.0 for f in fractions)
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
@@ -288,5 +288,7 @@ def test_estimate_is_the_right_order_of_magnitude(sphere_band):
 )
 def test_band_refuses_bad_input_in_one_line(kwargs, words):
     with pytest.raises(BuildError) as err:
-        T.band_tets(**kwargs)
+        kwargs = dict(kwargs)
+        samples = Samples.of(kwargs.pop("points"), kwargs.pop("normals", None))
+        T.band_tets(samples, T.BandParams(band=1.5, **kwargs))
     assert words in str(err.value) and "\n" not in str(err.value)
