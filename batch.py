@@ -268,15 +268,14 @@ def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, 
     return (rgba, depth, view, projection)."""
     _blender()
     _ensure_gpu()
-    from tetraquads.operators.screenshot import write_png
-    from tetraquads.shaders import draw
+    from tetraquads.shaders import offscreen
 
     if camera is None:
         view, projection = auto_framing(*tq.bounds(), width / height, up)
     else:
         view, projection = camera
-    rgba, depth = draw.render_tetraquad(tq, view, projection, width, height)
-    write_png(path, rgba)
+    rgba, depth = offscreen.render_tetraquad(tq, view, projection, width, height)
+    offscreen.write_png(path, rgba)
     return rgba, depth, view, projection
 
 
@@ -361,15 +360,15 @@ def cmd_render(args: argparse.Namespace) -> int:
         else:
             objects = _blend_tetraquads(source)
             _ensure_gpu()
-            from tetraquads.operators import screenshot
+            from tetraquads.shaders import offscreen
 
             if camera is None:
-                view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, args.up)
+                view, projection = auto_framing(*offscreen.world_bounds(objects), width / height, args.up)
             else:
                 view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
-            rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
-            screenshot.write_png(image_path, rgba)
+            rgba, depth = offscreen.render_objects(objects, view, projection, width, height)
+            offscreen.write_png(image_path, rgba)
         if depth_path is not None:
             with open(depth_path, "wb") as fh:
                 np.savez(

@@ -319,6 +319,7 @@ def main(argv=None) -> None:
     from tetraquads.core.projection import may_contain_surface
     from tetraquads.shaders import draw as D
     from tetraquads.shaders.gpu_data import upload
+    from tetraquads.shaders.offscreen import OffscreenTarget
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     ensure_gpu()
@@ -370,7 +371,7 @@ def main(argv=None) -> None:
             settings = D.DisplaySettings()
             row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{data.bytes_per_tet:>7.1f}{up_ms:>10.0f}"
             for size in args.sizes:
-                target = D.OffscreenTarget(*size)
+                target = OffscreenTarget(*size)
                 V0, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
                 view, proj = [V0], [P]
 
@@ -412,7 +413,7 @@ def main(argv=None) -> None:
             print(row, flush=True)
             if args.passes:
                 for size in args.sizes:
-                    target = D.OffscreenTarget(*size)
+                    target = OffscreenTarget(*size)
                     V, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
                     med = pass_times(target.framebuffer, size, args.frames,
                                      lambda: D.draw([(data, np.eye(4), settings)], V, P, size, to_framebuffer_space=False))

@@ -1,17 +1,15 @@
 """``bpy.ops.tetraquad.render_screenshot``: an offscreen picture of the scene's TetraQuads.
 
 The TetraQuads are ray cast offscreen by the same draw function as the viewport
-(``shaders.draw.render_offscreen``) from the scene camera — view = camera.matrix_world⁻¹,
-projection = ``camera.calc_matrix_camera`` — or from an automatic framing of their
-bounds (``core.camera.frame_bounds``) when there is none.  The background is transparent.
+(``shaders.offscreen.render_objects``) from the scene camera — view =
+camera.matrix_world⁻¹, projection = ``camera.calc_matrix_camera`` — or from an automatic
+framing of their bounds (``shaders.offscreen.frame_objects``) when there is none.  The
+background is transparent.
 
 With *composite scene* the rest of the scene is rendered by Workbench from the same
 camera (colour) and rasterised offscreen into a depth buffer with the same matrices
-(depth); a TetraQuad pixel is kept where its window depth is in front of the scene's,
-and composited "over" the Workbench image.
-
-The helpers (``frame_objects``, ``camera_matrices``, ``render_objects``, ``write_png``)
-are also used by ``batch.py render``.
+(``shaders.offscreen.scene_depth``); a TetraQuad pixel is kept where its window depth
+is in front of the scene's, and composited "over" the Workbench image.
 """
 
 from __future__ import annotations
@@ -19,7 +17,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import bpy
 import numpy as np
@@ -27,16 +25,9 @@ from bpy.props import BoolProperty, IntProperty, StringProperty
 from numpy.typing import NDArray
 
 from .. import storage
-from ..core.camera import frame_bounds
 from ..core.errors import TetraQuadError
 from ..properties.screenshot import BLEND_RELATIVE_PATH
-
-#: object types whose evaluated mesh takes part in the composite's depth buffer
-SCENE_GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "META", "FONT"}
-
-
-# ---------------------------------------------------------------------------------------
-# helpers shared with batch.py
+from ..shaders.offscreen import composite_over, frame_objects, read_png, render_objects, scene_depth, write_png
 
 
 def tetraquad_objects(context: bpy.types.Context, visible_only: bool = True) -> list[bpy.types.Object]:
@@ -45,25 +36,6 @@ def tetraquad_objects(context: bpy.types.Context, visible_only: bool = True) -> 
     if visible_only:
         objects = [o for o in objects if o.visible_get(view_layer=context.view_layer)]
     return objects
-
-
-def world_bounds(objects: Iterable[bpy.types.Object]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Axis-aligned world bounds of the objects' local bounding boxes."""
-    corners = []
-    for obj in objects:
-        box = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)  # (8, 3) local
-        M = np.array(obj.matrix_world, dtype=np.float64)
-        corners.append(box @ M[:3, :3].T + M[:3, 3])
-    if not corners:
-        raise TetraQuadError("no TetraQuad objects to frame")
-    pts = np.concatenate(corners)
-    return pts.min(axis=0), pts.max(axis=0)
-
-
-def frame_objects(objects: Sequence[bpy.types.Object], aspect: float) -> tuple[NDArray, NDArray]:
-    """(view, projection) of the automatic framing of the objects (core.camera.frame_bounds)."""
-    lo, hi = world_bounds(objects)
-    return frame_bounds(lo, hi, aspect=aspect)
 
 
 def camera_matrices(
@@ -82,145 +54,8 @@ def camera_matrices(
     return view, projection
 
 
-def render_objects(
-    objects: Sequence[bpy.types.Object], view: NDArray, projection: NDArray, width: int, height: int
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Ray cast the TetraQuad objects (each with its world matrix and display settings)
-    offscreen; returns (rgba (H,W,4), window depth (H,W)), row 0 = top.  The uploads are
-    the viewport's (shaders/viewport.cached_data: made once, kept while the data is
-    unchanged), except for objects in edit mode, uploaded for this image only."""
-    from ..shaders import draw, viewport
-    from ..shaders.gpu_init import ensure_gpu
-
-    ensure_gpu()
-    uploads = []
-    try:
-        items = []
-        for obj in objects:
-            if obj.data.is_editmode:  # the cache holds the data from before edit mode
-                gpu_tq = draw.upload(storage.object_to_tetraquad(obj))
-                uploads.append(gpu_tq)
-            else:
-                gpu_tq = viewport.cached_data(obj, raise_errors=True)
-            if gpu_tq is None:
-                raise TetraQuadError(f"'{obj.name}' holds no TetraQuad")
-            items.append(_draw_item(draw, gpu_tq, obj))
-        return draw.render_offscreen(items, view, projection, width, height)
-    finally:
-        for gpu_tq in uploads:
-            gpu_tq.free()
-
-
-def _draw_item(draw, gpu_tq, obj: bpy.types.Object):
-    return (gpu_tq, np.array(obj.matrix_world, dtype=np.float64), draw.DisplaySettings.from_object(obj))
-
-
-def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
-    """Write an (H, W, 4) float image (row 0 = top, values in [0, 1]) as an 8-bit RGBA PNG."""
-    rgba = np.clip(np.asarray(rgba, dtype=np.float32), 0.0, 1.0)
-    height, width = rgba.shape[:2]
-    image = bpy.data.images.new("tetraquad_screenshot", width=width, height=height, alpha=True, float_buffer=False)
-    try:
-        image.alpha_mode = "STRAIGHT"
-        image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).ravel())
-        image.filepath_raw = str(path)
-        image.file_format = "PNG"
-        image.save()
-    finally:
-        bpy.data.images.remove(image)
-
-
-def read_png(path: str | os.PathLike) -> NDArray[np.float32]:
-    """(H, W, 4) float32 pixels of an image file, row 0 = top."""
-    image = bpy.data.images.load(str(path), check_existing=False)
-    try:
-        width, height = image.size
-        channels = image.channels
-        px = np.empty(width * height * channels, dtype=np.float32)
-        image.pixels.foreach_get(px)
-    finally:
-        bpy.data.images.remove(image)
-    px = px.reshape(height, width, channels)[::-1]
-    if channels == 3:
-        px = np.concatenate([px, np.ones_like(px[..., :1])], axis=-1)
-    return np.ascontiguousarray(px)
-
-
 # ---------------------------------------------------------------------------------------
 # the rest of the scene (composite)
-
-
-def scene_depth(
-    context: bpy.types.Context,
-    exclude: Iterable[bpy.types.Object],
-    view: NDArray,
-    projection: NDArray,
-    width: int,
-    height: int,
-) -> NDArray[np.float32]:
-    """Window depth (H, W), row 0 = top, of the visible renderable objects other than
-    ``exclude``, rasterised offscreen with the same matrices as the TetraQuads."""
-    import gpu
-    from gpu_extras.batch import batch_for_shader
-
-    skip = {o.name for o in exclude}
-    depsgraph = context.evaluated_depsgraph_get()
-    triangles = []
-    for obj in context.scene.objects:
-        if obj.name in skip or obj.type not in SCENE_GEOMETRY_TYPES or obj.hide_render:
-            continue
-        if not obj.visible_get(view_layer=context.view_layer):
-            continue
-        ob_eval = obj.evaluated_get(depsgraph)
-        try:
-            mesh = ob_eval.to_mesh()
-        except RuntimeError:
-            continue
-        try:
-            if mesh is None or len(mesh.polygons) == 0:
-                continue
-            mesh.calc_loop_triangles()
-            co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
-            mesh.vertices.foreach_get("co", co)
-            tri = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
-            mesh.loop_triangles.foreach_get("vertices", tri)
-            M = np.array(ob_eval.matrix_world, dtype=np.float64)
-            world = co.reshape(-1, 3).astype(np.float64) @ M[:3, :3].T + M[:3, 3]
-            triangles.append(world[tri].astype(np.float32))
-        finally:
-            ob_eval.to_mesh_clear()
-    depth = np.ones((height, width), dtype=np.float32)
-    if not triangles:
-        return depth
-    positions = np.concatenate(triangles)
-    shader = gpu.shader.from_builtin("UNIFORM_COLOR")
-    batch = batch_for_shader(shader, "TRIS", {"pos": positions})
-    offscreen = gpu.types.GPUOffScreen(width, height)
-    try:
-        with offscreen.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-            gpu.state.depth_test_set("LESS_EQUAL")
-            gpu.state.depth_mask_set(True)
-            gpu.state.face_culling_set("NONE")
-            with gpu.matrix.push_pop(), gpu.matrix.push_pop_projection():
-                gpu.matrix.load_matrix(_mathutils_matrix(view))
-                gpu.matrix.load_projection_matrix(_mathutils_matrix(projection))
-                shader.uniform_float("color", (1.0, 1.0, 1.0, 1.0))
-                batch.draw(shader)
-            buf = fb.read_depth(0, 0, width, height)
-            depth = np.array(buf.to_list(), dtype=np.float32).reshape(height, width)[::-1]
-            gpu.state.depth_test_set("NONE")
-            gpu.state.depth_mask_set(False)
-    finally:
-        offscreen.free()
-    return np.ascontiguousarray(depth)
-
-
-def _mathutils_matrix(a: NDArray):
-    from mathutils import Matrix
-
-    return Matrix(np.asarray(a, dtype=np.float64).tolist())
 
 
 def workbench_image(
@@ -275,23 +110,8 @@ def workbench_image(
         os.rmdir(tmpdir)
 
 
-def composite_over(
-    tq_rgba: NDArray, tq_depth: NDArray, scene_rgba: NDArray, depth_of_scene: NDArray
-) -> NDArray[np.float32]:
-    """TetraQuad pixels in front of the scene (window depth test), alpha-composited over
-    the scene image; elsewhere the scene image."""
-    tq_rgba = np.asarray(tq_rgba, dtype=np.float32)
-    scene_rgba = np.asarray(scene_rgba, dtype=np.float32)
-    front = (np.asarray(tq_depth) < 1.0) & (np.asarray(tq_depth) <= np.asarray(depth_of_scene))
-    a = np.where(front, tq_rgba[..., 3], 0.0)[..., None]
-    out_a = a + scene_rgba[..., 3:4] * (1.0 - a)
-    premult = tq_rgba[..., :3] * a + scene_rgba[..., :3] * scene_rgba[..., 3:4] * (1.0 - a)
-    rgb = np.divide(premult, out_a, out=np.zeros_like(premult), where=out_a > 1e-8)
-    return np.concatenate([rgb, out_a], axis=-1).astype(np.float32)
-
-
 def _temporary_camera(context: bpy.types.Context, view: NDArray, projection: NDArray) -> bpy.types.Object:
-    """A perspective camera object equivalent to (view, projection) of frame_bounds."""
+    """A perspective camera object equivalent to (view, projection) of frame_objects."""
     from mathutils import Matrix
 
     P = np.asarray(projection, dtype=np.float64)

@@ -3,8 +3,7 @@
 ``draw(items, view, projection, viewport_size)`` ray casts each item (its GPU data, its
 model matrix, its display settings) into the currently bound framebuffer, depth-tested
 (LESS_EQUAL) and writing depth, so TetraQuads and ordinary geometry occlude each other.
-``render_offscreen`` wraps it in a float colour + DEPTH_COMPONENT32F framebuffer and reads
-back straight-alpha RGBA and window depth (row 0 = top, like core.camera's images).
+Offscreen pictures wrap it (shaders/offscreen.py).
 
 Cost model on Mesa llvmpipe (measured, bench/render.py): llvmpipe runs the straight-line
 code of the fragment shader for every fragment it shades — a discard or an if skips
@@ -42,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.camera import inverse, ray_direction_matrix
 from . import program
 from .settings import SHADINGS, DisplaySettings
-from .gpu_data import GPUTetraQuad, upload
+from .gpu_data import GPUTetraQuad
 
 #: Draw tetrahedra roughly front to back (early depth rejection in the root pass).
 FRONT_TO_BACK = True
@@ -453,81 +452,3 @@ def _draw_wireframe(wire, P: NDArray, to_fb: bool) -> None:
             shader.bind()
             shader.uniform_float("color", tuple(settings.wire_color))
             batch.draw(shader)
-
-
-# ---------------------------------------------------------------------------------------
-# offscreen
-
-
-def _read(fb, width: int, height: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    color = fb.read_color(0, 0, width, height, 4, 0, "FLOAT")
-    color.dimensions = width * height * 4
-    rgba = np.array(color, dtype=np.float32).reshape(height, width, 4)[::-1]
-    depth = fb.read_depth(0, 0, width, height)
-    depth.dimensions = width * height
-    z = np.array(depth, dtype=np.float32).reshape(height, width)[::-1]
-    return np.ascontiguousarray(rgba), np.ascontiguousarray(z)
-
-
-class OffscreenTarget:
-    """A float RGBA + DEPTH_COMPONENT32F framebuffer of a given size (reusable)."""
-
-    def __init__(self, width: int, height: int) -> None:
-        import gpu
-
-        self.width, self.height = int(width), int(height)
-        self.color = gpu.types.GPUTexture((self.width, self.height), format="RGBA32F")
-        self.depth = gpu.types.GPUTexture((self.width, self.height), format="DEPTH_COMPONENT32F")
-        self.framebuffer = gpu.types.GPUFrameBuffer(depth_slot=self.depth, color_slots=(self.color,))
-
-    def read(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        with self.framebuffer.bind():
-            return _read(self.framebuffer, self.width, self.height)
-
-
-def render_offscreen(
-    items: Iterable[Item],
-    view: ArrayLike,
-    projection: ArrayLike,
-    width: int,
-    height: int,
-    *,
-    before=None,
-    _debug: bool = False,
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Render items offscreen → (rgba (H,W,4) float32 straight alpha on a transparent
-    background, depth (H,W) float32 window depth, 1.0 where empty), row 0 = top.
-
-    ``before(view, projection)``, when given, draws other geometry first (depth-tested
-    against it).  Initialises the GPU in background mode.
-    """
-    import gpu
-
-    from .gpu_init import ensure_gpu
-
-    ensure_gpu()
-    target = OffscreenTarget(width, height)
-    fb = target.framebuffer
-    with fb.bind():
-        gpu.state.viewport_set(0, 0, target.width, target.height)
-        fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-        if before is not None:
-            before(view, projection)
-        draw(items, view, projection, (target.width, target.height), to_framebuffer_space=False, _debug=_debug)
-        return _read(fb, target.width, target.height)
-
-
-def render_tetraquad(
-    tq, view: ArrayLike, projection: ArrayLike, width: int, height: int,
-    settings: DisplaySettings | None = None, model_matrix: ArrayLike | None = None,
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Upload one TetraQuad and render it offscreen (see :func:`render_offscreen`)."""
-    from .gpu_init import ensure_gpu
-
-    ensure_gpu()
-    data = upload(tq)
-    try:
-        M = np.eye(4) if model_matrix is None else model_matrix
-        return render_offscreen([(data, M, settings or DisplaySettings())], view, projection, width, height)
-    finally:
-        data.free()

@@ -26,7 +26,7 @@ from tetraquads.core import quadric
 from tetraquads.core.camera import frame_bounds, look_at, perspective, pixel_rays, save_camera, window_depth
 from tetraquads.core.io import load_npz, save_npz
 from tetraquads.core.tetraquad import constant_tetraquad
-from tetraquads.operators.screenshot import read_png
+from tetraquads.shaders.offscreen import read_png
 
 ROOT = Path(__file__).resolve().parents[2]
 BATCH = ROOT / "batch.py"

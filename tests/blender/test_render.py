@@ -11,6 +11,7 @@ from tetraquads.core import projection as pr
 from tetraquads.core import quadric as q
 from tetraquads.core.raycast import raycast
 from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
+from tetraquads.shaders import offscreen
 
 pytestmark = pytest.mark.gpu
 
@@ -54,7 +55,7 @@ def test_sphere_quadric_on_jittered_grid(draw_module):
     centre, radius = (0.1, -0.05, 0.0), 0.7
     tq = constant_tetraquad(q.sphere(centre, radius), n=6, jitter=0.2)
     V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.8)
-    rgba, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    rgba, depth = offscreen.render_tetraquad(tq, V, P, SIZE, SIZE)
     assert rgba.shape == (SIZE, SIZE, 4) and depth.shape == (SIZE, SIZE)
     assert rgba.dtype == np.float32 and depth.dtype == np.float32
     hit, zd = sphere_depth(V, P, SIZE, SIZE, centre, radius)
@@ -73,7 +74,7 @@ def test_small_object_far_from_the_origin(draw_module):
     centre, radius = np.array([50.0, -30.0, 20.0]), 0.1
     tq = constant_tetraquad(q.sphere(centre, radius), centre - 0.15, centre + 0.15, n=5, jitter=0.2)
     V, P = camera.frame_bounds(*tq.bounds(), 1.0, margin=0.8)
-    _, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    _, depth = offscreen.render_tetraquad(tq, V, P, SIZE, SIZE)
     hit, zd = sphere_depth(V, P, SIZE, SIZE, centre, radius)
     assert int(((depth < 1) != hit).sum()) <= 2  # at most silhouette rounding
     assert_matches(depth, hit, zd, "far sphere")
@@ -114,7 +115,7 @@ CAMERAS = {
 @pytest.mark.parametrize("name", list(CAMERAS))
 def test_general_quadrics_against_reference(draw_module, general_tq, name):
     V, P = CAMERAS[name]()
-    _, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE)
+    _, depth = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE)
     ref = raycast(general_tq, V, P, SIZE, SIZE)
     assert_matches(depth, ref.hit, ref.depth, name)
 
@@ -135,7 +136,7 @@ def test_model_matrix_and_non_square_image(draw_module, general_tq):
     from tetraquads.shaders.gpu_data import upload
 
     data = upload(general_tq)
-    _, depth = draw_module.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, 90, 60)
+    _, depth = offscreen.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, 90, 60)
     ref = raycast(general_tq, V, P, 90, 60, model_matrix=M)
     assert depth.shape == (60, 90)
     assert_matches(depth, ref.hit, ref.depth, "model matrix")
@@ -155,7 +156,7 @@ def test_mirrored_transforms(draw_module, general_tq, mirror):
         P = flip @ P
     assert draw_module.mirrored(P @ V @ M, V @ M, True) == (mirror != "both")
     data = upload(general_tq)
-    _, depth = draw_module.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, SIZE, SIZE)
+    _, depth = offscreen.render_offscreen([(data, M, draw_module.DisplaySettings())], V, P, SIZE, SIZE)
     ref = raycast(general_tq, V, P, SIZE, SIZE, model_matrix=M)
     assert_matches(depth, ref.hit, ref.depth, f"mirrored {mirror}")
 
@@ -174,7 +175,7 @@ def test_empty_root_pass_draws_nothing(draw_module, general_tq):
     MVP = P @ V
     params = draw_module._pack_params(V, MVP, draw_module.DisplaySettings(), (0, 0, SIZE, SIZE), False, True)
     ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
-    target = draw_module.OffscreenTarget(SIZE, SIZE)
+    target = offscreen.OffscreenTarget(SIZE, SIZE)
     counts = {}
     for count in (0, data.n_drawn):
         with target.framebuffer.bind():
@@ -203,7 +204,7 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
     tq = build_from_mesh(mesh.vertices, mesh.faces, BuildParams.from_dict(dict(samples=20_000, resolution=0.06, seed=0))).tetraquad
     W, H = 256, 192
     V, P = camera.frame_bounds(*tq.bounds(), W / H, margin=0.3)
-    _, depth = draw_module.render_tetraquad(tq, V, P, W, H)
+    _, depth = offscreen.render_tetraquad(tq, V, P, W, H)
     ref = raycast(tq, V, P, W, H)
     lost = int((ref.hit & ~(depth < 1.0)).sum())
     extra = int((~ref.hit & (depth < 1.0)).sum())
@@ -216,7 +217,7 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
 def test_normals_match_reference(draw_module, general_tq, mode):
     V, P = CAMERAS["front"]()
     s = draw_module.DisplaySettings(shading="NORMAL", normal_mode=mode)
-    rgba, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    rgba, depth = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     ref = raycast(general_tq, V, P, SIZE, SIZE)
     n_ref = ref.normal_exact if mode == "GRADIENT" else ref.normal_blended
     both = (depth < 1) & ref.hit
@@ -231,8 +232,8 @@ def test_normals_match_reference(draw_module, general_tq, mode):
 
 def test_exact_and_blended_normals_differ(draw_module, general_tq):
     V, P = CAMERAS["front"]()
-    a, _ = draw_module.render_tetraquad(general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL"))
-    b, _ = draw_module.render_tetraquad(
+    a, _ = offscreen.render_tetraquad(general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL"))
+    b, _ = offscreen.render_tetraquad(
         general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL", normal_mode="BLENDED")
     )
     assert np.abs(a - b).max() > 1e-3
@@ -242,7 +243,7 @@ def test_phong_is_brighter_facing_the_light(draw_module):
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.7), n=5, jitter=0.1)
     V = camera.look_at((0, -3, 0), (0, 0, 0))
     P = camera.perspective(np.radians(40), 1.0, 1.0, 5.0)
-    rgba, depth = draw_module.render_tetraquad(tq, V, P, 64, 64, settings=draw_module.DisplaySettings(color=(0.5, 0.5, 0.5, 1)))
+    rgba, depth = offscreen.render_tetraquad(tq, V, P, 64, 64, settings=draw_module.DisplaySettings(color=(0.5, 0.5, 0.5, 1)))
     centre, rim = rgba[32, 32, 0], rgba[32, 32 + 13, 0]
     assert depth[32, 45] < 1 and centre > rim > 0.05
 
@@ -266,7 +267,7 @@ def test_gpu_classification_matches_cpu(draw_module, rng):
         pr.classify(clip * (1 + 1e-4 * rng.normal(size=clip.shape))).case == cpu
     )
     data = upload(tq, cull=False)
-    rgba, _ = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
+    rgba, _ = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
     covered = rgba[..., 3] > 0
     case_gpu = np.rint(rgba[..., 0]).astype(int)[covered]
     tet_gpu = data.uploaded_ids[np.rint(rgba[..., 1]).astype(int)[covered]]  # upload id → tet index
@@ -319,7 +320,7 @@ def test_draw_depth_tests_against_a_cube_drawn_first(draw_module):
 
     settings = draw_module.DisplaySettings(color=(1.0, 0.0, 0.0, 1.0))
     data = upload(tq)
-    rgba, depth = draw_module.render_offscreen([(data, Matrix.Identity(4), settings)], V, P, SIZE, SIZE, before=before)
+    rgba, depth = offscreen.render_offscreen([(data, Matrix.Identity(4), settings)], V, P, SIZE, SIZE, before=before)
     assert gpu.state.depth_test_get() == "NONE"  # state restored
 
     hit_s, z_s = sphere_depth(Vn, Pn, SIZE, SIZE, centre, radius)
@@ -346,9 +347,9 @@ def test_draw_depth_tests_against_a_cube_drawn_first(draw_module):
 def test_wireframe_overlay_draws_edges(draw_module):
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=4, jitter=0.1)
     V, P = camera.frame_bounds(*tq.bounds(), 1.0)
-    plain, _ = draw_module.render_tetraquad(tq, V, P, 64, 64)
+    plain, _ = offscreen.render_tetraquad(tq, V, P, 64, 64)
     s = draw_module.DisplaySettings(show_wireframe=True, wire_color=(0.0, 1.0, 0.0, 1.0))
-    wired, _ = draw_module.render_tetraquad(tq, V, P, 64, 64, settings=s)
+    wired, _ = offscreen.render_tetraquad(tq, V, P, 64, 64, settings=s)
     green = (wired[..., 1] > 0.9) & (wired[..., 0] < 0.2)
     assert green.sum() > 30 and not ((plain[..., 1] > 0.9) & (plain[..., 0] < 0.2)).any()
 
@@ -454,7 +455,7 @@ def edge_on_tqs():
 def test_edge_on_tets_leave_no_holes(draw_module, edge_on_tqs, name, shape):
     tq = edge_on_tqs[shape]
     V, P = EDGE_ON_CAMERAS[name]()
-    _, depth = draw_module.render_tetraquad(tq, V, P, SIZE, SIZE)
+    _, depth = offscreen.render_tetraquad(tq, V, P, SIZE, SIZE)
     assert_no_holes(depth, raycast(tq, V, P, SIZE, SIZE), f"{name}/{shape}")
 
 
@@ -467,9 +468,9 @@ def test_early_depth_matches_the_single_pass(draw_module, general_tq, name, monk
     V, P = CAMERAS[name]()
     s = draw_module.DisplaySettings(shading="NORMAL")
     monkeypatch.setattr(draw_module, "EARLY_DEPTH", False)
-    rgba_1, depth_1 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    rgba_1, depth_1 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     monkeypatch.setattr(draw_module, "EARLY_DEPTH", True)
-    rgba_2, depth_2 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    rgba_2, depth_2 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     hit_1, hit_2 = depth_1 < 1, depth_2 < 1
     assert hit_1.sum() > 0.05 * hit_1.size
     assert (hit_1 != hit_2).sum() <= 2, f"{name}: {(hit_1 != hit_2).sum()} pixels differ"
@@ -484,7 +485,7 @@ def test_root_test_over_the_seed_triangles(draw_module, general_tq, name, monkey
     benchmark's --seed-root) finds the same first hits as the CPU reference."""
     monkeypatch.setattr(draw_module, "FACE_ROOT", False)
     V, P = CAMERAS[name]()
-    _, depth = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE)
+    _, depth = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE)
     ref = raycast(general_tq, V, P, SIZE, SIZE)
     assert_matches(depth, ref.hit, ref.depth, f"seed root {name}")
 
@@ -504,7 +505,7 @@ def test_root_pass_in_parts_draws_the_same(draw_module, general_tq, monkeypatch)
     monkeypatch.setattr(draw_module, "_flush", lambda: (calls.append(1), flush()))
 
     def render():
-        target = draw_module.OffscreenTarget(70, 60)
+        target = offscreen.OffscreenTarget(70, 60)
         with target.framebuffer.bind():
             target.framebuffer.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
             gpu.state.viewport_set(9, 4, 48, 48)
@@ -531,9 +532,9 @@ def test_draw_into_a_viewport_offset(draw_module, general_tq):
     from tetraquads.shaders.gpu_data import upload
 
     V, P = CAMERAS["front"]()
-    _, ref = draw_module.render_tetraquad(general_tq, V, P, 48, 48)
+    _, ref = offscreen.render_tetraquad(general_tq, V, P, 48, 48)
     data = upload(general_tq)
-    target = draw_module.OffscreenTarget(80, 70)
+    target = offscreen.OffscreenTarget(80, 70)
     with target.framebuffer.bind():
         target.framebuffer.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
         gpu.state.viewport_set(20, 6, 48, 48)
@@ -560,9 +561,9 @@ def test_backface_culling_changes_nothing(draw_module, general_tq, name, monkeyp
     V, P = CAMERAS[name]()
     s = draw_module.DisplaySettings(shading="NORMAL")
     monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
-    rgba_1, depth_1 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    rgba_1, depth_1 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
-    rgba_2, depth_2 = draw_module.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
+    rgba_2, depth_2 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
     np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
     ref = raycast(general_tq, V, P, SIZE, SIZE)
@@ -598,11 +599,11 @@ def test_backface_culling_is_guarded(draw_module):
     V, P = camera.frame_bounds(*neg.bounds(), 1.0, margin=0.8)
     data = upload(neg)
     assert not data.cull_ok
-    _, depth = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
+    _, depth = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
     ref = raycast(neg, V, P, 64, 64)
     assert_matches(depth, ref.hit, ref.depth, "guarded")
     data.cull_ok = True  # forced: the culling is live in the root pass
-    _, forced = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
+    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
     both = (forced < 1) & ref.hit
     assert both.sum() > 0.9 * ref.hit.sum()
     assert (forced[both] - ref.depth[both] > 1e-3).mean() > 0.05  # behind the true first hits
@@ -620,9 +621,9 @@ def _sphere_band():
 def _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=SIZE):
     s = draw_module.DisplaySettings(shading="NORMAL")
     monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
-    _, depth_1 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
+    _, depth_1 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
     monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
-    _, depth_2 = draw_module.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
+    _, depth_2 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
     return depth_1, depth_2
 
 
@@ -666,7 +667,7 @@ def test_backface_culling_refused_where_rays_start_inside(draw_module, monkeypat
     ref = raycast(band, V, P, SIZE, SIZE)
     assert_matches(depth_2, ref.hit, ref.depth, "eye inside")
     monkeypatch.setattr(data, "culling_sound_from", lambda corners: True)
-    _, forced = draw_module.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE)
+    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE)
     assert ((forced < 1) != ref.hit).mean() > 0.05 or (np.abs(forced - ref.depth)[(forced < 1) & ref.hit] > 1e-3).mean() > 0.05
 
 
@@ -753,5 +754,5 @@ def test_roots_on_shared_faces_leave_no_holes(draw_module, shape, name):
     V = camera.look_at(FACE_CAMERAS[name], (0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0))
     P = camera.perspective(np.radians(45), 1.0, 0.5, 20.0)
     size = 96
-    _, depth = draw_module.render_tetraquad(tq, V, P, size, size)
+    _, depth = offscreen.render_tetraquad(tq, V, P, size, size)
     assert_no_holes(depth, raycast(tq, V, P, size, size), f"{shape}/{name}")

@@ -28,7 +28,7 @@ def sphere_tq():
 
 
 def render_view(V, P, items):
-    from tetraquads.shaders.draw import render_offscreen
+    from tetraquads.shaders.offscreen import render_offscreen
 
     return render_offscreen(items, V, P, SIZE, SIZE)
 
@@ -200,9 +200,9 @@ def test_undo_checks_the_data_load_and_unregister_free_everything(gpu_ready, sph
     assert viewport._cache == {}
     storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
     items = viewport.visible_items(bpy.context)
-    from tetraquads.shaders import draw, program
+    from tetraquads.shaders import draw, offscreen, program
 
-    draw.render_offscreen(items, np.eye(4), camera.perspective(0.8, 1.0, 0.1, 10.0), 16, 16)
+    offscreen.render_offscreen(items, np.eye(4), camera.perspective(0.8, 1.0, 0.1, 10.0), 16, 16)
     assert draw._hit_targets and program._cache  # render targets and programs cached
     viewport.unregister()
     try:
@@ -215,7 +215,7 @@ def test_undo_checks_the_data_load_and_unregister_free_everything(gpu_ready, sph
 
 
 def test_display_settings_from_object(sphere_tq):
-    from tetraquads.shaders.draw import DisplaySettings
+    from tetraquads.shaders.settings import DisplaySettings
 
     obj = storage.create_tetraquad_object(bpy.context.scene, sphere_tq, "T")
     obj.tetraquad_display.shading = "NORMAL"

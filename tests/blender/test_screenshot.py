@@ -17,7 +17,8 @@ from tetraquads import storage
 from tetraquads.core import quadric
 from tetraquads.core.camera import frame_bounds, look_at, pixel_rays, window_depth
 from tetraquads.core.tetraquad import constant_tetraquad
-from tetraquads.operators.screenshot import camera_matrices, read_png, scene_depth
+from tetraquads.operators.screenshot import camera_matrices
+from tetraquads.shaders.offscreen import read_png, scene_depth
 
 pytestmark = pytest.mark.gpu
 
