@@ -8,23 +8,21 @@ bunny's nearest surface points on a tet grid; skipped when ../shared/data is abs
 times the shared draw function offscreen at each size (N for N², or WxH such as
 1920x1080 for a GPU run at full HD) against drawing a triangle mesh of
 the same surface (its extracted zero set, core.extract) with Blender's builtin
-SMOOTH_COLOR shader, in the same process (``--single-pass``: also the one-pass ray caster
-that writes gl_FragDepth, shaders/draw.EARLY_DEPTH = False; ``--seed-root``: also the root
-pass over the seed's projected triangles, shaders/draw.FACE_ROOT = False; ``--floor``:
-also the early-depth scheme with its math taken out, a lower bound of its frame, see
-:func:`floor_programs`; ``--bounds``: also the frame without its root pass, the budget of
-any root test, :func:`root_pass_skipped`, and with a free root test,
-:func:`free_root_programs`; ``--inside F``: also a camera flown into the object's box).  Frames of
-the variants are taken in turns; each time is the median over the frames and each ratio
-the median of the per-round ratios to the mesh.  A frame is clear + draw + a one-pixel
-read back (which waits for the GPU).  Prints a table with the ratio and the GPU bytes per
-tetrahedron (over all tets; only tets that may hold the surface are uploaded).
+SMOOTH_COLOR shader, in the same process.  Variants go through the draw's explicit
+options (shaders/draw.DrawOptions): ``--floor`` times the frame with its math taken out,
+a lower bound of its frame (:func:`floor_options`); ``--bounds`` the frame without its
+root pass, the budget of any root test (:func:`no_root_options`), and with a free root
+test (:func:`free_root_options`); ``--passes`` each pass; ``--inside F`` a camera flown
+into the object's box.  Frames of the variants are taken in turns; each time is the
+median over the frames and each ratio the median of the per-round ratios to the mesh.
+A frame is clear + draw + a one-pixel read back (which waits for the GPU).  Prints a
+table with the ratio and the GPU bytes per tetrahedron (over all tets; only tets that
+may hold the surface are uploaded).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import statistics
 import sys
@@ -87,7 +85,7 @@ def triangle_batch(tq, keep):
     return shader, batch, len(faces)
 
 
-#: Stand-in bodies for the fragment stages (see :func:`stand_in_programs`): the root
+#: Stand-in bodies for the fragment stages (see :func:`stand_in_options`): the root
 #: pass writes the id of every fragment it shades (no chord, no root test, no discard, so
 #: the first layer of faces wins the depth test and hides the rest); the resolve only
 #: reads that id.  Both still read every input, so nothing is compiled away before them.
@@ -99,93 +97,46 @@ TRIVIAL_RESOLVE = ("tetra_frag.glsl",
                    "  frag_color = vec4(params.color.rgb + 1e-9 * (m + mvp[0][0]), 0.5);\n")
 
 
-def stand_in_programs(*bodies: tuple[str, str]):
-    """The root and resolve programs of the early-depth scheme (shaders/draw.py) with the
-    ``main`` of the named fragment stages replaced by the given bodies (``TRIVIAL_*``);
-    vertex stages, passes, targets and the composite are the real ones.  Returns a
-    switch (for :func:`with_variant`) that swaps them in (True) or back (False)."""
+def stand_in_options(root: tuple[str, str] | None = None, resolve: tuple[str, str] | None = None):
+    """DrawOptions with the ``main`` of the root and/or resolve fragment stages replaced by
+    the given bodies (``TRIVIAL_*``), built with the product's resources
+    (program.make_root_shader, program.make_resolve_shader); vertex stages, passes,
+    targets and the composite are the real ones."""
     from tetraquads.shaders import program
+    from tetraquads.shaders.draw import DrawOptions
 
-    def trivial_main(source: str, body: str) -> str:
+    def stand_in(name: str, body: str) -> str:
+        source = program.sources(*program.FRAGMENT_LIBRARY, name)
         return source[: source.index("void main()")] + "void main()\n{\n" + body + "}\n"
 
-    replaced = dict(bodies)
-    keys = (("root", False), ("resolve", "PHONG", True))
-    for k in keys:
-        program._cache.pop(k, None)
-    source = program.glsl_source
-    program.glsl_source = lambda name: trivial_main(source(name), replaced[name]) if name in replaced else source(name)
-    try:
-        stand_in = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
-    finally:
-        program.glsl_source = source
-        for k in keys:
-            program._cache.pop(k, None)
-    real = {keys[0]: program.root_shader(), keys[1]: program.resolve_shader("PHONG", True)}
-
-    def use(on: bool) -> None:
-        program._cache.update(stand_in if on else real)
-
-    return use
+    return DrawOptions(
+        root_shader=program.make_root_shader(stand_in(*root)) if root else None,
+        resolve_shader=program.make_resolve_shader(stand_in(*resolve), "PHONG", True) if resolve else None,
+    )
 
 
-def floor_programs():
-    """The scheme with its math taken out (trivial root and resolve stages), a lower bound
+def floor_options():
+    """The frame with its math taken out (trivial root and resolve stages), a lower bound
     of its frame on this rasteriser (``--floor``)."""
-    return stand_in_programs(TRIVIAL_ROOT, TRIVIAL_RESOLVE)
+    return stand_in_options(TRIVIAL_ROOT, TRIVIAL_RESOLVE)
 
 
-def free_root_programs():
-    """The scheme with a root test that costs nothing but its inputs (trivial root stage,
+def free_root_options():
+    """The frame with a root test that costs nothing but its inputs (trivial root stage,
     real resolve): what the frame would take if the chord test were free (``--bounds``).
     The first layer of faces then wins, so the image loses the pixels whose first tet
     holds no root on their ray; the resolve still solves every pixel."""
-    return stand_in_programs(TRIVIAL_ROOT)
+    return stand_in_options(TRIVIAL_ROOT)
 
 
-def root_pass_skipped():
-    """A switch (for :func:`with_variant`) that leaves the root pass out of the frame:
-    its draws go nowhere and its clear goes to a scratch target, so the resolve and
-    the composite read the ids the frame drawn just before left (the real frame of the
-    same round, same view and size).  The frame is then everything but the root test:
-    the budget any root test has to fit in (``--bounds``)."""
-    from tetraquads.shaders import draw as D
+def no_root_options():
+    """The frame without its root pass: the resolve and the composite read the ids the
+    frame drawn just before left (the real frame of the same round, same view and
+    size), so the frame is everything but the root test: the budget any root test has
+    to fit in (``--bounds``)."""
+    from tetraquads.shaders.draw import DrawOptions
 
-    get_real, draw_tets = D.HitTarget.get, D._draw_tets
-    original = D.HitTarget.__dict__["get"]  # the classmethod itself, put back as it was
-    scratch: dict[tuple[int, int], D.HitTarget] = {}
-
-    def get_keeping_ids(width: int, height: int):
-        real = get_real(width, height)
-        if real.size not in scratch:
-            scratch[real.size] = D.HitTarget(*real.size)
-        view = copy.copy(real)
-        view.ids_framebuffer = scratch[real.size].ids_framebuffer
-        return view
-
-    def use(on: bool) -> None:
-        D.HitTarget.get = staticmethod(get_keeping_ids) if on else original
-        D._draw_tets = (lambda *a, **k: None) if on else draw_tets
-
-    return use
-
-
-def with_variant(draw, switch):
-    """``draw`` run with ``switch(True)`` before and ``switch(False)`` after."""
-
-    def draw_variant():
-        switch(True)
-        try:
-            draw()
-        finally:
-            switch(False)
-
-    return draw_variant
-
-
-def flag_off(module, name: str):
-    """A switch (for :func:`with_variant`) turning the boolean ``module.name`` off."""
-    return lambda on: setattr(module, name, not on)
+    return DrawOptions(root_pass=False)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -239,43 +190,36 @@ def ratio_median(a, b):
 
 
 def pass_times(fb, size, frames, draw_once):
-    """Milliseconds of each pass of the early-depth scheme (medians over frames): the
-    GPU is drained (one-pixel read back) before and after every pass, so the passes
-    do not overlap; ``rest`` = frame time minus the passes (clears, Python, read back)."""
+    """Milliseconds of each pass (medians over frames): ``draw_once(options)`` draws with
+    DrawOptions whose ``on_pass`` drains the GPU (one-pixel read back) at every pass
+    boundary, so the passes do not overlap; ``rest`` = frame time minus the passes
+    (clears, Python, read back)."""
     import gpu
 
-    from tetraquads.shaders import draw as D
+    from tetraquads.shaders.draw import DrawOptions
 
     def sync():
         gpu.state.active_framebuffer_get().read_color(0, 0, 1, 1, 4, 0, "FLOAT")
 
     acc: dict[str, list[float]] = {}
-    names = tet_passes = iter(())
+    mark: list = [None, 0.0]  # the pass running and when it started
 
-    def timed(name, fn, *a, **k):
+    def on_pass(name):
         sync()
+        now = time.perf_counter()
+        if mark[0] is not None:
+            acc.setdefault(mark[0], []).append(1000.0 * (now - mark[1]))
+        mark[:] = [None if name == "end" else name, now]
+
+    options = DrawOptions(on_pass=on_pass)
+    for i in range(frames + 2):
         t0 = time.perf_counter()
-        out = fn(*a, **k)
-        sync()
-        acc.setdefault(name, []).append(1000.0 * (time.perf_counter() - t0))
-        return out
-
-    orig_tets, orig_cover = D._draw_tets, D._draw_cover
-    D._draw_tets = lambda *a, **k: timed(next(tet_passes), orig_tets, *a, **k)
-    D._draw_cover = lambda *a, **k: timed(next(names), orig_cover, *a, **k)
-    try:
-        for i in range(frames + 2):
-            names = iter(("resolve", "composite"))
-            tet_passes = iter(("root", "near"))
-            t0 = time.perf_counter()
-            with fb.bind():
-                gpu.state.viewport_set(0, 0, *size)
-                fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
-                draw_once()
-                sync()
-            acc.setdefault("frame", []).append(1000.0 * (time.perf_counter() - t0))
-    finally:
-        D._draw_tets, D._draw_cover = orig_tets, orig_cover
+        with fb.bind():
+            gpu.state.viewport_set(0, 0, *size)
+            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            draw_once(options)
+            sync()
+        acc.setdefault("frame", []).append(1000.0 * (time.perf_counter() - t0))
     med = {k: statistics.median(v[2:]) for k, v in acc.items()}
     med["rest"] = med["frame"] - sum(v for k, v in med.items() if k != "frame")
     return med
@@ -290,12 +234,8 @@ def main(argv=None) -> None:
     ap.add_argument("--no-cull", action="store_true", help="also time uploading every tet (no surface culling)")
     ap.add_argument("--passes", action="store_true",
                     help="also print the time of each pass (root, resolve, composite; GPU drained between passes)")
-    ap.add_argument("--single-pass", action="store_true",
-                    help="also time the single-pass ray caster (gl_FragDepth, no early depth, no back-facing culling)")
     ap.add_argument("--npz", nargs="*", default=[], metavar="FILE",
                     help="also time these TetraQuad .npz files (e.g. from batch.py build)")
-    ap.add_argument("--seed-root", action="store_true",
-                    help="also time the root pass over the seed's projected triangles (shaders/draw.FACE_ROOT = False)")
     ap.add_argument("--orbit", type=float, default=0.0, metavar="DEG",
                     help="turn the camera by DEG degrees around the object before every round of frames"
                          " (the per-frame CPU work of a moving view: culling for the new eye, re-sorting)")
@@ -304,7 +244,7 @@ def main(argv=None) -> None:
                          " distance (e.g. 0.3: inside the box, the near plane crossing it), near plane at 1e-3 of the box"
                          " diagonal, against the mesh from the same view")
     ap.add_argument("--floor", action="store_true",
-                    help="also time the early-depth scheme without its math (trivial root and resolve shaders): a lower bound")
+                    help="also time the frame without its math (trivial root and resolve shaders): a lower bound")
     ap.add_argument("--bounds", action="store_true",
                     help="also time the frame without its root pass (resolve and composite over the real frame's ids: the"
                          " budget of any root test) and with a root test that costs nothing (trivial root shader, real"
@@ -316,24 +256,21 @@ def main(argv=None) -> None:
     import gpu
 
     from tetraquads.core import camera
-    from tetraquads.core.projection import may_contain_surface
+    from tetraquads.core.bernstein import may_contain_surface
     from tetraquads.shaders import draw as D
     from tetraquads.shaders.gpu_data import upload
     from tetraquads.shaders.offscreen import OffscreenTarget
+    from tetraquads.shaders.views import TetView, ViewState
     from tetraquads.shaders.gpu_init import ensure_gpu
 
     ensure_gpu()
-    # (column label, switch) of the variants timed with the real frame and the mesh; the
-    # frame without its root pass right after the real one, whose ids it reads
-    extras = [("no-root ms", root_pass_skipped())] if args.bounds else []
-    if args.single_pass:
-        extras.append(("1-pass ms", flag_off(D, "EARLY_DEPTH")))
-    if args.seed_root:
-        extras.append(("seed-root", flag_off(D, "FACE_ROOT")))
+    # (column label, DrawOptions) of the variants timed with the real frame and the mesh;
+    # the frame without its root pass right after the real one, whose ids it reads
+    extras = [("no-root ms", no_root_options())] if args.bounds else []
     if args.floor:
-        extras.append(("floor ms", floor_programs()))
+        extras.append(("floor ms", floor_options()))
     if args.bounds:
-        extras.append(("free-root", free_root_programs()))
+        extras.append(("free-root", free_root_options()))
     print(f"# {gpu.platform.backend_type_get()} {gpu.platform.renderer_get()} {gpu.platform.version_get()}")
     cases = [("sphere 10k", lambda: sphere_case(12)), ("sphere 100k", lambda: sphere_case(26))]
     if args.big:
@@ -369,7 +306,9 @@ def main(argv=None) -> None:
             keep = may_contain_surface(tq.vertices, tq.tets, tq.quadrics)
             shader, tri_batch, n_tris = triangle_batch(tq, keep)
             settings = D.DisplaySettings()
-            row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{data.bytes_per_tet:>7.1f}{up_ms:>10.0f}"
+            # GPU bytes: the upload and one view's draw order (shaders/views.py)
+            per_tet = (data.nbytes + TetView(data).nbytes) / max(tq.n_tets, 1)
+            row = f"{name:<14}{tq.n_tets:>9}{data.n_drawn:>8}{n_tris:>8}{per_tet:>7.1f}{up_ms:>10.0f}"
             for size in args.sizes:
                 target = OffscreenTarget(*size)
                 V0, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
@@ -378,8 +317,11 @@ def main(argv=None) -> None:
                 def turn(r, V0=V0, centre=0.5 * np.add(*tq.bounds())):
                     view[0] = orbit_view(V0, centre, args.orbit * r)
 
-                def draw_tq():
-                    D.draw([(data, np.eye(4), settings)], view[0], proj[0], size, to_framebuffer_space=False)
+                views = ViewState()  # the benchmark's one view, kept across its frames
+
+                def draw_tq(options=D.DEFAULT_OPTIONS):
+                    D.draw([(data, np.eye(4), settings)], view[0], proj[0], size, to_framebuffer_space=False,
+                           views=views, options=options)
 
                 def draw_mesh():
                     from mathutils import Matrix
@@ -393,8 +335,8 @@ def main(argv=None) -> None:
                     gpu.state.depth_test_set("NONE")
                     gpu.state.depth_mask_set(False)
 
-                # the real frame first in every round (root_pass_skipped, next, reads its ids)
-                draws = [draw_tq, draw_mesh] + [with_variant(draw_tq, switch) for _, switch in extras]
+                # the real frame first in every round (the no-root frame, next, reads its ids)
+                draws = [draw_tq, draw_mesh] + [lambda options=options: draw_tq(options) for _, options in extras]
                 times = time_interleaved(target.framebuffer, size, args.frames, draws, turn if args.orbit else None)
                 ms_tq, ms_mesh = statistics.median(times[0]), statistics.median(times[1])
                 w = 13 if size[0] == size[1] else 17
@@ -415,8 +357,10 @@ def main(argv=None) -> None:
                 for size in args.sizes:
                     target = OffscreenTarget(*size)
                     V, P = camera.frame_bounds(*tq.bounds(), size[0] / size[1], margin=0.75)
+                    views = ViewState()
                     med = pass_times(target.framebuffer, size, args.frames,
-                                     lambda: D.draw([(data, np.eye(4), settings)], V, P, size, to_framebuffer_space=False))
+                                     lambda options: D.draw([(data, np.eye(4), settings)], V, P, size,
+                                                            to_framebuffer_space=False, views=views, options=options))
                     print(f"#   {name} {size_label(size)} passes ms: " + "  ".join(f"{k} {v:.1f}" for k, v in med.items()), flush=True)
             data.free()
 

@@ -171,6 +171,27 @@ def ray_direction_matrix(mvp: ArrayLike) -> NDArray[np.float64]:
     return R
 
 
+def is_perspective(projection: ArrayLike) -> bool:
+    """True for a perspective projection (clip w depends on the depth), False for an
+    orthographic one."""
+    return abs(float(np.asarray(projection, dtype=np.float64)[3, 3])) < 0.5
+
+
+def object_eye(model_view: ArrayLike, perspective: bool) -> NDArray[np.float64]:
+    """The eye in the space ``model_view`` maps from: (x, y, z, 1), or for orthographic
+    views the ray direction (d, 0)."""
+    inv_mv = inverse(model_view)
+    return inv_mv[:, 3].copy() if perspective else np.append(inv_mv[:3, :3] @ [0.0, 0.0, -1.0], 0.0)
+
+
+def eye_point(model_view: ArrayLike, perspective: bool) -> NDArray[np.float64]:
+    """The eye as a homogeneous point of the space ``model_view`` maps from: (x, y, z, 1),
+    or for orthographic views the point at infinity behind the viewer, (−d, 0) (d the
+    ray direction)."""
+    e = object_eye(model_view, perspective)
+    return e if perspective else np.append(-e[:3], 0.0)
+
+
 def window_depth(points: ArrayLike, view: ArrayLike, projection: ArrayLike) -> NDArray[np.float64]:
     """Window depth 0.5·ndc_z + 0.5 of world points (..., 3)."""
     p = np.asarray(points, dtype=np.float64)

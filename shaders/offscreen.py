@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.camera import frame_bounds
 from ..core.errors import TetraQuadError
-from .draw import Item, draw
+from .draw import DEFAULT_OPTIONS, DrawOptions, Item, draw
 from .settings import DisplaySettings
 
 #: Object types whose evaluated mesh takes part in :func:`scene_depth`.
@@ -62,13 +62,14 @@ class OffscreenTarget:
 
 def render_offscreen(
     items: Iterable[Item], view: ArrayLike, projection: ArrayLike, width: int, height: int, *, before=None,
-    _debug: bool = False,
+    views=None, options: DrawOptions = DEFAULT_OPTIONS,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Render items offscreen → (rgba (H,W,4) float32 straight alpha on a transparent
     background, depth (H,W) float32 window depth, 1.0 where empty), row 0 = top.
 
     ``before(view, projection)``, when given, draws other geometry first (depth-tested
-    against it).  Initialises the GPU in background mode.
+    against it); ``views`` and ``options`` go to draw() (shaders/views.ViewState, a
+    fresh one by default; DrawOptions).  Initialises the GPU in background mode.
     """
     import gpu
 
@@ -82,13 +83,15 @@ def render_offscreen(
         fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
         if before is not None:
             before(view, projection)
-        draw(items, view, projection, (target.width, target.height), to_framebuffer_space=False, _debug=_debug)
+        draw(items, view, projection, (target.width, target.height), to_framebuffer_space=False, views=views,
+             options=options)
         return _read(fb, target.width, target.height)
 
 
 def render_tetraquad(
     tq, view: ArrayLike, projection: ArrayLike, width: int, height: int,
     settings: DisplaySettings | None = None, model_matrix: ArrayLike | None = None,
+    options: DrawOptions = DEFAULT_OPTIONS,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Upload one TetraQuad and render it offscreen (see :func:`render_offscreen`)."""
     from .gpu_data import upload
@@ -98,7 +101,8 @@ def render_tetraquad(
     data = upload(tq)
     try:
         M = np.eye(4) if model_matrix is None else model_matrix
-        return render_offscreen([(data, M, settings or DisplaySettings())], view, projection, width, height)
+        return render_offscreen([(data, M, settings or DisplaySettings())], view, projection, width, height,
+                                options=options)
     finally:
         data.free()
 

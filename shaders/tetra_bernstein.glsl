@@ -1,5 +1,5 @@
 /* The cubic C of one tetrahedron in Bernstein–Bézier form (CPU twin:
- * core/projection.packed_bernstein): C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k over the
+ * core/bernstein.packed_bernstein): C(λ) = Σ_ijk S_ijk λ_i λ_j λ_k over the
  * tetrahedron's barycentric coordinates λ, S symmetric, stored as its 20 distinct
  * entries S_ijk (i <= j <= k, lexicographic) in five texels of the `bernstein` texture.
  *

@@ -1,26 +1,20 @@
-/* Shared by both stages (prepended to each): data pulling and quadric algebra.
+/* Shared by the root and resolve stages (prepended to each): data pulling and quadric
+ * algebra.
  *
- * Receives (declared in shaders/program.py): samplers `positions` (one RGBA32F texel per
- * vertex: x, y, z, 0), `quadrics` (three texels per vertex: the packed coefficients
- * a..j of core/quadric.py, then two zeros), `tets` (one texel per tetrahedron: its four
- * vertex indices stored as floats, in upload order), `order` (R32F: the upload id of
- * the m-th tetrahedron of the current draw order), `bernstein`
- * (tetra_bernstein.glsl), `lambda_map` (three texels per tetrahedron: its barycentric
- * map, fetch_lambda_map); push constants `mvp` (object -> clip) and Blender's
- * `srgbTarget`; uniform buffer `params` (struct TetraParams).
+ * Receives (declared in shaders/program.py, laid out as shaders/layout.py says):
+ * samplers `positions` (one RGBA32F texel per vertex: x, y, z, 0), `quadrics` (three
+ * texels per vertex: the packed coefficients a..j of core/quadric.py, then two zeros),
+ * `tets` (one texel per tetrahedron: its four vertex indices stored as floats, in upload
+ * order), `order` (R32F: the upload id of the m-th tetrahedron of the view's draw
+ * order), `bernstein` (tetra_bernstein.glsl), `lambda_map` (three texels per
+ * tetrahedron: its barycentric map, fetch_lambda_map); push constant `mvp` (object ->
+ * clip); uniform buffer `params` (struct TetraParams).
  * Emits nothing: helper functions only.
  */
-
-#define CASE_DEGENERATE 0
-#define CASE_FOUR 1
-#define CASE_THREE_FRONT 2
-#define CASE_THREE_BACK 3
-#define CASE_NEAR 4
 
 #define SHADING_PHONG 0
 #define SHADING_NORMAL 1
 #define SHADING_FIELD 2
-#define SHADING_DEBUG 3
 
 /* Element i of a data texture: texel (i mod W, i div W), W = 2^TEXTURE_WIDTH_LOG2 (a
  * power of two: no integer division, which is slow on llvmpipe). */
@@ -62,7 +56,7 @@ bool project_tet(int m, out int id, out vec3 V[4], out vec4 c[4])
   return near;
 }
 
-/* Tetrahedron `id`'s barycentric map (shaders/gpu_data.lambda_map): its first vertex
+/* Tetrahedron `id`'s barycentric map (shaders/prepare.lambda_map): its first vertex
  * v0 and the inverse edge matrix Einv (rows ∇λ_1..3), so λ_1..3 = Einv (p - v0). */
 void fetch_lambda_map(int id, out vec3 v0, out mat3 Einv)
 {

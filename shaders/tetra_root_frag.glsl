@@ -1,4 +1,4 @@
-/* Fragment stage of the ROOT pass (shaders/draw.py): does the pixel's chord through this
+/* Fragment stage of the root pass (shaders/draw.py): does the pixel's chord through this
  * tetrahedron hold a root of C?  No gl_FragDepth, so the depth test runs first.
  *
  * Receives: from tetra_root_vert.glsl λ_in (on the entry face), flat λ_eye, the 20
@@ -12,9 +12,7 @@
  * bracketing of tetra_roots.glsl decides.
  * Front faces are entries, also on a tet crossing the near plane (the rasteriser
  * clipped away their part before it).  NEAR_FACES (the tets crossing the near plane;
- * shaders/draw.py draws their back faces only, or both sides after the seed's
- * projected triangles, where those tets are left out): a front face is an entry as
- * above; a back face counts only when the ray from it back towards the eye
+ * shaders/draw.py draws their back faces only): a back face counts only when the ray from it back towards the eye
  * meets the near plane (flat v_near_d: the corners' clip z + w, linear in λ) before
  * the entry face, i.e. the ray starts inside the tet: the chord is then near plane →
  * exit, written at depth 0.  gl_FragDepth (front faces: their own depth).

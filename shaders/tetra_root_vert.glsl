@@ -1,10 +1,10 @@
-/* Vertex stage of the ROOT pass (shaders/draw.py): the tetrahedra's own faces.
+/* Vertex stage of the root pass (shaders/draw.py): the tetrahedra's own faces.
  *
  * Receives: the vertex attribute `corner_id` = 4 m + c (m = position in the draw order,
  * texture `order`; c = the corner, 0..3); an index buffer makes the four faces of each
  * tetrahedron, wound outward, so the rasteriser's back-face culling keeps exactly the
  * faces where the view rays enter (for a convex cell they tile its projection once,
- * like the seed's front triangles); `eye` of the uniform buffer (object space: the eye
+ * as the projected tetrahedra of Shirley–Tuchman do); `eye` of the uniform buffer (object space: the eye
  * (x, y, z, 1), or (-d, 0) for an orthographic view along d); textures of
  * tetra_common.glsl and tetra_bernstein.glsl; `mvp`.
  * Emits: gl_Position = the corner's clip position (the rasteriser clips faces at the

@@ -4,7 +4,9 @@ Every visible TetraQuad object is ray cast with its world matrix through the sha
 :func:`shaders.draw.draw`, depth-tested against the scene (so it occludes and is occluded
 by ordinary objects).  GPU data is cached per mesh datablock (keyed by its
 ``session_uid``; linked duplicates share one upload and draw with their own matrices)
-with the mesh's :func:`storage.geometry_fingerprint`.  Whatever may have changed the
+with the mesh's :func:`storage.geometry_fingerprint`; each 3D view region keeps its own
+per-view state (shaders/views.ViewState: draw orders, culling, near-plane lists), so
+views looking from different sides never re-sort each other's.  Whatever may have changed the
 data (``depsgraph_update_post`` geometry updates, ``undo_post``/``redo_post``) marks the
 entry for a check: the next draw compares the fingerprint and uploads again only when
 the data really changed (Blender reports a geometry update for every change of an
@@ -30,6 +32,8 @@ _fingerprints: dict[int, bytes] = {}
 _dirty: set[int] = set()
 #: mesh session_uids whose last upload failed (not retried until the data changes)
 _failed: dict[int, str] = {}
+#: 3D view region (RegionView3D pointer) → its shaders.views.ViewState
+_views: dict[int, object] = {}
 
 
 def _mesh_key(obj) -> int | None:
@@ -38,10 +42,24 @@ def _mesh_key(obj) -> int | None:
 
 
 def gpu_memory_bytes(obj) -> int:
-    """Bytes of GPU memory held for this object's TetraQuad (0 when not uploaded)."""
+    """Bytes of GPU memory held for this object's TetraQuad: its upload and the draw
+    orders of the views that draw it (0 when not uploaded)."""
     key = _mesh_key(obj)
     entry = _cache.get(key) if key is not None else None
-    return int(getattr(entry, "nbytes", 0) or 0)
+    if entry is None:
+        return 0
+    return int(entry.nbytes) + sum(views.nbytes_of(entry) for views in _views.values())
+
+
+def view_state(rv3d):
+    """The per-view state of a 3D view region (made on its first draw)."""
+    from .views import ViewState
+
+    key = int(rv3d.as_pointer())
+    views = _views.get(key)
+    if views is None:
+        views = _views[key] = ViewState()
+    return views
 
 
 def cached_data(obj, *, raise_errors: bool = False):
@@ -77,6 +95,8 @@ def _upload(obj, key: int, fingerprint: bytes):
     old = _cache.pop(key, None)
     if old is not None:
         old.free()
+        for views in _views.values():
+            views.forget(keep=_cache.values())
     _failed.pop(key, None)
     _fingerprints[key] = fingerprint
     try:
@@ -127,7 +147,8 @@ def _draw_callback() -> None:
         if items:
             from .draw import draw
 
-            draw(items, rv3d.view_matrix, rv3d.window_matrix, (region.width, region.height), to_framebuffer_space=True)
+            draw(items, rv3d.view_matrix, rv3d.window_matrix, (region.width, region.height), to_framebuffer_space=True,
+                 views=view_state(rv3d))
     except Exception as exc:  # never break the viewport
         print(f"TetraQuads: viewport draw failed: {exc}")
 
@@ -140,6 +161,7 @@ def free_all() -> None:
     _fingerprints.clear()
     _dirty.clear()
     _failed.clear()
+    _views.clear()
 
 
 def _purge_deleted() -> None:
@@ -148,6 +170,8 @@ def _purge_deleted() -> None:
     alive = {int(m.session_uid) for m in bpy.data.meshes}
     for key in [k for k in _cache if k not in alive]:
         _cache.pop(key).free()
+    for views in _views.values():
+        views.forget(keep=_cache.values())
     for table in (_failed, _fingerprints):
         for key in [k for k in table if k not in alive]:
             table.pop(key)
@@ -216,8 +240,9 @@ def unregister() -> None:
         while fn in lst:
             lst.remove(fn)
     free_all()
-    from . import draw, program
+    from . import batches, draw, program
 
     draw.release_targets()
     program.clear_cache()
+    batches.clear_cache()
     _tag_redraw()

@@ -7,11 +7,14 @@ import numpy as np
 import pytest
 
 from tetraquads.core import camera
-from tetraquads.core import projection as pr
+from tetraquads.core import projected_tetrahedra as pr
 from tetraquads.core import quadric as q
+from tetraquads.core.bernstein import may_contain_surface
 from tetraquads.core.raycast import raycast
 from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
 from tetraquads.shaders import offscreen
+from tetraquads.shaders.draw import DrawOptions
+from tetraquads.shaders.views import TetView, ViewState
 
 pytestmark = pytest.mark.gpu
 
@@ -123,7 +126,7 @@ def test_general_quadrics_against_reference(draw_module, general_tq, name):
 def test_inside_box_camera_really_uses_the_near_path(general_tq):
     V, P = CAMERAS["inside_box"]()
     proj = pr.classify_tetraquad(general_tq, P @ V)
-    keep = pr.may_contain_surface(general_tq.vertices, general_tq.tets, general_tq.quadrics)
+    keep = may_contain_surface(general_tq.vertices, general_tq.tets, general_tq.quadrics)
     assert ((proj.case == pr.NEAR) & keep).sum() > 0
 
 
@@ -166,15 +169,16 @@ def test_empty_root_pass_draws_nothing(draw_module, general_tq):
     not mean "the whole batch")."""
     import gpu
 
-    from tetraquads.shaders import program
+    from tetraquads.shaders import batches, layout, program
     from tetraquads.shaders.gpu_data import upload
 
     data = upload(general_tq)
+    order = TetView(data).order
     V = camera.look_at((0.5, -3.5, 1.5), (0.0, 0.0, 0.0))
     P = camera.perspective(np.radians(40), 1.0, 1.0, 7.0)
     MVP = P @ V
-    params = draw_module._pack_params(V, MVP, draw_module.DisplaySettings(), (0, 0, SIZE, SIZE), False, True)
-    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", program.PARAMS_FLOATS, params))
+    params = layout.pack_params(V, MVP, draw_module.DisplaySettings(), (0, 0, SIZE, SIZE), False, True)
+    ubo = gpu.types.GPUUniformBuf(gpu.types.Buffer("FLOAT", layout.PARAMS_FLOATS, params))
     target = offscreen.OffscreenTarget(SIZE, SIZE)
     counts = {}
     for count in (0, data.n_drawn):
@@ -183,7 +187,7 @@ def test_empty_root_pass_draws_nothing(draw_module, general_tq):
             target.framebuffer.clear(color=(-1.0, 0.0, 0.0, 0.0), depth=1.0)
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
-            draw_module._draw_tets(data, MVP, ubo, program.root_shader(), program.face_batch(data.n_drawn), count, per_tet=12)
+            draw_module._draw_tets(data, order, MVP, ubo, program.root_shader(), batches.face_batch(data.n_drawn), count)
             gpu.state.depth_test_set("NONE")
         rgba, depth = target.read()
         counts[count] = int((depth < 1.0).sum())
@@ -246,37 +250,6 @@ def test_phong_is_brighter_facing_the_light(draw_module):
     rgba, depth = offscreen.render_tetraquad(tq, V, P, 64, 64, settings=draw_module.DisplaySettings(color=(0.5, 0.5, 0.5, 1)))
     centre, rim = rgba[32, 32, 0], rgba[32, 32 + 13, 0]
     assert depth[32, 45] < 1 and centre > rim > 0.05
-
-
-def test_gpu_classification_matches_cpu(draw_module, rng):
-    """Debug output of the vertex stage (case id, tet id per pixel) vs core.projection."""
-    from tetraquads.shaders.gpu_data import upload
-
-    V = camera.look_at((0.2, -3.0, 0.8), (0, 0, 0))
-    P = camera.perspective(np.radians(50), 1.0, 0.5, 8.0)
-    n = 40
-    centres = rng.uniform(-0.9, 0.9, (n, 1, 3)) * [1, 0.3, 1]
-    pts = centres + rng.normal(0, 0.12, (n, 4, 3))
-    pts[0] = [(-0.3, -2.8, -0.2), (0.3, -2.8, -0.2), (0.0, -2.2, 0.3), (0.0, -2.1, -0.3)]  # crosses the near plane
-    v = pts.reshape(-1, 3)
-    t = np.arange(4 * n).reshape(n, 4)
-    tq = TetraQuad.from_arrays(v, t, np.broadcast_to(q.sphere((0, 0, 0), 0.1), (len(v), 4, 4)))
-    clip = pr.clip_positions(tq.vertices, tq.tets, P @ V)
-    cpu = pr.classify(clip).case
-    stable = (pr.classify(clip * (1 + 1e-4 * rng.normal(size=clip.shape))).case == cpu) & (
-        pr.classify(clip * (1 + 1e-4 * rng.normal(size=clip.shape))).case == cpu
-    )
-    data = upload(tq, cull=False)
-    rgba, _ = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 96, 96, _debug=True)
-    covered = rgba[..., 3] > 0
-    case_gpu = np.rint(rgba[..., 0]).astype(int)[covered]
-    tet_gpu = data.uploaded_ids[np.rint(rgba[..., 1]).astype(int)[covered]]  # upload id → tet index
-    ok = stable[tet_gpu]
-    assert ok.mean() > 0.9
-    np.testing.assert_array_equal(case_gpu[ok], cpu[tet_gpu[ok]])
-    seen = set(case_gpu.tolist())
-    assert {pr.FOUR, pr.THREE_FRONT, pr.THREE_BACK, pr.NEAR} <= seen
-    assert pr.DEGENERATE not in seen
 
 
 def cube_batch(shader, lo, hi):
@@ -359,15 +332,42 @@ def test_front_to_back_order(gpu_ready):
 
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=5)
     data = upload(tq)
-    data.sort_for_view(np.array([0.1, 1.0, -0.05]))
-    assert sorted(data.tet_ids.tolist()) == sorted(np.flatnonzero(
-        pr.may_contain_surface(tq.vertices, tq.tets, tq.quadrics)).tolist())
-    y = tq.vertices[tq.tets[data.tet_ids]].mean(axis=1)[:, 1]
+    view = TetView(data)
+    view.sort(np.array([0.1, 1.0, -0.05]))
+    assert sorted(view.tet_ids.tolist()) == sorted(np.flatnonzero(
+        may_contain_surface(tq.vertices, tq.tets, tq.quadrics)).tolist())
+    y = tq.vertices[tq.tets[view.tet_ids]].mean(axis=1)[:, 1]
     assert np.all(np.diff(y) >= -1e-12)  # ascending along the bucket direction (0, 1, 0)
 
 
+def test_two_views_drawn_alternately_keep_their_own_order(draw_module, general_tq):
+    """Two views of one upload from opposite sides, drawn in turns: each keeps its own
+    draw order and culling (no re-sort, no re-upload when the other view has drawn),
+    and each image is the one that view gives alone."""
+    from tetraquads.shaders.gpu_data import upload
+
+    data = upload(general_tq)
+    cameras = [CAMERAS["front"](), (camera.look_at((-0.6, 3.2, -1.4), (0, 0, 0)), camera.perspective(np.radians(40), 1.0, 1.0, 6.0))]
+    alone = [offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE)[1] for V, P in cameras]
+    states = [ViewState(), ViewState()]
+    uploads = None
+    for turn in range(3):
+        for k, (V, P) in enumerate(cameras):
+            _, depth = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE,
+                                                  views=states[k])
+            np.testing.assert_array_equal(depth < 1, alone[k] < 1)
+            np.testing.assert_allclose(depth, alone[k], atol=1e-6)
+        counts = [states[k].of(data, 0).uploads for k in range(2)]
+        if turn == 0:
+            uploads = counts
+        assert counts == uploads, "a view re-uploaded its draw order after the other view drew"
+    front, back = (states[k].of(data, 0).tet_ids for k in range(2))
+    assert not np.array_equal(front, back)  # opposite directions: different orders
+    assert (alone[0] < 1).sum() > 300 and (alone[1] < 1).sum() > 300
+
+
 def test_lambda_map_gives_barycentric_coordinates(rng):
-    from tetraquads.shaders.gpu_data import lambda_map
+    from tetraquads.shaders.prepare import lambda_map
 
     v, t = tet_grid((-1, -1, -1), (1, 1, 1), 2, jitter=0.2, seed=8)
     v = v + [40.0, -25.0, 10.0]  # away from the origin: the map carries v0
@@ -387,10 +387,11 @@ def test_upload_bytes_per_tet(gpu_ready):
     full = upload(tq, cull=False)
     culled = upload(tq)
     # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map
-    # + 4 B of draw order, per vertex 64 B (position + quadric), padded to the texture rows
-    assert full.nbytes >= 148 * tq.n_tets + 64 * tq.n_vertices
+    # in the upload + 4 B of draw order in each view that draws it, per vertex 64 B
+    # (position + quadric), padded to the texture rows
+    assert full.nbytes + TetView(full).nbytes >= 148 * tq.n_tets + 64 * tq.n_vertices
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
-    assert culled.nbytes >= 148 * culled.n_drawn + 64 * culled.n_vertices
+    assert culled.nbytes + TetView(culled).nbytes >= 148 * culled.n_drawn + 64 * culled.n_vertices
     assert culled.bytes_per_tet <= 64
     culled.free()
     assert culled.nbytes == 0
@@ -463,33 +464,6 @@ def test_edge_on_tets_leave_no_holes(draw_module, edge_on_tqs, name, shape):
 # the early-depth scheme (root test, full solve of the nearest tet with a root, composite)
 
 
-@pytest.mark.parametrize("name", ["front", "inside_box", "ortho_cut"])
-def test_early_depth_matches_the_single_pass(draw_module, general_tq, name, monkeypatch):
-    V, P = CAMERAS[name]()
-    s = draw_module.DisplaySettings(shading="NORMAL")
-    monkeypatch.setattr(draw_module, "EARLY_DEPTH", False)
-    rgba_1, depth_1 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
-    monkeypatch.setattr(draw_module, "EARLY_DEPTH", True)
-    rgba_2, depth_2 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
-    hit_1, hit_2 = depth_1 < 1, depth_2 < 1
-    assert hit_1.sum() > 0.05 * hit_1.size
-    assert (hit_1 != hit_2).sum() <= 2, f"{name}: {(hit_1 != hit_2).sum()} pixels differ"
-    both = hit_1 & hit_2
-    assert np.median(np.abs(depth_1[both] - depth_2[both])) < 1e-6
-    assert np.percentile(np.abs(rgba_1[both] - rgba_2[both]), 99) < 1e-3
-
-
-@pytest.mark.parametrize("name", ["front", "ortho", "inside_box"])
-def test_root_test_over_the_seed_triangles(draw_module, general_tq, name, monkeypatch):
-    """The root pass over the seed's projected triangles (draw.FACE_ROOT = False, the
-    benchmark's --seed-root) finds the same first hits as the CPU reference."""
-    monkeypatch.setattr(draw_module, "FACE_ROOT", False)
-    V, P = CAMERAS[name]()
-    _, depth = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE)
-    ref = raycast(general_tq, V, P, SIZE, SIZE)
-    assert_matches(depth, ref.hit, ref.depth, f"seed root {name}")
-
-
 def test_root_pass_in_parts_draws_the_same(draw_module, general_tq, monkeypatch):
     """The root pass split in parts with a flush between them (software rasterisers,
     draw.ROOT_PASS_PARTS) gives the same image bit for bit, also into a viewport offset
@@ -554,15 +528,14 @@ def test_draw_into_a_viewport_offset(draw_module, general_tq):
 
 
 @pytest.mark.parametrize("name", ["front", "below", "ortho"])
-def test_backface_culling_changes_nothing(draw_module, general_tq, name, monkeypatch):
+def test_backface_culling_changes_nothing(draw_module, general_tq, name):
     from tetraquads.shaders.gpu_data import upload
 
     assert upload(general_tq).cull_ok  # C > 0 on the box: culling applies
     V, P = CAMERAS[name]()
     s = draw_module.DisplaySettings(shading="NORMAL")
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
-    rgba_1, depth_1 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
+    rgba_1, depth_1 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s,
+                                                 options=DrawOptions(backface_culling="OFF"))
     rgba_2, depth_2 = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
     np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
@@ -571,18 +544,18 @@ def test_backface_culling_changes_nothing(draw_module, general_tq, name, monkeyp
 
 
 @pytest.mark.parametrize("name", ["front", "below", "ortho"])
-def test_backface_culling_on_a_band(draw_module, name, monkeypatch):
+def test_backface_culling_on_a_band(draw_module, name):
     """A band of tets around a closed surface (C < 0 on its inner boundary, as the
     build's bands): rays enter with C > 0 before their first root, so the culling
-    applies (core.projection.first_entries_positive) and changes nothing."""
+    applies (core.topology.first_entries_positive) and changes nothing."""
     from tetraquads.shaders.gpu_data import upload
 
     band = _sphere_band()
     data = upload(band)
     assert data.cull_ok
     V, P = CAMERAS[name]()
-    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
-    assert data.n_front < 0.75 * data.n_drawn  # the culling is live
+    depth_1, depth_2, view = _render_culled_and_not(draw_module, data, V, P)
+    assert view.n_front < 0.75 * data.n_drawn  # the culling is live
     np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
     np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
     ref = raycast(band, V, P, SIZE, SIZE)
@@ -602,8 +575,9 @@ def test_backface_culling_is_guarded(draw_module):
     _, depth = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
     ref = raycast(neg, V, P, 64, 64)
     assert_matches(depth, ref.hit, ref.depth, "guarded")
-    data.cull_ok = True  # forced: the culling is live in the root pass
-    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64)
+    # forced: the culling is live in the root pass
+    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, 64, 64,
+                                           options=DrawOptions(backface_culling="FORCE"))
     both = (forced < 1) & ref.hit
     assert both.sum() > 0.9 * ref.hit.sum()
     assert (forced[both] - ref.depth[both] > 1e-3).mean() > 0.05  # behind the true first hits
@@ -618,18 +592,21 @@ def _sphere_band():
     return TetraQuad(v[used], local.reshape(t.shape), np.broadcast_to(q.sphere((0.03, 0, -0.02), 0.66), (len(used), 4, 4)).copy())
 
 
-def _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=SIZE):
+def _render_culled_and_not(draw_module, data, V, P, size=SIZE, culling="AUTO"):
+    """Depth without the culling, with it (``culling``: AUTO or FORCE), and the view's
+    state of the culled render (its n_front, n_near)."""
     s = draw_module.DisplaySettings(shading="NORMAL")
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", False)
-    _, depth_1 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
-    monkeypatch.setattr(draw_module, "BACKFACE_CULLING", True)
-    _, depth_2 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size)
-    return depth_1, depth_2
+    _, depth_1 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size,
+                                            options=DrawOptions(backface_culling="OFF"))
+    views = ViewState()
+    _, depth_2 = offscreen.render_offscreen([(data, np.eye(4), s)], V, P, size, size, views=views,
+                                            options=DrawOptions(backface_culling=culling))
+    return depth_1, depth_2, views.of(data, 0)
 
 
-def test_backface_culling_with_the_eye_in_the_band(draw_module, monkeypatch):
+def test_backface_culling_with_the_eye_in_the_band(draw_module):
     """The eye inside the box, in the band outside the sphere, the near plane crossing
-    tets: every ray starts with C > 0 (core.projection.RayStarts), so the culling stays
+    tets: every ray starts with C > 0 (shaders.culling.RayStarts), so the culling stays
     on, is live, and changes nothing; the near-plane draw takes only the tets that may
     cross the near plane."""
     from tetraquads.shaders.gpu_data import upload
@@ -641,9 +618,9 @@ def test_backface_culling_with_the_eye_in_the_band(draw_module, monkeypatch):
     MVP = P @ V @ data.frame
     assert draw_module.crosses_near_plane(data.bounds, MVP)
     assert data.culling_sound_from(draw_module.near_polygon(MVP))
-    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
-    assert data.n_front < 0.75 * data.n_drawn  # the culling is live
-    assert 0 < data.n_near < 0.5 * data.n_drawn
+    depth_1, depth_2, view = _render_culled_and_not(draw_module, data, V, P)
+    assert view.n_front < 0.75 * data.n_drawn  # the culling is live
+    assert 0 < view.n_near < 0.5 * data.n_drawn
     np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
     np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
     ref = raycast(band, V, P, SIZE, SIZE)
@@ -651,7 +628,7 @@ def test_backface_culling_with_the_eye_in_the_band(draw_module, monkeypatch):
 
 
 @pytest.mark.parametrize("eye, target", [((0.05, 0.02, 0.0), (1.0, 0.2, 0.1)), ((0.0, -0.5, 0.0), (0.0, 1.0, 0.0))])
-def test_backface_culling_refused_where_rays_start_inside(draw_module, monkeypatch, eye, target):
+def test_backface_culling_refused_where_rays_start_inside(draw_module, eye, target):
     """The eye in the band's hollow (no tet there, but the rays meet C < 0 first) or in
     the band inside the sphere: the first hits are where C rises through 0, so the
     culling is refused; forced on, it loses them."""
@@ -662,17 +639,17 @@ def test_backface_culling_refused_where_rays_start_inside(draw_module, monkeypat
     V = camera.look_at(eye, target)
     P = camera.perspective(np.radians(60), 1.0, 0.02, 5.0)
     assert data.cull_ok and not data.culling_sound_from(draw_module.near_polygon(P @ V @ data.frame))
-    depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch)
+    depth_1, depth_2, _ = _render_culled_and_not(draw_module, data, V, P)
     np.testing.assert_array_equal(depth_1, depth_2)
     ref = raycast(band, V, P, SIZE, SIZE)
     assert_matches(depth_2, ref.hit, ref.depth, "eye inside")
-    monkeypatch.setattr(data, "culling_sound_from", lambda corners: True)
-    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE)
+    _, forced = offscreen.render_offscreen([(data, np.eye(4), draw_module.DisplaySettings())], V, P, SIZE, SIZE,
+                                           options=DrawOptions(backface_culling="FORCE"))
     assert ((forced < 1) != ref.hit).mean() > 0.05 or (np.abs(forced - ref.depth)[(forced < 1) & ref.hit] > 1e-3).mean() > 0.05
 
 
 @pytest.mark.parametrize("shape", ["band", "general"])
-def test_backface_culling_from_random_eyes_in_the_box(draw_module, general_tq, monkeypatch, shape):
+def test_backface_culling_from_random_eyes_in_the_box(draw_module, general_tq, shape):
     """Eyes anywhere in the box, looking anywhere: wherever the culling is kept
     (GPUTetraQuad.culling_sound_from) the image is the one without it; some are kept, some
     refused."""
@@ -691,31 +668,30 @@ def test_backface_culling_from_random_eyes_in_the_box(draw_module, general_tq, m
         P = camera.perspective(np.radians(65), 1.0, 0.02, 6.0)
         if sound(draw_module.near_polygon(P @ V @ data.frame)):
             kept += 1
-            depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=48)
+            depth_1, depth_2, _ = _render_culled_and_not(draw_module, data, V, P, size=48)
             np.testing.assert_array_equal(depth_1 < 1, depth_2 < 1)
             np.testing.assert_allclose(depth_1, depth_2, atol=1e-6)
         else:  # refused: forced on, the culling would (mostly) show something else
             refused += 1
-            monkeypatch.setattr(data, "culling_sound_from", lambda corners: True)
-            depth_1, depth_2 = _render_culled_and_not(draw_module, data, V, P, monkeypatch, size=48)
-            monkeypatch.setattr(data, "culling_sound_from", sound)
+            depth_1, depth_2, _ = _render_culled_and_not(draw_module, data, V, P, size=48, culling="FORCE")
             wrong_if_forced += int(((depth_1 < 1) != (depth_2 < 1)).sum() > 20)
     assert kept >= 2 and refused >= 2 and wrong_if_forced >= 1, (kept, refused, wrong_if_forced)
 
 
 @pytest.mark.parametrize("name", ["inside_box", "inside_box_corner", "ortho_cut", "inside_surface"])
 def test_near_pass_list_holds_every_near_tet(gpu_ready, general_tq, name):
-    """GPUTetraQuad.near_tets lists every drawn tet the classification calls NEAR (a
+    """PreparedTetraQuad.near_tets lists every drawn tet the classification calls NEAR (a
     vertex in front of the near plane or behind the eye), and few others."""
     from tetraquads.shaders.gpu_data import upload
 
     data = upload(general_tq)
     V, P = CAMERAS[name]()
-    n = data.near_tets(P @ V @ data.frame)
+    ids = data.prepared.near_tets(P @ V @ data.frame)
+    n = len(ids)
     proj = pr.classify_tetraquad(general_tq, P @ V)
     near = np.flatnonzero(proj.case == pr.NEAR)
     drawn_near = np.intersect1d(near, data.uploaded_ids)
-    listed = data.uploaded_ids[data.near_ids]
+    listed = data.uploaded_ids[ids]
     assert n == len(listed) and set(drawn_near) <= set(listed)
     assert len(listed) <= len(drawn_near) + max(2, len(drawn_near) // 20)
     if name == "inside_box_corner":
