@@ -142,14 +142,29 @@ class Outputs:
 # Blender access (lazy)
 
 
+_registered_here = False
+
+
 def _blender():
     """Import bpy and register the add-on (once); return (bpy, package)."""
+    global _registered_here
     import bpy
 
     pkg = load_package()
     if not hasattr(bpy.types, "TETRAQUAD_OT_build"):
         pkg.register()
+        _registered_here = True
     return bpy, pkg
+
+
+def _release_blender() -> None:
+    """Unregister the add-on if this script registered it.  Blender frees the Python
+    classes still registered with its space types in static destructors at process
+    exit, after Python is finalised, which crashes (bpy 4.2, Blender 5.2)."""
+    global _registered_here
+    if _registered_here:
+        _registered_here = False
+        load_package().unregister()
 
 
 def _empty_scene():
@@ -621,5 +636,50 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def inside_blender_binary() -> bool:
+    """True when this script runs in a Blender executable (``blender -b -P batch.py``),
+    not under a Python with the bpy module (whose ``bpy.app.binary_path`` is empty)."""
+    bpy = sys.modules.get("bpy")
+    return bool(bpy is not None and getattr(bpy.app, "binary_path", ""))
+
+
+def run_script() -> int:
+    """:func:`main` with every way out turned into an exit status (argparse's SystemExit
+    for ``--help`` and usage errors keeps its code, an unexpected exception prints its
+    traceback and gives 1), the add-on unregistered before the script ends."""
+    try:
+        try:
+            return main()
+        finally:
+            _release_blender()
+    except SystemExit as exc:
+        code = exc.code
+        if code is None or isinstance(code, int):
+            return code or 0
+        print(code, file=sys.stderr)
+        return 1
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        return 1
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``.
+
+    Under Python, ``sys.exit``.  Inside a Blender executable a SystemExit from a ``-P``
+    script makes Blender finalise Python from inside the script (``Py_Exit``), which
+    crashes some Blender versions after GPU work, and a script that fails by raising
+    still exits 0.  So there success returns from the script (Blender then exits 0 on
+    its own path) and a failure flushes the output and ends the process with its status."""
+    if not inside_blender_binary():
+        sys.exit(status)
+    if status != 0:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_program(run_script())

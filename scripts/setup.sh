@@ -7,8 +7,9 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 log() { echo "[setup] $*" >&2; }
 
-# --- system libraries (EGL + Mesa llvmpipe for background GPU, X libs bpy links to) ---
-deb_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libx11-6 libxrender1 libxxf86vm1
+# --- system libraries (EGL + Mesa llvmpipe for background GPU; libGL.so.1 and the X libs
+# bpy links to) ---
+deb_packages=(libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libx11-6 libxrender1 libxxf86vm1
               libxfixes3 libxi6 libxkbcommon0 libsm6 libice6 libgomp1)
 missing=()
 if command -v dpkg-query >/dev/null 2>&1; then

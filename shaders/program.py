@@ -89,6 +89,18 @@ def _declare_data(info) -> None:
     info.define("TEXTURE_WIDTH_LOG2", str(TEXTURE_WIDTH_LOG2))
 
 
+def declare_depth_write(info, mode: str) -> None:
+    """Declare that the fragment stage writes ``gl_FragDepth``, ``mode`` being the
+    conservative-depth promise (``'ANY'``, ``'GREATER'``, ...).
+
+    ``GPUShaderCreateInfo.depth_write`` exists from Blender 4.4.  Before it, the OpenGL
+    and Vulkan back ends compile a write of ``gl_FragDepth`` as it stands (no layout
+    qualifier: any depth), so the same exact depth is written and only the early-depth
+    hint of ``'GREATER'`` is lost."""
+    if hasattr(info, "depth_write"):
+        info.depth_write(mode)
+
+
 def _sources(*names: str) -> str:
     return "".join(glsl_source(n) for n in names)
 
@@ -168,7 +180,7 @@ def _build(near_pass: bool, shading: int, exact_normal: bool, to_framebuffer: bo
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "frag_color")
     if write_depth:
-        info.depth_write("GREATER")
+        declare_depth_write(info, "GREATER")
     info.vertex_source(_sources("tetra_common.glsl", "tetra_vert.glsl"))
     info.fragment_source(_sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"))
     return gpu.shader.create_from_info(info)
@@ -199,7 +211,7 @@ def root_shader(near_faces: bool = False):
         info.define("T_ABS", repr(float(ROOT_T_ABS)))
         if near_faces:
             info.define("NEAR_FACES")
-            info.depth_write("ANY")
+            declare_depth_write(info, "ANY")
         info.vertex_in(0, "INT", "corner_id")
         info.vertex_out(iface)
         info.fragment_out(0, "VEC4", "frag_color")
@@ -281,7 +293,7 @@ def composite_shader(to_framebuffer: bool = False):
         info.define("FULLSCREEN_Z", "0.0")
         info.vertex_in(0, "VEC4", "pos")
         info.fragment_out(0, "VEC4", "frag_color")
-        info.depth_write("ANY")
+        declare_depth_write(info, "ANY")
         src = glsl_source("tetra_composite.glsl")
         info.vertex_source("#define COMPOSITE_VERTEX\n" + src)
         info.fragment_source(glsl_source("tetra_srgb.glsl") + src)

@@ -181,10 +181,13 @@ class TETRAQUAD_PT_statistics(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_parent_id = "TETRAQUAD_PT_main"
 
     def draw(self, context):
-        grid = self.layout.grid_flow(columns=2, even_columns=True, align=True)
+        # One split per row keeps each label beside its own value for any number of
+        # rows (a two-column grid_flow fills column by column).
+        column = self.layout.column(align=True)
         for label, value in statistics(context.active_object):
-            grid.label(text=label)
-            grid.label(text=value)
+            row = column.split(factor=0.5, align=True)
+            row.label(text=label)
+            row.label(text=value)
 
 
 class TETRAQUAD_PT_screenshot(_Sidebar, bpy.types.Panel):

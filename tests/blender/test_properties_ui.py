@@ -286,3 +286,61 @@ def test_register_unregister_register_of_properties_and_ui():
     assert _our_state() == (props, classes, menus)
     obj = bpy.data.objects.new("After", None)
     assert obj.tetraquad_display.newton_iterations == 4
+
+
+class _RecordingLayout:
+    """Stands in for the UILayout Blender passes to ``Panel.draw`` (panels cannot be
+    drawn in background mode): records each container and the labels put in it, in
+    order, so the test sees which label ends up beside which value."""
+
+    def __init__(self, kind="root"):
+        self.kind, self.items = kind, []
+
+    def _child(self, kind):
+        child = _RecordingLayout(kind)
+        self.items.append(child)
+        return child
+
+    def column(self, **_):
+        return self._child("column")
+
+    def row(self, **_):
+        return self._child("row")
+
+    def split(self, **_):
+        return self._child("split")
+
+    def grid_flow(self, columns=0, **_):
+        return self._child(f"grid_flow:{columns}")
+
+    def label(self, text="", **_):
+        self.items.append(text)
+
+
+def _label_rows(layout):
+    """The rows a reader sees: each split/row container's labels, left to right.  A
+    ``grid_flow`` with ``columns=2`` fills column by column, as Blender lays it out."""
+    rows = []
+    for item in layout.items:
+        if isinstance(item, str):
+            rows.append([item])
+        elif item.kind.startswith("grid_flow:"):
+            labels = [x for x in item.items if isinstance(x, str)]
+            half = (len(labels) + 1) // 2
+            left, right = labels[:half], labels[half:]
+            rows += [[a] + ([right[i]] if i < len(right) else []) for i, a in enumerate(left)]
+        elif item.kind in ("split", "row") and all(isinstance(x, str) for x in item.items):
+            rows.append(list(item.items))
+        else:
+            rows += _label_rows(item)
+    return rows
+
+
+@pytest.mark.parametrize("n_rows", [1, 2, 3, 5, 6])
+def test_statistics_panel_pairs_each_label_with_its_value(n_rows, monkeypatch):
+    fake_rows = [(f"label {k}", f"value {k}") for k in range(n_rows)]
+    monkeypatch.setattr(panel, "statistics", lambda obj: fake_rows)
+    layout = _RecordingLayout()
+    holder = type("PanelSelf", (), {"layout": layout})()
+    panel.TETRAQUAD_PT_statistics.draw(holder, bpy.context)
+    assert _label_rows(layout) == [list(r) for r in fake_rows]

@@ -290,7 +290,7 @@ def test_xyz_and_pts_point_clouds(tmp_path, rng):
     np.testing.assert_allclose(g.vertices, p)
     np.testing.assert_allclose(g.normals, n / np.linalg.norm(n, axis=1, keepdims=True))
     path = tmp_path / "cloud.pts"
-    path.write_text("30\n" + "\n".join(" ".join(map(repr, r)) for r in p) + "\n")
+    path.write_text("30\n" + "\n".join(" ".join(repr(float(c)) for c in r) for r in p) + "\n")
     g = io.load_geometry(path)
     np.testing.assert_array_equal(g.vertices, p)
     assert g.normals is None
