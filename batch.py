@@ -665,20 +665,37 @@ def run_script() -> int:
         return 1
 
 
-def exit_program(status: int) -> None:
-    """End the program with ``status``.
+def _end_process(status: int) -> None:
+    """Flush the output, remove Blender's session temporary folder (what Blender's own
+    exit does) and end the process with ``status`` without running static destructors."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    bpy = sys.modules.get("bpy")
+    tempdir = getattr(getattr(bpy, "app", None), "tempdir", "") if bpy is not None else ""
+    if tempdir and Path(tempdir).name.startswith("blender_"):
+        import shutil
 
-    Under Python, ``sys.exit``.  Inside a Blender executable a SystemExit from a ``-P``
-    script makes Blender finalise Python from inside the script (``Py_Exit``), which
-    crashes some Blender versions after GPU work, and a script that fails by raising
-    still exits 0.  So there success returns from the script (Blender then exits 0 on
-    its own path) and a failure flushes the output and ends the process with its status."""
-    if not inside_blender_binary():
+        shutil.rmtree(tempdir, ignore_errors=True)
+    os._exit(status)
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``, the same way in every Blender.
+
+    - Plain Python without bpy: ``sys.exit``.
+    - Python with the bpy module: the process ends through :func:`_end_process`.  Some
+      bpy wheels fail in their static destructors at process exit, after Python is
+      finalised: 4.2 crashes once any Python property update callback was registered
+      (even after unregistering), 4.5 hangs while one is still registered.
+    - Inside a Blender executable (``blender -b -P batch.py``): a SystemExit from a
+      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``),
+      which crashes some versions after GPU work, and a script that fails by raising
+      still exits 0.  So success returns from the script (Blender exits 0 on its own
+      path) and a failure ends the process through :func:`_end_process`."""
+    if "bpy" not in sys.modules:
         sys.exit(status)
-    if status != 0:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
+    if not inside_blender_binary() or status != 0:
+        _end_process(status)
 
 
 if __name__ == "__main__":

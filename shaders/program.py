@@ -93,7 +93,7 @@ def declare_depth_write(info, mode: str) -> None:
     """Declare that the fragment stage writes ``gl_FragDepth``, ``mode`` being the
     conservative-depth promise (``'ANY'``, ``'GREATER'``, ...).
 
-    ``GPUShaderCreateInfo.depth_write`` exists from Blender 4.4.  Before it, the OpenGL
+    ``GPUShaderCreateInfo.depth_write`` exists from Blender 4.5.  Before it, the OpenGL
     and Vulkan back ends compile a write of ``gl_FragDepth`` as it stands (no layout
     qualifier: any depth), so the same exact depth is written and only the early-depth
     hint of ``'GREATER'`` is lost."""

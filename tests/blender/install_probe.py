@@ -49,3 +49,12 @@ result["built_tets"] = len(built.data.polygons) if built else 0
 bpy.ops.preferences.addon_disable(module=name)
 result["after_disable"] = name in bpy.context.preferences.addons.keys()
 print("PROBE " + json.dumps(result))
+# End as batch.py ends a process that imported bpy (some bpy wheels fail in their
+# static destructors at exit).
+import importlib.util  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location("batch", Path(__file__).resolve().parents[2] / "batch.py")
+_batch = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_batch)
+_batch.exit_program(0)

@@ -97,6 +97,7 @@ def test_register_is_cheap_and_makes_no_gpu_call():
         pkg.unregister()
         pkg.register()
         print("OK")
+        batch.exit_program(0)
         """
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
