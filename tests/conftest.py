@@ -4,6 +4,7 @@ an extension (``bl_ext.<repo>.tetraquads`` uses the same relative imports);
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -18,6 +19,24 @@ if Path(tetraquads.__file__).resolve().parent != ROOT:  # pragma: no cover
     raise pytest.UsageError(
         f"'tetraquads' is {Path(tetraquads.__file__).resolve().parent}, not this checkout {ROOT}: run bash scripts/setup.sh here"
     )
+
+
+_exit_status = 0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """With bpy imported, end the run as batch.py ends (``exit_program``): some bpy
+    wheels crash or hang in their static destructors at process exit."""
+    if "bpy" in sys.modules:
+        from tetraquads import batch
+
+        batch.exit_program(_exit_status)
 
 
 @pytest.fixture
