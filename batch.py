@@ -1,7 +1,7 @@
 """Command line for TetraQuads: build, render, inspect, demo.
 
-    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
-                          [--image OUT.png] [--samples N] [--resolution F]
+    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply [--subdivisions N] [--crop]]
+                          [--blend OUT.blend] [--image OUT.png] [--samples N] [--resolution F]
                           [--method local|global] [--seed N] [--max-tets N] [--up z|y]
     python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
                            [--resolution W H] [--camera CAMERA.npz] [--up z|y]
@@ -232,14 +232,22 @@ def _summary(result) -> str:
     return ", ".join(parts)
 
 
-def _write_mesh(path: Path, tq, file_type: str) -> None:
+def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
+    """The zero set C = 0 of ``tq`` as a triangle mesh file: core.extract's adaptive
+    extraction (``subdivisions`` = its marching level, default the core's), cut down to
+    the parts near ``crop_samples`` when given (core.extract.crop_to_samples)."""
     import trimesh
 
-    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core import extract
 
-    verts, faces = extract_zero_set(tq)
+    n = extract.DEFAULT_SUBDIVISIONS if subdivisions is None else int(subdivisions)
+    verts, faces = extract.extract_zero_set(tq, subdivisions=n)
     if len(faces) == 0:
         raise BadInput("the fitted TetraQuad has no zero set to export (C = 0 nowhere in the band)")
+    if crop_samples is not None:
+        verts, faces = extract.crop_to_samples(verts, faces, crop_samples, extract.crop_distance(tq, crop_samples))
+        if len(faces) == 0:
+            raise BadInput("--crop removed the whole zero set (no part of it lies near the samples)")
     trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
 
 
@@ -302,6 +310,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         mesh_path = outputs.stage(args.mesh, (".ply", ".obj", ".stl", ".off", ".glb"), "mesh") if args.mesh else None
         blend_path = outputs.stage(args.blend, (".blend",), "blend") if args.blend else None
         image_path = outputs.stage(args.image, (".png",), "image") if args.image else None
+        if (args.crop or args.subdivisions is not None) and mesh_path is None:
+            raise BadInput("--crop and --subdivisions shape the --mesh output; give --mesh OUT.ply too")
         params = _build_params(args)
         geometry = load_geometry(args.input)
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
@@ -309,7 +319,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         _say("writing outputs")
         save_npz(npz_path, tq, getattr(result, "samples", None), getattr(result, "normals", None))
         if mesh_path is not None:
-            _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
+            _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."), args.subdivisions,
+                        result.samples if args.crop else None)
         if blend_path is not None:
             _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
         if image_path is not None:
@@ -528,6 +539,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
+#: largest --subdivisions (the core accepts up to 16; n³ sub-tets per tet)
+MAX_MESH_SUBDIVISIONS = 8
+
+
+def _subdivisions(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_MESH_SUBDIVISIONS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_MESH_SUBDIVISIONS}, got {value}")
+    return value
+
+
+def _extract_default() -> int:
+    load_package()
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    return DEFAULT_SUBDIVISIONS
+
+
 def _build_defaults() -> dict:
     """Default build parameters of the core (for --help)."""
     from dataclasses import fields
@@ -556,6 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("input", metavar="INPUT", help="mesh (OBJ incl. UV seams, PLY, STL, OFF, GLB) or point cloud (PLY, XYZ, PTS)")
     b.add_argument("--tetraquad", metavar="OUT.npz", required=True, help="write the TetraQuad (.npz: vertices, tets, quadrics, samples, normals, metadata)")
     b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
+    b.add_argument("--subdivisions", type=_subdivisions, metavar="N", help=f"--mesh: marching-tetrahedra level of each tetrahedron before the adaptive refinement where the surface curves (1-{MAX_MESH_SUBDIVISIONS}, default {_extract_default()})")
+    b.add_argument("--crop", action="store_true", help="--mesh: drop the parts of the surface far from every sample (open scans keep their holes; the TetraQuad is unchanged)")
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
     b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")

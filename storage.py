@@ -37,6 +37,8 @@ QUADRIC_ATTRIBUTE = "tq_quadric"
 EXACT_VERTICES_KEY = "_tq_vertices"
 EXACT_QUADRICS_KEY = "_tq_quadrics"
 METADATA_KEY = "tq_metadata"
+#: the surface samples the fit used (float32 x y z, object space): what *crop* measures against
+SAMPLES_KEY = "_tq_samples"
 #: metadata key naming the object a TetraQuad was built from
 SOURCE_KEY = "source_object"
 
@@ -85,6 +87,32 @@ def set_metadata(obj: Any, metadata: dict[str, Any]) -> None:
     mesh[METADATA_KEY] = metadata_json(metadata)
 
 
+def set_samples(obj: Any, samples: Any) -> None:
+    """Keep the surface samples a TetraQuad was fitted to (object space) with its mesh,
+    for cropping its zero set later; None or an empty array removes them."""
+    mesh = _mesh_of(obj)
+    if mesh is None:
+        return
+    if samples is None or len(samples) == 0:
+        if SAMPLES_KEY in mesh:
+            del mesh[SAMPLES_KEY]
+        return
+    mesh[SAMPLES_KEY] = np.ascontiguousarray(samples, dtype=np.float32).reshape(-1)
+
+
+def get_samples(obj: Any) -> NDArray[np.float64] | None:
+    """The samples stored by :func:`set_samples` as (S, 3) float64, or None."""
+    mesh = _mesh_of(obj)
+    raw = None if mesh is None else mesh.get(SAMPLES_KEY)
+    if raw is None:
+        return None
+    try:
+        a = np.asarray(raw, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return None
+    return a.reshape(-1, 3) if a.size and a.size % 3 == 0 else None
+
+
 def source_object_name(obj: Any) -> str | None:
     """Name of the object this TetraQuad was built from (metadata ``source_object``), or None."""
     name = get_metadata(obj).get(SOURCE_KEY)
@@ -102,7 +130,7 @@ def tetraquad_to_mesh(tq: TetraQuad, name: str = "TetraQuad", mesh: bpy.types.Me
         mesh = bpy.data.meshes.new(name)
     else:
         mesh.clear_geometry()
-        for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, METADATA_KEY):
+        for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, METADATA_KEY, SAMPLES_KEY):
             if key in mesh:
                 del mesh[key]
     vertices = np.ascontiguousarray(tq.vertices, dtype=np.float64)

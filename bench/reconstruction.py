@@ -1,34 +1,47 @@
-"""Reconstruction benchmark: TetraQuad build vs Screened Poisson (open3d), same samples.
+"""Reconstruction benchmark: what ``batch.py build ... --mesh`` gives, against Screened
+Poisson (open3d) on the same points, in the same run.
 
-    .venv/bin/python bench/reconstruction.py [--shapes bunny,spot,...] [--samples 100000]
+    .venv/bin/python bench/reconstruction.py [--inputs spot,bunny-scan,...] [--samples 100000]
 
-For each shape (bunny, spot, fandisk from ``../shared/data`` — skipped with a message when
-absent — and two procedural shapes): draw the samples once, then
+Inputs: the meshes of ``../shared/data`` (bunny, spot, fandisk; skipped with a message
+when absent), procedural shapes made here (a thin disk, a tube along a trefoil knot, a
+faceted low-poly solid, a creased box, a critter with horns, ears and a tail), and a
+*scan* of each (``NAME-scan``): ``--samples`` area-uniform points with Gaussian noise of
+σ = 0.2 % or 0.5 % of the diagonal (alternating by input) plus 0.5 % outliers uniform in
+the box, written without normals to an ``.xyz`` file.
 
-* TetraQuad: core.build (band tetrahedralization and fit timed separately), the zero set
-  from core.extract (``EXTRACT_SUBDIVISIONS``), as is (watertight) and cropped like
-  Poisson's density crop, from the samples alone: faces farther than half a band edge
-  from every sample (the hole fills of open scans) removed — the better of the two is
-  compared, as for Poisson; the spurious-sheet target is checked on the uncropped mesh;
-* Screened Poisson (open3d ``create_from_point_cloud_poisson``) at depths 7 and 8, each as
-  is and with the vertices below the 2 % density quantile cropped; the better of the two
-  (by Chamfer) is that depth's baseline.
+For each input the product's own command line runs in a child process with its defaults:
+``batch.py build INPUT --tetraquad OUT.npz --mesh OUT.ply`` (plus ``--crop`` on open
+inputs, the bunny and its scan).  Its build time is the ``seconds`` the build records in
+the TetraQuad's metadata (sampling or normals, band, fit; per stage in ``timings``), the
+wall time of the whole command is given beside it.  Screened Poisson
+(``create_from_point_cloud_poisson``) runs on the same points: for a mesh the samples and
+normals the build stored in OUT.npz; for a scan all of the scan's points with normals
+estimated by open3d (30 neighbours, tangent-plane orientation) — at depths 8, 9 and 10,
+each as is and cropped at the 2 % density quantile; the best by Chamfer is the baseline,
+and the time ratio is to depth 8 (as is).
 
-Metrics, relative to the input's bounding-box diagonal, with exact point-to-triangle
-distances (open3d ``RaycastingScene.compute_distance``): points drawn area-uniformly on
-the output → distance to the input surface, and points on the input → distance to the
-output; Chamfer = mean of the two one-sided means; p95 and max over both directions;
-spurious = share of the output's area farther than 1 % of the diagonal from the input.
+Metrics against the clean input mesh, ÷ its bounding-box diagonal, with exact distances
+(open3d ``RaycastingScene``) from ``METRIC_POINTS`` area-uniform points on each side:
+Chamfer = mean of the two one-sided mean distances; far = share of the output's area
+farther than 1 % of the diagonal from the input; comps = connected components of the
+output (the input's in brackets); off30 = share of the output's area whose normal is
+more than 30° off the nearest input triangle's (unsigned).  Targets checked per input:
+Chamfer ≤ the best Poisson, far ≤ 0.1 %, comps ≤ the input's, off30 ≤ Poisson's,
+≤ 30k quadric vertices, build ≤ 2× Poisson-8.
 Needs ``bench/requirements.txt`` (open3d-cpu; its import needs Debian libusb-1.0-0).
-Not a test: it prints a table, the ratios to Poisson and which targets are met.
+Not a test: it prints a table and which targets are met.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,17 +52,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
-#: measured before (issue 4): Poisson Chamfer ÷ diagonal, better of cropped / as is
-REFERENCE_POISSON = {"bunny": (1.6e-4, 8.1e-5), "spot": (1.1e-4, 5.0e-5), "fandisk": (1.9e-4, 7.0e-5)}
 FILES = {"bunny": "stanford-bunny.obj", "spot": "spot.obj", "fandisk": "fandisk.obj"}
-WATERTIGHT = {"spot", "fandisk", "torus", "blob"}
+PROCEDURAL = ("disk", "knot", "facets", "creased", "critter")
+#: inputs with holes: their --mesh output is cropped (--crop)
+OPEN = {"bunny"}
 METRIC_POINTS = 200_000
-SPURIOUS_DISTANCE = 0.01
-#: marching-tetrahedra subdivision of each band tet for the metrics (flat facets at
-#: subdivision 2 alone cost ~1e-4 of the diagonal on the bunny)
-EXTRACT_SUBDIVISIONS = 4
-#: the TetraQuad crop: faces farther than this × resolution × diagonal from every sample
-CROP = 0.5
+FAR_DISTANCE = 0.01
+NORMAL_ANGLE = 30.0
+POISSON_DEPTHS = (8, 9, 10)
+OUTLIER_SHARE = 0.005
+NOISE = (0.002, 0.005)
 
 
 def _load_package():
@@ -59,30 +71,106 @@ def _load_package():
     return batch.load_package()
 
 
+# ---------------------------------------------------------------------------------------
+# inputs
+
+
+def _grid_surface(point, nu: int, nv: int, wrap_u: bool, wrap_v: bool):
+    """Triangles of a parametric surface point(u, v) on [0,1)² sampled nu × nv."""
+    u = np.arange(nu) / nu if wrap_u else np.linspace(0, 1, nu)
+    v = np.arange(nv) / nv if wrap_v else np.linspace(0, 1, nv)
+    U, V = np.meshgrid(u, v, indexing="ij")
+    P = point(U, V).reshape(-1, 3)
+    idx = np.arange(nu * nv).reshape(nu, nv)
+    iu = np.arange(nu if wrap_u else nu - 1)
+    iv = np.arange(nv if wrap_v else nv - 1)
+    a = idx[iu[:, None], iv[None, :]]
+    b = idx[(iu[:, None] + 1) % nu, iv[None, :]]
+    c = idx[(iu[:, None] + 1) % nu, (iv[None, :] + 1) % nv]
+    d = idx[iu[:, None], (iv[None, :] + 1) % nv]
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return P, F
+
+
 def procedural(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """Two watertight procedural inputs: a torus, and a sphere with a smooth radial bump field."""
+    """Closed test shapes: thin parts, creases, facets, a knotted tube, protrusions."""
     import trimesh
 
-    if name == "torus":
-        m = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=192, minor_sections=96)
-        return np.asarray(m.vertices), np.asarray(m.faces)
-    m = trimesh.creation.icosphere(subdivisions=6)
-    v = np.asarray(m.vertices)
-    r = 1.0 + 0.18 * np.sin(3 * v[:, 0]) * np.sin(3 * v[:, 1] + 0.5) * np.sin(3 * v[:, 2] + 1.0)
-    return v * r[:, None], np.asarray(m.faces)
+    if name == "disk":  # a thin plate with sharp rims: 4 % of its diameter thick
+        m = trimesh.creation.cylinder(radius=1.0, height=0.08, sections=160)
+    elif name == "knot":  # a tube around a trefoil knot
+        def point(U, V):
+            t = 2 * np.pi * U
+            c = np.stack([np.sin(t) + 2 * np.sin(2 * t), np.cos(t) - 2 * np.cos(2 * t), -np.sin(3 * t)], -1)
+            dc = np.stack([np.cos(t) + 4 * np.cos(2 * t), -np.sin(t) + 4 * np.sin(2 * t), -3 * np.cos(3 * t)], -1)
+            T = dc / np.linalg.norm(dc, axis=-1, keepdims=True)
+            N = np.cross(T, np.array([0.0, 0.0, 1.0]))
+            N /= np.linalg.norm(N, axis=-1, keepdims=True)
+            B = np.cross(T, N)
+            s = 2 * np.pi * V
+            return c + 0.35 * (np.cos(s)[..., None] * N + np.sin(s)[..., None] * B)
+        v, f = _grid_surface(point, 480, 48, True, True)
+        m = trimesh.Trimesh(v, f[:, ::-1], process=True)
+    elif name == "facets":  # a faceted low-poly solid: convex hull of 40 points
+        rng = np.random.default_rng(11)
+        p = rng.normal(size=(40, 3)) * np.array([1.0, 0.7, 0.5])
+        m = trimesh.convex.convex_hull(p)
+    elif name == "creased":  # a five-pointed star prism: convex and concave creases
+        k = np.arange(10)
+        rad = np.where(k % 2 == 0, 1.0, 0.45)
+        ring = np.stack([rad * np.cos(np.pi * k / 5), rad * np.sin(np.pi * k / 5)], 1)
+        v = np.concatenate([np.c_[ring, np.full(10, -0.3)], np.c_[ring, np.full(10, 0.3)], [[0, 0, -0.3], [0, 0, 0.3]]])
+        j = (k + 1) % 10
+        f = np.concatenate([np.stack([k, j, j + 10], 1), np.stack([k, j + 10, k + 10], 1),
+                            np.stack([np.full(10, 20), j, k], 1), np.stack([np.full(10, 21), k + 10, j + 10], 1)])
+        m = trimesh.Trimesh(v, f, process=True)
+        m.fix_normals()
+    elif name == "critter":  # a body with two horns, two ears and a tail (thin, pointed)
+        m = trimesh.creation.icosphere(subdivisions=6)
+        u = np.asarray(m.vertices)
+        r = np.ones(len(u))
+        spikes = [((0.35, 0.35, 0.87), 0.9, 0.16), ((-0.35, 0.35, 0.87), 0.9, 0.16),  # horns
+                  ((0.75, 0.1, 0.6), 0.45, 0.3), ((-0.75, 0.1, 0.6), 0.45, 0.3),  # ears
+                  ((0.0, -1.0, -0.15), 1.4, 0.12)]  # tail
+        for axis, length, width in spikes:
+            a = np.asarray(axis) / np.linalg.norm(axis)
+            s = np.clip((u @ a - np.cos(width)) / (1 - np.cos(width)), 0, 1)
+            r += length * s**2
+        m = trimesh.Trimesh(u * r[:, None] * np.array([1.0, 1.3, 0.8]), m.faces)
+    else:
+        raise ValueError(name)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
 
 
-def load_shape(name: str):
+def load_input(name: str):
+    """(vertices, faces) of the clean mesh behind input ``name`` (NAME or NAME-scan)."""
     from tetraquads.core.io import load_geometry
 
-    if name in FILES:
-        path = DATA / FILES[name]
+    base = name[: -len("-scan")] if name.endswith("-scan") else name
+    if base in FILES:
+        path = DATA / FILES[base]
         if not path.is_file():
             print(f"skip {name}: {path} not found")
             return None
         g = load_geometry(path)
-        return np.asarray(g.vertices), np.asarray(g.faces)
-    return procedural(name)
+        return np.asarray(g.vertices), np.asarray(g.faces), path
+    v, f = procedural(base)
+    return v, f, None
+
+
+def make_scan(v, f, count: int, sigma: float, seed: int):
+    """Points of a scan of (v, f): area-uniform, Gaussian noise σ × diagonal, plus
+    OUTLIER_SHARE uniform outliers in the box grown by 5 %."""
+    from tetraquads.core.sampling import sample_surface
+
+    rng = np.random.default_rng(seed)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    p, _ = sample_surface(v, f, count, seed=seed)
+    p = p + rng.normal(scale=sigma * diag, size=p.shape)
+    lo, hi = v.min(0), v.max(0)
+    pad = 0.05 * (hi - lo)
+    out = rng.uniform(lo - pad, hi + pad, size=(int(round(OUTLIER_SHARE * count)), 3))
+    return np.concatenate([p, out])
 
 
 # ---------------------------------------------------------------------------------------
@@ -100,51 +188,101 @@ def _scene(vertices, faces):
     return scene
 
 
-def _distance(scene, points) -> np.ndarray:
+def _tensor(points):
     import open3d as o3d
 
-    q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
-    return scene.compute_distance(q).numpy().astype(np.float64)
+    return o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
 
 
-def metrics(out_v, out_f, in_v, in_f, in_points, diag: float, seed: int = 1) -> dict[str, float]:
-    """Chamfer, p95, max (÷ diagonal) and spurious share between output and input meshes."""
-    from tetraquads.core.sampling import sample_surface
+def components(faces: np.ndarray, n_vertices: int) -> int:
+    """Connected components of a triangle mesh (vertices joined by edges)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-    if len(out_f) == 0:
-        return {"chamfer": np.inf, "p95": np.inf, "max": np.inf, "spurious": 1.0, "one_out": np.inf, "one_in": np.inf}
-    out_pts, _ = sample_surface(out_v, out_f, METRIC_POINTS, seed=seed, allow_flat=True)
-    d_out = _distance(_scene(in_v, in_f), out_pts) / diag  # output → input
-    d_in = _distance(_scene(out_v, out_f), in_points) / diag  # input → output
-    both = np.concatenate([d_out, d_in])
-    return {
-        "chamfer": 0.5 * (d_out.mean() + d_in.mean()),
-        "one_out": d_out.mean(),
-        "one_in": d_in.mean(),
-        "p95": float(np.percentile(both, 95)),
-        "max": float(both.max()),
-        "spurious": float((d_out > SPURIOUS_DISTANCE).mean()),
-    }
+    f = np.asarray(faces, dtype=np.int64)
+    used = np.unique(f)
+    e = f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    _, labels = connected_components(g, directed=False)
+    return int(len(np.unique(labels[used])))
+
+
+def merged(v, f):
+    import trimesh
+
+    m = trimesh.Trimesh(v, f, process=False)
+    m.merge_vertices()
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+class Reference:
+    """The clean input mesh: its distance scene, face normals and metric points."""
+
+    def __init__(self, v, f):
+        from tetraquads.core.sampling import face_areas_normals, sample_surface
+
+        self.v, self.f = merged(v, f)
+        self.diag = float(np.linalg.norm(self.v.max(0) - self.v.min(0)))
+        self.scene = _scene(self.v, self.f)
+        self.normals = face_areas_normals(self.v, self.f)[1]
+        self.points, _ = sample_surface(self.v, self.f, METRIC_POINTS, seed=7, allow_flat=True)
+        self.components = components(self.f, len(self.v))
+
+    def metrics(self, out_v, out_f) -> dict[str, float]:
+        from tetraquads.core.sampling import sample_surface
+
+        if len(out_f) == 0:
+            return {"chamfer": np.inf, "far": 1.0, "off30": 1.0, "comps": 0, "tris": 0}
+        pts, nrm = sample_surface(out_v, out_f, METRIC_POINTS, seed=1, allow_flat=True)
+        closest = self.scene.compute_closest_points(_tensor(pts))
+        d_out = np.linalg.norm(closest["points"].numpy() - pts, axis=1) / self.diag
+        ref_n = self.normals[closest["primitive_ids"].numpy().astype(np.int64)]
+        cos = np.abs(np.einsum("ij,ij->i", ref_n, nrm))
+        d_in = _scene(out_v, out_f).compute_distance(_tensor(self.points)).numpy() / self.diag
+        return {
+            "chamfer": 0.5 * (float(d_out.mean()) + float(d_in.mean())),
+            "far": float((d_out > FAR_DISTANCE).mean()),
+            "off30": float((cos < np.cos(np.radians(NORMAL_ANGLE))).mean()),
+            "comps": components(out_f, len(out_v)),
+            "tris": int(len(out_f)),
+        }
 
 
 # ---------------------------------------------------------------------------------------
-# methods
+# the two methods
 
 
-def run_tetraquad(v, f, points, normals, params):
-    from tetraquads.core.build import build_from_points
-    from tetraquads.core.extract import extract_zero_set
+def run_cli(input_path: Path, workdir: Path, crop: bool, extra: list[str]):
+    """``batch.py build INPUT --tetraquad OUT.npz --mesh OUT.ply`` with the defaults;
+    returns (mesh vertices, faces, npz contents, wall seconds)."""
+    import trimesh
 
+    from tetraquads.core.io import load_npz
+
+    npz, ply = workdir / "out.npz", workdir / "out.ply"
+    cmd = [sys.executable, str(ROOT / "batch.py"), "build", str(input_path), "--tetraquad", str(npz), "--mesh", str(ply)]
+    cmd += (["--crop"] if crop else []) + extra
     t0 = time.perf_counter()
-    result = build_from_points(points, normals, params)
-    seconds = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    mv, mf = extract_zero_set(result.tetraquad, subdivisions=EXTRACT_SUBDIVISIONS)
-    return result, seconds, (mv, mf), time.perf_counter() - t1
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"batch.py build failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+    mesh = trimesh.load(str(ply), process=False)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces), load_npz(npz), wall
+
+
+def open3d_normals(points):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(points)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+    pcd.orient_normals_consistent_tangent_plane(30)
+    return np.asarray(pcd.normals)
 
 
 def run_poisson(points, normals, depth: int):
-    """Screened Poisson at ``depth``: (mesh as is, mesh cropped at the 2 % density quantile, seconds)."""
+    """Screened Poisson at ``depth``: (mesh as is, cropped at the 2 % density quantile, seconds)."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud()
@@ -156,79 +294,88 @@ def run_poisson(points, normals, depth: int):
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     dens = np.asarray(dens)
     keep = dens >= np.quantile(dens, 0.02)
-    fk = f[keep[f].all(axis=1)]
-    return (v, f), (v, fk), seconds
+    return (v, f), (v, f[keep[f].all(axis=1)]), seconds
 
 
 # ---------------------------------------------------------------------------------------
 
 
+def default_inputs() -> list[str]:
+    names = list(FILES) + list(PROCEDURAL)
+    return names + [f"{n}-scan" for n in names]
+
+
+def bench_input(name: str, index: int, args, workdir: Path) -> list[dict]:
+    shape = load_input(name)
+    if shape is None:
+        return []
+    v, f, path = shape
+    ref = Reference(v, f)
+    base = name[: -len("-scan")] if name.endswith("-scan") else name
+    scan = name.endswith("-scan")
+    if scan:
+        sigma = NOISE[index % len(NOISE)]
+        points = make_scan(v, f, args.samples, sigma, seed=index)
+        path = workdir / f"{name}.xyz"
+        np.savetxt(path, points, fmt="%.7g")
+    elif path is None:
+        import trimesh
+
+        path = workdir / f"{name}.ply"
+        trimesh.Trimesh(v, f, process=False).export(str(path))
+    extra = [] if args.samples == 100_000 else ["--samples", str(args.samples)]
+    mv, mf, contents, wall = run_cli(path, workdir, base in OPEN, extra + args.cli)
+    tq = contents.tetraquad
+    meta = tq.metadata
+    label = name + (" (σ %.1f%%)" % (100 * sigma) if scan else "")
+    row = {"input": label, "method": "TetraQuad" + (" --crop" if base in OPEN else ""),
+           "seconds": float(meta.get("seconds", np.nan)), "wall": wall, "qverts": tq.n_vertices,
+           "timings": meta.get("timings", {}), "ref_comps": ref.components, **ref.metrics(mv, mf)}
+    print(_fmt(row), "| stages", " ".join(f"{k} {x:.2f}" for k, x in row["timings"].items()
+                                          if isinstance(x, (int, float))), flush=True)
+    rows = [row]
+    if args.no_poisson:
+        return rows
+    if scan:
+        t0 = time.perf_counter()
+        pn = open3d_normals(points)
+        t_normals = time.perf_counter() - t0
+        pp = points
+    else:
+        pp, pn, t_normals = contents.samples, contents.normals, 0.0
+    best = None
+    for depth in POISSON_DEPTHS:
+        plain, cropped, t_p = run_poisson(pp, pn, depth)
+        for tag, (pv, pf) in (("", plain), (" crop", cropped)):
+            prow = {"input": label, "method": f"Poisson-{depth}{tag}", "seconds": t_p + t_normals, "wall": np.nan,
+                    "qverts": 0, "ref_comps": ref.components, **ref.metrics(pv, pf)}
+            print(_fmt(prow), flush=True)
+            if depth == 8 and not tag:
+                p8 = prow
+            if best is None or prow["chamfer"] < best["chamfer"]:
+                best = prow
+    rows.append({**best, "method": "best " + best["method"], "p8_seconds": p8["seconds"]})
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--shapes", default="bunny,spot,fandisk,torus,blob")
-    ap.add_argument("--samples", type=int, default=100_000)
-    ap.add_argument("--resolution", type=float, default=None)
-    ap.add_argument("--method", default=None)
-    ap.add_argument("--band", type=float, default=None)
-    ap.add_argument("--refinement-steps", type=int, default=None, dest="refinement_steps")
+    ap.add_argument("--inputs", default=",".join(default_inputs()),
+                    help="comma-separated: " + ", ".join(default_inputs()))
+    ap.add_argument("--samples", type=int, default=100_000, help="points of each scan, and --samples of the build (default 100000)")
     ap.add_argument("--no-poisson", action="store_true")
-    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                    help="any other BuildParams field, e.g. --set gradient_fraction=1")
+    ap.add_argument("--cli", nargs=argparse.REMAINDER, default=[], help="extra batch.py build options (after everything else)")
     args = ap.parse_args(argv)
     _load_package()
-    from tetraquads.core.build import BuildParams
-    from tetraquads.core.sampling import sample_surface
-
     try:
         import open3d  # noqa: F401
     except ImportError as exc:
         print(f"open3d is needed (pip install -r bench/requirements.txt): {exc}")
         return 1
     rows = []
-    for name in [s.strip() for s in args.shapes.split(",") if s.strip()]:
-        shape = load_shape(name)
-        if shape is None:
-            continue
-        v, f = shape
-        diag = float(np.linalg.norm(v.max(0) - v.min(0)))
-        points, normals = sample_surface(v, f, args.samples, seed=0)
-        ref_points, _ = sample_surface(v, f, METRIC_POINTS, seed=7)
-        kw = {k: getattr(args, k) for k in ("resolution", "method", "refinement_steps", "band") if getattr(args, k) is not None}
-        for item in args.set:
-            key, _, value = item.partition("=")
-            kw[key] = type(getattr(BuildParams, key))(value)
-        params = BuildParams(samples=args.samples, **kw)
-        result, seconds, (mv, mf), t_extract = run_tetraquad(v, f, points, normals, params)
-        tq = result.tetraquad
-        m = metrics(mv, mf, v, f, ref_points, diag)
-        row = {"shape": name, "method": "TetraQuad", "seconds": seconds,
-               "t_tet": result.timings.get("tetrahedralize", np.nan),
-               "t_fit": result.timings.get("fit", 0.0) + result.timings.get("refine", 0.0),
-               "tets": tq.n_tets, "qverts": tq.n_vertices, "tris": len(mf), **m}
-        print(_fmt(row), f"(extract {t_extract:.1f} s, residual {result.residual.get('rms_value', np.nan):.2e})", flush=True)
-        # cropped like Poisson's density crop, from the samples alone: drop the faces
-        # farther than half a band edge from every sample (hole fills)
-        from scipy.spatial import cKDTree
-
-        far = cKDTree(points).query(mv[mf].mean(axis=1))[0] > CROP * params.resolution * diag
-        mc = metrics(mv, mf[~far], v, f, ref_points, diag)
-        crow = {**row, "method": "TetraQuadcrop", "tris": int((~far).sum()), **mc}
-        print(_fmt(crow), flush=True)
-        rows.append(row)
-        rows.append({**(crow if crow["chamfer"] < row["chamfer"] else row), "method": "TetraQuad*"})
-        if args.no_poisson:
-            continue
-        for depth in (7, 8):
-            plain, cropped, t_p = run_poisson(points, normals, depth)
-            best = None
-            for label, (pv, pf) in (("", plain), ("crop", cropped)):
-                pm = metrics(pv, pf, v, f, ref_points, diag)
-                prow = {"shape": name, "method": f"Poisson{depth}{label}", "seconds": t_p, "t_tet": np.nan,
-                        "t_fit": np.nan, "tets": 0, "qverts": 0, "tris": len(pf), **pm}
-                print(_fmt(prow), flush=True)
-                if best is None or pm["chamfer"] < best["chamfer"]:
-                    best = prow
-            rows.append({**best, "method": f"Poisson{depth}*"})
+    with tempfile.TemporaryDirectory(prefix="tq_bench_") as tmp:
+        for index, name in enumerate(n.strip() for n in args.inputs.split(",") if n.strip()):
+            rows += bench_input(name, index, args, Path(tmp))
     print()
     print(_header())
     for r in rows:
@@ -238,42 +385,33 @@ def main(argv=None) -> int:
     return 0
 
 
-_COLS = ("shape", "method", "seconds", "t_tet", "t_fit", "tets", "qverts", "tris", "chamfer", "p95", "max", "spurious")
-
-
 def _header() -> str:
-    return "{:<8} {:<13} {:>7} {:>6} {:>6} {:>8} {:>7} {:>7} {:>9} {:>9} {:>9} {:>8}".format(*_COLS)
+    return "{:<22} {:<20} {:>7} {:>7} {:>7} {:>8} {:>9} {:>7} {:>7} {:>8}".format(
+        "input", "method", "build s", "wall s", "qverts", "tris", "Chamfer", "far %", "off30 %", "comps")
 
 
 def _fmt(r) -> str:
-    return "{:<8} {:<13} {:>7.2f} {:>6.2f} {:>6.2f} {:>8d} {:>7d} {:>7d} {:>9.2e} {:>9.2e} {:>9.2e} {:>7.3f}%".format(
-        r["shape"], r["method"], r["seconds"], r["t_tet"], r["t_fit"], int(r["tets"]), int(r["qverts"]),
-        int(r["tris"]), r["chamfer"], r["p95"], r["max"], 100 * r["spurious"])
+    return "{:<22} {:<20} {:>7.2f} {:>7.2f} {:>7d} {:>8d} {:>9.2e} {:>7.3f} {:>7.3f} {:>4d} ({:d})".format(
+        r["input"], r["method"], r["seconds"], r["wall"], int(r["qverts"]), int(r["tris"]), r["chamfer"],
+        100 * r["far"], 100 * r["off30"], int(r["comps"]), int(r["ref_comps"]))
 
 
 def _verdict(rows) -> None:
-    by = {(r["shape"], r["method"]): r for r in rows}
-    for shape in dict.fromkeys(r["shape"] for r in rows):
-        tq = by.get((shape, "TetraQuad*"))
-        p7, p8 = by.get((shape, "Poisson7*")), by.get((shape, "Poisson8*"))
-        if tq is None:
-            continue
+    ours = [r for r in rows if r["method"].startswith("TetraQuad")]
+    best = {r["input"]: r for r in rows if r["method"].startswith("best ")}
+    for tq in ours:
+        p = best.get(tq["input"])
+        checks = [("far <= 0.1%", tq["far"] <= 0.001), ("comps <= input's", tq["comps"] <= tq["ref_comps"]),
+                  ("<= 30k quadric vertices", tq["qverts"] <= 30_000)]
         parts = []
-        if p8 is not None:
-            parts.append(f"Chamfer/P8 {tq['chamfer'] / p8['chamfer']:.2f}, time/P8 {tq['seconds'] / p8['seconds']:.2f}")
-        if p7 is not None:
-            parts.append(f"Chamfer/P7 {tq['chamfer'] / p7['chamfer']:.2f}")
-        checks = []
-        if shape in ("bunny", "spot") and p8 is not None:
-            checks.append(("Chamfer <= P8", tq["chamfer"] <= p8["chamfer"]))
-            checks.append(("<= 30k quadric vertices", tq["qverts"] <= 30_000))
-            checks.append(("time <= 3x P8", tq["seconds"] <= 3 * p8["seconds"]))
-        if shape == "fandisk" and p7 is not None:
-            checks.append(("Chamfer <= P7", tq["chamfer"] <= p7["chamfer"]))
-        limit = 0.015 if shape == "bunny" else 0.001
-        whole = by[(shape, "TetraQuad")]  # spurious share of the watertight (uncropped) result
-        checks.append((f"spurious <= {100 * limit:.1f}% (uncropped)", whole["spurious"] <= limit))
-        print(f"{shape}: " + "; ".join(parts) + " | " + ", ".join(f"{n}: {'MET' if ok else 'missed'}" for n, ok in checks))
+        if p is not None:
+            parts = [f"Chamfer/best Poisson {tq['chamfer'] / p['chamfer']:.2f} ({p['method'][5:]})",
+                     f"build/Poisson-8 {tq['seconds'] / p['p8_seconds']:.2f}"]
+            checks += [("Chamfer <= best Poisson", tq["chamfer"] <= p["chamfer"]),
+                       ("off30 <= Poisson's", tq["off30"] <= p["off30"]),
+                       ("build <= 2x Poisson-8", tq["seconds"] <= 2 * p["p8_seconds"])]
+        print(f"{tq['input']}: " + "; ".join(parts) + " | "
+              + ", ".join(f"{n}: {'MET' if ok else 'missed'}" for n, ok in checks))
 
 
 if __name__ == "__main__":

@@ -33,11 +33,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .errors import TetraQuadError
+from .projection import may_contain_surface
 from .raycast import TET_EDGES, nearest_root
 from .tetraquad import TetraQuad
 
 #: Largest accepted ``subdivisions`` (n³ sub-tets per tet).
 MAX_SUBDIVISIONS = 16
+#: Default marching subdivision of each tet (every tet edge split in two).
+DEFAULT_SUBDIVISIONS = 2
+#: Default refinement tolerance: an edge is split while its midpoint is farther than this
+#: share of its tetrahedron's mean edge from C = 0.
+DEFAULT_TOLERANCE = 3e-3
+#: Most rounds of adaptive edge splitting.
+MAX_ROUNDS = 5
 
 
 def reference_subdivision(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -113,20 +121,27 @@ _TABLE, _TABLE_COUNT = _marching_table()
 
 
 def extract_zero_set(
-    tq: TetraQuad, subdivisions: int = 2, tets: ArrayLike | None = None
+    tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: ArrayLike | None = None,
+    tolerance: float = DEFAULT_TOLERANCE, max_rounds: int = MAX_ROUNDS,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Triangle mesh (vertices (V, 3) float64, faces (F, 3) int64) of C = 0.
 
-    ``subdivisions`` n splits every tet edge into n (n³ sub-tets per tet); ``tets``
-    optionally restricts the extraction to those tet indices (or a boolean mask).  Faces
-    are oriented with normals towards C > 0 (outwards); empty arrays when there is no
-    surface.  See the module docstring for the algorithm.
+    ``subdivisions`` n splits every tet edge into n (n³ sub-tets per tet) for marching
+    tetrahedra; ``tets`` optionally restricts the extraction to those tet indices (or a
+    boolean mask).  ``tolerance`` > 0 then refines the triangles adaptively where the
+    cubic curves (module docstring, step 5): an edge is split while its midpoint lies
+    farther than ``tolerance`` × (the mean edge of its tetrahedron) from C = 0, at most
+    ``max_rounds`` times; 0 keeps the uniform marching triangles.  Faces are oriented
+    with normals towards C > 0 (outwards); empty arrays when there is no surface.
     """
     n = int(subdivisions)
     if not 1 <= n <= MAX_SUBDIVISIONS:
         raise TetraQuadError(f"subdivisions must be between 1 and {MAX_SUBDIVISIONS}, got {subdivisions}")
+    tolerance = float(tolerance)
+    if not (np.isfinite(tolerance) and tolerance >= 0.0):
+        raise TetraQuadError(f"tolerance must be a finite number ≥ 0, got {tolerance}")
     empty = (np.zeros((0, 3), dtype=np.float64), np.zeros((0, 3), dtype=np.int64))
-    T = tq.tets
+    sel = np.arange(tq.n_tets)
     if tets is not None:
         sel = np.asarray(tets)
         if sel.dtype == bool:
@@ -136,10 +151,33 @@ def extract_zero_set(
         sel = sel.astype(np.int64).ravel()
         if sel.size and (sel.min() < 0 or sel.max() >= tq.n_tets):
             raise TetraQuadError(f"tet indices out of range: valid indices are 0..{tq.n_tets - 1}")
-        T = T[sel]
-    if len(T) == 0:
+    if len(sel) == 0:
         return empty
+    # tets where C has one strict sign (Bernstein bound) hold no surface: skip them
+    sel = sel[may_contain_surface(tq.vertices, tq.tets[sel], tq.quadrics)]
+    if len(sel) == 0:
+        return empty
+    vertices, faces, face_tet = _marching(tq, sel, n)
+    if len(faces) and tolerance > 0.0 and max_rounds > 0:
+        vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel)
+    return vertices, faces
 
+
+def _lattice_ids(names: NDArray[np.int64], base: int) -> NDArray[np.int64]:
+    """Dense ids of the distinct rows of ``names`` (P, 4), entries in [0, base): the rows
+    are ranked column by column with 1-D int64 uniques (much faster than a row unique)."""
+    key = names[:, 0] * np.int64(base) + names[:, 1]
+    for j in (2, 3):
+        _, key = np.unique(key, return_inverse=True)
+        key = key.reshape(-1).astype(np.int64) * np.int64(base) + names[:, j]
+    _, key = np.unique(key, return_inverse=True)
+    return key.reshape(-1).astype(np.int64)
+
+
+def _marching(tq: TetraQuad, sel: NDArray[np.int64], n: int):
+    """Steps 1–4 on the tets ``sel``: (vertices, faces, the tet (index into tq) of each face)."""
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64))
+    T = tq.tets[sel]
     mult, sub = reference_subdivision(n)
     L = len(mult)
     N = tq.n_vertices
@@ -151,10 +189,11 @@ def extract_zero_set(
     order = np.argsort(ids, axis=2, kind="stable")
     ids = np.take_along_axis(ids, order, axis=2).reshape(-1, 4)
     m = np.take_along_axis(m, order, axis=2).reshape(-1, 4)
-    names = ids * (n + 1) + m
-    uniq, point_of = np.unique(names, axis=0, return_inverse=True)
+    point_of = _lattice_ids(ids * (n + 1) + m, (N + 1) * (n + 1))
+    first = np.zeros(int(point_of.max()) + 1, dtype=np.int64)
+    first[point_of[::-1]] = np.arange(len(point_of))[::-1]  # one row naming each point
+    u_ids, u_w = ids[first], m[first] / n
     point_of = point_of.reshape(len(T), L)
-    u_ids, u_w = uniq // (n + 1), (uniq % (n + 1)) / n
     verts = np.concatenate([tq.vertices, np.zeros((1, 3))])
     packed = np.concatenate([tq.packed_quadrics(), np.zeros((1, 10))])
     points = np.einsum("pk,pkd->pd", u_w, verts[u_ids])
@@ -187,4 +226,205 @@ def extract_zero_set(
         t_lin = np.clip(C[b] / (C[b] - C[a]), 0.0, 1.0)
     t = np.where(np.isfinite(t), t, np.nan_to_num(t_lin, nan=0.5))
     vertices = t[:, None] * points[a] + (1.0 - t[:, None]) * points[b]
+    face_tet = sel[mixed[owner] // len(sub)]
+    return vertices, faces, face_tet
+
+
+def project_to_zero_set(tq: TetraQuad, points: ArrayLike, tet_ids: ArrayLike, reach: ArrayLike,
+                        iterations: int = 8) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Points moved onto C = 0 along the line through each point p in the direction d of
+    ∇C(p), with the cubic of the given tet (continued past the tet where needed).
+
+    On that line Q(p + s d) = Q_p + s Q_d (λ is affine: Q_d = Σ_k (∇λ_k · d) Q_k), so
+    C(p + s d) is exactly the cubic  p̂Q_pp̂ᵀ + s (2 d̂Q_pp̂ᵀ + p̂Q_dp̂ᵀ) + s² (d̂Q_pd̂ᵀ +
+    2 d̂Q_dp̂ᵀ) + s³ d̂Q_dd̂ᵀ  (d̂ = [d, 0]); Newton's method from s = 0 finds its root.
+    Returns (points, converged: |s| < ``reach`` and |C| at the root ≤ 1e-6 |C(p)|); points
+    that did not converge are returned unchanged."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    ids = np.asarray(tet_ids, dtype=np.int64).reshape(-1)
+    reach = np.broadcast_to(np.asarray(reach, dtype=np.float64), (len(p),))
+    c = tq.packed_quadrics()[tq.tets[ids]]  # (P,4,10): a b c d e f g h i j per corner
+    lam = tq.barycentric(p, ids)  # (P,4), affine continuation outside the tet
+    dlam = tq.barycentric_gradients()[ids]  # (P,4,3)
+    x, y, z = (p[:, None, k] for k in range(3))
+    # (Q_k p̂)[0:3] and p̂ Q_k p̂ᵀ from the packed coefficients
+    Qp = np.stack([c[..., 0] * x + c[..., 3] * y + c[..., 4] * z + c[..., 6],
+                   c[..., 3] * x + c[..., 1] * y + c[..., 5] * z + c[..., 7],
+                   c[..., 4] * x + c[..., 5] * y + c[..., 2] * z + c[..., 8]], axis=-1)  # (P,4,3)
+    vals = Qp[..., 0] * x + Qp[..., 1] * y + Qp[..., 2] * z + c[..., 6] * x + c[..., 7] * y + c[..., 8] * z + c[..., 9]
+    g = 2.0 * np.einsum("pk,pki->pi", lam, Qp) + np.einsum("pk,pkd->pd", vals, dlam)
+    gn = np.linalg.norm(g, axis=1)
+    d = g / np.maximum(gn, 1e-300)[:, None]
+    mu = np.einsum("pkd,pd->pk", dlam, d)  # dλ_k/ds
+    dQp = np.einsum("pki,pi->pk", Qp, d)  # d̂ Q_k p̂ᵀ
+    dx, dy, dz = (d[:, None, k] for k in range(3))
+    dQd = (c[..., 0] * dx * dx + c[..., 1] * dy * dy + c[..., 2] * dz * dz
+           + 2.0 * (c[..., 3] * dx * dy + c[..., 4] * dx * dz + c[..., 5] * dy * dz))  # d̂ Q_k d̂ᵀ
+    # the four coefficients (c0 + c1 s + c2 s² + c3 s³)
+    c0 = np.einsum("pk,pk->p", lam, vals)
+    c1 = 2.0 * np.einsum("pk,pk->p", lam, dQp) + np.einsum("pk,pk->p", mu, vals)
+    c2 = np.einsum("pk,pk->p", lam, dQd) + 2.0 * np.einsum("pk,pk->p", mu, dQp)
+    c3 = np.einsum("pk,pk->p", mu, dQd)
+    s = np.zeros(len(p))
+    for _ in range(int(iterations)):
+        f = ((c3 * s + c2) * s + c1) * s + c0
+        df = (3.0 * c3 * s + 2.0 * c2) * s + c1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(np.abs(df) > 0, f / df, 0.0)
+        s = np.clip(s - np.nan_to_num(step), -reach, reach)
+    f = ((c3 * s + c2) * s + c1) * s + c0
+    converged = (gn > 0) & np.isfinite(f) & (np.abs(f) <= 1e-6 * np.abs(c0) + 1e-300) & (np.abs(s) < reach)
+    x = p + s[:, None] * d
+    return np.where(converged[:, None], x, p), converged
+
+
+def face_neighbours(tets: NDArray[np.int64], sel: NDArray[np.int64], n_tets: int) -> NDArray[np.int64]:
+    """(n_tets, 4): for the tets ``sel``, the tet of ``sel`` across the face opposite each
+    corner (−1 on the boundary of ``sel``); rows of other tets are −1."""
+    nb = np.full((n_tets, 4), -1, dtype=np.int64)
+    T = tets[sel]
+    opposite = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    f = np.sort(T[:, opposite], axis=2).reshape(-1, 3)  # (4S, 3)
+    _, key = np.unique(f[:, 0] * np.int64(tets.max() + 1) + f[:, 1], return_inverse=True)
+    _, key = np.unique(key.reshape(-1).astype(np.int64) * np.int64(tets.max() + 1) + f[:, 2], return_inverse=True)
+    key = key.reshape(-1)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    pair = np.flatnonzero(k[1:] == k[:-1])  # an interior face: two consecutive rows
+    a, b = order[pair], order[pair + 1]
+    owner = np.repeat(sel, 4)
+    nb.reshape(-1)[(owner * 4 + np.tile(np.arange(4), len(sel)))[a]] = owner[b]
+    nb.reshape(-1)[(owner * 4 + np.tile(np.arange(4), len(sel)))[b]] = owner[a]
+    return nb
+
+
+def _project_inside(tq: TetraQuad, points: NDArray, tet_ids: NDArray, reach: NDArray,
+                    neighbours: NDArray[np.int64], slack: float = 1e-9):
+    """:func:`project_to_zero_set` with the result inside the tet whose cubic placed it
+    (so it lies on the TetraQuad's own C = 0): a point that leaves its tet through a face
+    is projected again with the cubic of the tet across that face, and given up on if it
+    leaves that one too."""
+    target, ok = project_to_zero_set(tq, points, tet_ids, reach)
+    lam = tq.barycentric(target, tet_ids)
+    out = ok & (lam.min(axis=1) < -slack)
+    if out.any():
+        idx = np.flatnonzero(out)
+        ok[idx] = False
+        other = neighbours[tet_ids[idx], np.argmin(lam[idx], axis=1)]
+        idx, other = idx[other >= 0], other[other >= 0]
+        if len(idx):
+            again, ok2 = project_to_zero_set(tq, points[idx], other, reach[idx])
+            ok2 &= tq.barycentric(again, other).min(axis=1) >= -slack
+            target[idx[ok2]] = again[ok2]
+            ok[idx[ok2]] = True
+    return target, ok
+
+
+def _split_faces(faces: NDArray[np.int64], marked_mid: NDArray[np.int64],
+                 vertices: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Red–green split of triangles whose edges (v0v1, v1v2, v2v0) carry new midpoint ids
+    ``marked_mid`` (F, 3; −1 = not split): 1 → 2, 2 → 3 (the quad cut along its shorter
+    diagonal), 3 → 4 triangles, orientation kept.  Returns (faces, parent face of each)."""
+    marks = marked_mid >= 0
+    count = marks.sum(axis=1)
+    out, parent = [faces[count == 0]], [np.flatnonzero(count == 0)]
+    rows = np.arange(len(faces))
+    # one split edge: roll it to position 0
+    one = np.flatnonzero(count == 1)
+    if len(one):
+        r = np.argmax(marks[one], axis=1)
+        f = np.stack([faces[one, (r + j) % 3] for j in range(3)], axis=1)
+        mid = marked_mid[one, r]
+        out += [np.stack([f[:, 0], mid, f[:, 2]], 1), np.stack([mid, f[:, 1], f[:, 2]], 1)]
+        parent += [one, one]
+    # two split edges: roll the unsplit one to position 2
+    two = np.flatnonzero(count == 2)
+    if len(two):
+        r = (np.argmin(marks[two], axis=1) + 1) % 3
+        f = np.stack([faces[two, (r + j) % 3] for j in range(3)], axis=1)
+        m0 = marked_mid[two, r]
+        m1 = marked_mid[two, (r + 1) % 3]
+        d0 = np.linalg.norm(vertices[f[:, 0]] - vertices[m1], axis=1)
+        d1 = np.linalg.norm(vertices[m0] - vertices[f[:, 2]], axis=1)
+        short0 = (d0 <= d1)[:, None]
+        out.append(np.stack([m0, f[:, 1], m1], 1))
+        out.append(np.where(short0, np.stack([f[:, 0], m0, m1], 1), np.stack([f[:, 0], m0, f[:, 2]], 1)))
+        out.append(np.where(short0, np.stack([f[:, 0], m1, f[:, 2]], 1), np.stack([m0, m1, f[:, 2]], 1)))
+        parent += [two, two, two]
+    three = np.flatnonzero(count == 3)
+    if len(three):
+        f, mm = faces[three], marked_mid[three]
+        out += [np.stack([f[:, 0], mm[:, 0], mm[:, 2]], 1), np.stack([mm[:, 0], f[:, 1], mm[:, 1]], 1),
+                np.stack([mm[:, 2], mm[:, 1], f[:, 2]], 1), np.stack([mm[:, 0], mm[:, 1], mm[:, 2]], 1)]
+        parent += [three] * 4
+    del rows
+    return np.concatenate(out), np.concatenate(parent)
+
+
+def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_rounds: int, sel):
+    """Step 5: split the edges whose midpoint is farther than tolerance × (mean edge of
+    the face's tet) from C = 0, the new vertex on C = 0, until none is or ``max_rounds``.
+    An edge that passed the test keeps its two vertices, so it is never tested again."""
+    tet_edge = np.linalg.norm(
+        tq.vertices[tq.tets[:, TET_EDGES[:, 0]]] - tq.vertices[tq.tets[:, TET_EDGES[:, 1]]], axis=2
+    ).mean(axis=1)
+    neighbours = face_neighbours(tq.tets, sel, tq.n_tets)
+    passed = np.zeros(0, dtype=np.int64)  # sorted keys lo·2³² + hi of edges found flat enough
+    for _ in range(max_rounds):
+        ends = faces[:, [[0, 1], [1, 2], [2, 0]]]  # (F,3,2)
+        key = (ends.min(axis=2) << np.int64(32)) | ends.max(axis=2)
+        ukey, index, inverse = np.unique(key.ravel(), return_index=True, return_inverse=True)
+        todo = np.flatnonzero(~np.isin(ukey, passed, assume_unique=True))
+        if len(todo) == 0:
+            break
+        a, b = ukey[todo] >> np.int64(32), ukey[todo] & np.int64(0xFFFFFFFF)
+        owner = np.repeat(face_tet, 3)[index[todo]]
+        mid = 0.5 * (vertices[a] + vertices[b])
+        length = np.linalg.norm(vertices[a] - vertices[b], axis=1)
+        target, ok = _project_inside(tq, mid, owner, 0.5 * length, neighbours)
+        split = ok & (np.linalg.norm(target - mid, axis=1) > tolerance * tet_edge[owner])
+        passed = np.union1d(passed, ukey[todo[~split]])
+        if not split.any():
+            break
+        new_id = np.full(len(ukey), -1, dtype=np.int64)
+        new_id[todo[split]] = len(vertices) + np.arange(int(split.sum()))
+        vertices = np.concatenate([vertices, target[split]])
+        faces, parent = _split_faces(faces, new_id[inverse.reshape(-1, 3)], vertices)
+        face_tet = face_tet[parent]
     return vertices, faces
+
+
+# ---------------------------------------------------------------------------------------
+# crop: the parts of the zero set that no sample supports (hole fills of open scans)
+
+
+def crop_distance(tq: TetraQuad, samples: ArrayLike) -> float:
+    """Default crop distance: half the median tetrahedron edge, and at least three times
+    the median spacing of the samples (so a sparse scan is not cut open between them)."""
+    from scipy.spatial import cKDTree
+
+    s = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
+    edges = np.linalg.norm(tq.vertices[tq.tets[:, TET_EDGES[:, 0]]] - tq.vertices[tq.tets[:, TET_EDGES[:, 1]]], axis=2)
+    probe = s[:: max(1, len(s) // 20_000)]
+    spacing = float(np.median(cKDTree(s).query(probe, k=2)[0][:, 1])) if len(s) > 1 else 0.0
+    return max(0.5 * float(np.median(edges)), 3.0 * spacing)
+
+
+def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
+                    distance: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """The triangles of a mesh whose centroid lies within ``distance`` of some sample,
+    and only the vertices they use (a watertight zero set cut open where the fit closed
+    a hole of the input).  The TetraQuad itself is not changed."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    s = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
+    if len(f) == 0:
+        return v[:0], f
+    if len(s) == 0:
+        raise TetraQuadError("cropping needs the samples the fit used, and there are none")
+    d, _ = cKDTree(s).query(v[f].mean(axis=1), distance_upper_bound=float(distance), workers=-1)
+    f = f[np.isfinite(d)]
+    used, inverse = np.unique(f, return_inverse=True)
+    return v[used], inverse.reshape(-1, 3).astype(np.int64)

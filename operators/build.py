@@ -199,13 +199,16 @@ def summary(tq: Any, meta: dict[str, Any]) -> str:
 
 
 def create_result_object(
-    context: bpy.types.Context, source: bpy.types.Object | None, tq: Any, meta: dict[str, Any], name: str
+    context: bpy.types.Context, source: bpy.types.Object | None, tq: Any, meta: dict[str, Any], name: str,
+    samples: Any = None,
 ) -> bpy.types.Object:
     """New TetraQuad object next to ``source`` (its first collection, its world matrix),
-    with the source's build settings; it becomes the active, selected object."""
+    with the source's build settings and the fit's ``samples`` (for cropping its zero
+    set); it becomes the active, selected object."""
     collection = source.users_collection[0] if source is not None and source.users_collection else context.scene.collection
     obj = storage.create_tetraquad_object(collection, tq, name, matrix_world=source.matrix_world if source else None)
     storage.set_metadata(obj, meta)
+    storage.set_samples(obj, samples)
     if source is not None and hasattr(obj, "tetraquad_build") and hasattr(source, "tetraquad_build"):
         for key, value in source.tetraquad_build.as_dict().items():
             setattr(obj.tetraquad_build, key, value)
@@ -217,10 +220,12 @@ def create_result_object(
     return obj
 
 
-def replace_tetraquad(obj: bpy.types.Object, tq: Any, meta: dict[str, Any]) -> None:
-    """Store ``tq`` in ``obj``'s mesh in place (object, name, matrix and settings kept)."""
+def replace_tetraquad(obj: bpy.types.Object, tq: Any, meta: dict[str, Any], samples: Any = None) -> None:
+    """Store ``tq`` (and the fit's ``samples``) in ``obj``'s mesh in place (object, name,
+    matrix and settings kept)."""
     storage.tetraquad_to_mesh(tq, mesh=obj.data)
     storage.set_metadata(obj, meta)
+    storage.set_samples(obj, samples)
     obj.data.update()
 
 
@@ -499,7 +504,7 @@ class TETRAQUAD_OT_build(_BuildBase, bpy.types.Operator):
     def _store(self, context, source, result, settings) -> str:
         name = f"{self._source_name_of(source)}_TetraQuad"
         meta = result_metadata(result, self._source_name_of(source), settings)
-        obj = create_result_object(context, source, result.tetraquad, meta, name)
+        obj = create_result_object(context, source, result.tetraquad, meta, name, getattr(result, "samples", None))
         return f"Built '{obj.name}': {summary(result.tetraquad, meta)}"
 
     def _source_name_of(self, source) -> str:
@@ -550,7 +555,7 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
             raise TetraQuadError(f"the TetraQuad '{self._target_name}' was removed during the build")
         source_name = source.name if source is not None else storage.source_object_name(target)
         meta = result_metadata(result, source_name, settings)
-        replace_tetraquad(target, result.tetraquad, meta)
+        replace_tetraquad(target, result.tetraquad, meta, getattr(result, "samples", None))
         return f"Rebuilt '{target.name}': {summary(result.tetraquad, meta)}"
 
 

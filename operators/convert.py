@@ -7,7 +7,7 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import TetraQuadError
-from .import_export import SUBDIVISIONS, _active_tetraquad_poll, _one_line, mesh_from_triangles, zero_set_of
+from .import_export import CROP, SUBDIVISIONS, _active_tetraquad_poll, _one_line, mesh_from_triangles, zero_set_of
 
 
 class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
@@ -18,6 +18,7 @@ class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     subdivisions: SUBDIVISIONS
+    crop: CROP
 
     @classmethod
     def poll(cls, context):
@@ -26,7 +27,7 @@ class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
     def execute(self, context):
         src = context.active_object
         try:
-            verts, faces = zero_set_of(src, self.subdivisions)
+            verts, faces = zero_set_of(src, self.subdivisions, self.crop)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -169,6 +169,7 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
 
         contents = load_npz(path)
         obj = storage.create_tetraquad_object(context.collection, contents.tetraquad, path.stem)
+        storage.set_samples(obj, contents.samples)
         from ..properties import apply_build_defaults
 
         apply_build_defaults(obj.tetraquad_build, context)
@@ -266,25 +267,46 @@ class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-def zero_set_of(obj: bpy.types.Object, subdivisions: int):
-    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space."""
-    from ..core.extract import extract_zero_set
+def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
+    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space
+    (core.extract's adaptive extraction); with ``crop`` only the parts near the samples
+    its fit used (core.extract.crop_to_samples)."""
+    from ..core.extract import crop_distance, crop_to_samples, extract_zero_set
 
     tq = storage.object_to_tetraquad(obj)
+    samples = storage.get_samples(obj) if crop else None
+    if crop and samples is None:
+        raise TetraQuadError(f"'{obj.name}' keeps no fit samples to crop against (build it again, or import an .npz that has samples)")
     verts, faces = extract_zero_set(tq, subdivisions=subdivisions)
     verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0:
         raise TetraQuadError(f"'{obj.name}': the zero set C = 0 is empty (the surface does not cross any tetrahedron)")
+    if crop:
+        verts, faces = crop_to_samples(verts, faces, samples, crop_distance(tq, samples))
+        if len(faces) == 0:
+            raise TetraQuadError(f"'{obj.name}': cropping removed the whole zero set (no part of it lies near the samples)")
     return verts, faces
+
+
+def _extract_default() -> int:
+    from ..core.extract import DEFAULT_SUBDIVISIONS
+
+    return DEFAULT_SUBDIVISIONS
 
 
 SUBDIVISIONS = IntProperty(
     name="Subdivisions",
-    description="Subdivision level of each tetrahedron when extracting the zero set",
-    default=2,
+    description="Marching-tetrahedra level of each tetrahedron; the triangles are then refined where the surface curves",
+    default=_extract_default(),
     min=1,
     max=6,
+)
+
+CROP = BoolProperty(
+    name="Crop",
+    description="Drop the parts of the surface far from every sample the fit used (open scans keep their holes; the TetraQuad is unchanged)",
+    default=False,
 )
 
 
@@ -299,6 +321,7 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
     check_extension = None  # keep .obj when the user typed it
     filter_glob: StringProperty(default="*.ply;*.obj", options={"HIDDEN"})
     subdivisions: SUBDIVISIONS
+    crop: CROP
     use_world_space: BoolProperty(
         name="World Space",
         description="Apply the object's transform (otherwise write object-space coordinates, like the .npz)",
@@ -319,7 +342,7 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         obj = context.active_object
         try:
-            verts, faces = zero_set_of(obj, self.subdivisions)
+            verts, faces = zero_set_of(obj, self.subdivisions, self.crop)
             if self.use_world_space:
                 m = np.array(obj.matrix_world, dtype=np.float64)
                 verts = verts @ m[:3, :3].T + m[:3, 3]

@@ -6,6 +6,8 @@ normal Q(p)[0:3,:]·p̂, root finding = bisection then Newton on the chord cubic
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty
 
+from ..core.extract import DEFAULT_SUBDIVISIONS
+
 from ._redraw import tag_view3d_redraw
 
 
@@ -72,6 +74,19 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
         min=1,
         max=32,
         update=tag_view3d_redraw,
+    )
+    # the surface mesh that Convert to Mesh and Export Mesh make from the panel
+    mesh_subdivisions: IntProperty(
+        name="Mesh Subdivisions",
+        description="Marching-tetrahedra level of each tetrahedron for Convert to Mesh and Export; the triangles are then refined where the surface curves",
+        default=DEFAULT_SUBDIVISIONS,
+        min=1,
+        max=6,
+    )
+    mesh_crop: BoolProperty(
+        name="Crop Mesh",
+        description="Convert to Mesh and Export drop the parts of the surface far from every sample the fit used (open scans keep their holes)",
+        default=False,
     )
 
 

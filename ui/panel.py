@@ -129,12 +129,14 @@ class TETRAQUAD_PT_main(_Sidebar, bpy.types.Panel):
             fraction, text = progress
             layout.progress(factor=fraction, type="BAR", text=text)
         col = layout.column(align=True)
+        obj = context.active_object
         for button in panel_buttons():
             if button.available:
-                col.operator(button.idname, text=button.text, icon=button.icon)
+                op = col.operator(button.idname, text=button.text, icon=button.icon)
+                if button.idname == "tetraquad.convert_to_mesh" and storage.is_tetraquad(obj):
+                    apply_mesh_settings(op, obj.tetraquad_display)
             else:
                 col.label(text=f"{button.text} (not available)", icon="ERROR")
-        obj = context.active_object
         if obj is None:
             layout.label(text="No active object", icon="INFO")
 
@@ -175,6 +177,35 @@ class TETRAQUAD_PT_display(_ForTetraQuad, _Sidebar, bpy.types.Panel):
                 row.enabled = settings.show_wireframe
 
 
+#: the display settings shaping the surface mesh, and the operator property each sets
+MESH_FIELDS = (("mesh_subdivisions", "subdivisions"), ("mesh_crop", "crop"))
+
+
+def apply_mesh_settings(op: Any, settings: Any) -> None:
+    """Give an extraction operator's button the object's surface-mesh settings."""
+    for field, prop in MESH_FIELDS:
+        setattr(op, prop, getattr(settings, field))
+
+
+class TETRAQUAD_PT_surface(_ForTetraQuad, _Sidebar, bpy.types.Panel):
+    bl_idname = "TETRAQUAD_PT_surface"
+    bl_label = "Surface Mesh"
+    bl_parent_id = "TETRAQUAD_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        settings = context.active_object.tetraquad_display
+        for field, _prop in MESH_FIELDS:
+            layout.prop(settings, field)
+        row = layout.row(align=True)
+        for idname, text, icon in (("tetraquad.convert_to_mesh", "Convert", "MESH_DATA"),
+                                   ("tetraquad.export_mesh", "Export", "EXPORT")):
+            if operator_available(idname):
+                apply_mesh_settings(row.operator(idname, text=text, icon=icon), settings)
+
+
 class TETRAQUAD_PT_statistics(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_idname = "TETRAQUAD_PT_statistics"
     bl_label = "Statistics"
@@ -206,6 +237,7 @@ CLASSES = (
     TETRAQUAD_PT_main,
     TETRAQUAD_PT_build,
     TETRAQUAD_PT_display,
+    TETRAQUAD_PT_surface,
     TETRAQUAD_PT_statistics,
     TETRAQUAD_PT_screenshot,
 )

@@ -105,7 +105,7 @@ def test_help_documents_every_option():
     for command in ("build", "render", "info", "demo"):
         assert command in top.stdout
     expected = {
-        "build": ["INPUT", "--tetraquad", "--mesh", "--blend", "--image", "--samples", "--resolution", "--method", "--seed", "--max-tets"],
+        "build": ["INPUT", "--tetraquad", "--mesh", "--subdivisions", "--crop", "--blend", "--image", "--samples", "--resolution", "--method", "--seed", "--max-tets"],
         "render": ["INPUT", "--image", "--depth", "--resolution", "--camera"],
         "info": ["FILE.npz"],
         "demo": ["OUTDIR"],
@@ -329,6 +329,35 @@ def test_build_point_cloud_as_blender_script(tmp_path):
     assert c[0] < 0 < c[1]
     on = 2.0 + 0.5 * n[:50]
     assert np.abs(tq.field(on)).max() < 0.01
+
+
+def test_build_mesh_crop_keeps_the_hole_of_an_open_scan(tmp_path):
+    # a sphere with its bottom cap missing, as an oriented point cloud
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(12000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n = n[n[:, 2] > -0.98]  # a hole of radius 0.1 (6 % of the diagonal: the band spans it)
+    xyz = tmp_path / "open.xyz"
+    np.savetxt(xyz, np.hstack([0.5 * n, n]), fmt="%.9f")
+    meshes = {}
+    for tag, extra in (("whole", []), ("crop", ["--crop"]), ("coarse", ["--subdivisions", "1"])):
+        proc = run("build", xyz, "--tetraquad", tmp_path / f"{tag}.npz", "--mesh", tmp_path / f"{tag}.ply",
+                   "--resolution", "0.06", *extra)
+        assert proc.returncode == 0, proc.stderr
+        meshes[tag] = trimesh.load(tmp_path / f"{tag}.ply", process=False)
+    assert meshes["whole"].is_watertight and not meshes["crop"].is_watertight
+    whole, crop = (np.asarray(meshes[k].vertices) for k in ("whole", "crop"))
+    def axis_distance(p):  # of the lowest points, to the axis through the hole
+        low = p[p[:, 2] < -0.45]
+        return np.hypot(low[:, 0], low[:, 1]).min()
+
+    assert axis_distance(whole) < 0.01 and axis_distance(crop) > 0.03  # the middle of the fill is gone
+    assert np.abs(np.linalg.norm(crop, axis=1) - 0.5).max() < 0.02  # the rest is the sphere
+    coarse = meshes["coarse"]  # marching level 1, refined to the same tolerance
+    assert coarse.is_watertight and np.abs(np.linalg.norm(coarse.vertices, axis=1) - 0.5).max() < 0.03
+    assert_bad_input(run("build", xyz, "--tetraquad", tmp_path / "x.npz", "--crop"), "give --mesh")
+    assert_bad_input(run("build", xyz, "--tetraquad", tmp_path / "x.npz", "--mesh", tmp_path / "x.ply",
+                         "--subdivisions", "9"), "at most 8")
 
 
 def write_obj(path: Path, vertices, faces) -> None:

@@ -67,7 +67,33 @@ def test_subdivisions_refine_the_mesh():
     bpy.context.view_layer.objects.active = bpy.data.objects["Egg"]
     bpy.ops.tetraquad.convert_to_mesh(subdivisions=3)
     fine = len(bpy.context.active_object.data.polygons)
-    assert fine > 4 * coarse
+    # both are refined where the surface curves; the finer marching level starts from more
+    assert fine > 1.2 * coarse
+
+
+def test_crop_drops_the_surface_far_from_the_stored_samples():
+    src, tq = ellipsoid_object()
+    with pytest.raises(RuntimeError, match="keeps no fit samples to crop against"):
+        bpy.ops.tetraquad.convert_to_mesh(crop=True)
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    storage.set_samples(src, CENTER + RADII * d[d[:, 0] > 0])  # one half of the ellipsoid
+    np.testing.assert_allclose(storage.get_samples(src), CENTER + RADII * d[d[:, 0] > 0], atol=1e-6)
+    bpy.context.view_layer.objects.active = src
+    assert bpy.ops.tetraquad.convert_to_mesh() == {"FINISHED"}
+    whole = len(bpy.context.active_object.data.polygons)
+    bpy.context.view_layer.objects.active = src
+    assert bpy.ops.tetraquad.convert_to_mesh(crop=True) == {"FINISHED"}
+    mesh = bpy.context.active_object.data
+    assert 0.3 * whole < len(mesh.polygons) < 0.8 * whole
+    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    assert (co.reshape(-1, 3)[:, 0] > CENTER[0] - 0.3).all()  # the other half is gone
+    assert len(mesh.edges) * 2 > 3 * len(mesh.polygons)  # open: boundary edges
+    # the TetraQuad keeps its samples through a rebuild of its mesh only when given again
+    storage.tetraquad_to_mesh(tq, mesh=src.data)
+    assert storage.get_samples(src) is None
 
 
 def test_convert_polls():

@@ -7,7 +7,13 @@ import pytest
 
 from tetraquads.core import quadric as q
 from tetraquads.core.errors import TetraQuadError
-from tetraquads.core.extract import extract_zero_set, reference_subdivision
+from tetraquads.core.extract import (
+    crop_distance,
+    crop_to_samples,
+    extract_zero_set,
+    project_to_zero_set,
+    reference_subdivision,
+)
 from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid, tet_volumes
 
 trimesh = pytest.importorskip("trimesh")
@@ -99,7 +105,7 @@ def torus_tetraquad(R=0.6, r=0.22, n=8, seed=5):
 
 def test_torus_like_field():
     tq = torus_tetraquad()
-    v, f = extract_zero_set(tq, subdivisions=2)
+    v, f = extract_zero_set(tq, subdivisions=2, tolerance=0.0)  # the uniform marching triangles
     mesh = check_closed_surface(v, f)
     assert mesh.euler_number == 0 and mesh.body_count == 1  # one handle
     # vertices on the zero set of the cubic field
@@ -163,3 +169,93 @@ def test_bad_arguments():
         extract_zero_set(tq, tets=[0, 48])
     with pytest.raises(TetraQuadError, match=r"tets mask must have one entry per tet \(48\)"):
         extract_zero_set(tq, tets=np.ones(5, bool))
+
+
+# ---------------------------------------------------------------------------------------
+# adaptive refinement and crop
+
+
+def _max_deviation(v, f):
+    """Largest distance of the triangles' centroids and edge midpoints from the sphere."""
+    tri = v[f]
+    pts = np.concatenate([tri.mean(axis=1), 0.5 * (tri + np.roll(tri, 1, axis=1)).reshape(-1, 3)])
+    return np.abs(np.linalg.norm(pts - CENTER, axis=1) - RADIUS).max()
+
+
+def test_refinement_follows_the_curvature_and_stays_closed():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=4, jitter=0.15, seed=8)
+    uniform_v, uniform_f = extract_zero_set(tq, subdivisions=2, tolerance=0.0)
+    v, f = extract_zero_set(tq, subdivisions=2, tolerance=1e-3)
+    mesh = check_closed_surface(v, f)
+    assert mesh.euler_number == 2 and mesh.body_count == 1
+    np.testing.assert_allclose(np.linalg.norm(v - CENTER, axis=1), RADIUS, atol=1e-9)  # new vertices on C = 0
+    assert len(f) > 2 * len(uniform_f)
+    assert _max_deviation(v, f) < 0.25 * _max_deviation(uniform_v, uniform_f)
+    # the split criterion holds at the end: no edge midpoint is farther than the tolerance
+    # (× the tets' mean edge, here about 0.5) from the sphere after the last round
+    tri = v[f]
+    mids = 0.5 * (tri + np.roll(tri, 1, axis=1)).reshape(-1, 3)
+    edge = np.linalg.norm(tq.vertices[tq.tets[:, 0]] - tq.vertices[tq.tets[:, 1]]).mean()
+    assert np.abs(np.linalg.norm(mids - CENTER, axis=1) - RADIUS).max() < 3e-3 * max(edge, 1.0)
+
+
+def test_refinement_leaves_flat_parts_alone():
+    plane = np.zeros((4, 4))
+    plane[0, 3] = plane[3, 0] = 0.5  # C = x - 0.13 (gradient (1, 0, 0))
+    plane[3, 3] = -0.13
+    tq = constant_tetraquad(plane, n=4, jitter=0.2, seed=9)
+    v0, f0 = extract_zero_set(tq, tolerance=0.0)
+    v1, f1 = extract_zero_set(tq)
+    assert len(f1) == len(f0) > 0
+    np.testing.assert_allclose(v1[:, 0], 0.13, atol=1e-12)
+
+
+def test_refined_vertices_lie_on_the_field_of_their_tet():
+    # a spatially varying field: each new vertex is on the zero set of the tet it lies in
+    tq = torus_tetraquad(n=6)
+    v, f = extract_zero_set(tq, subdivisions=1, tolerance=1e-3)
+    check_closed_surface(v, f)
+    assert len(f) > len(extract_zero_set(tq, subdivisions=1, tolerance=0.0)[1])
+    np.testing.assert_allclose(tq.field(v), 0.0, atol=1e-9)
+
+
+def test_project_to_zero_set_moves_points_onto_the_surface():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=3)
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(50, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = CENTER + (RADIUS + rng.uniform(-0.05, 0.05, size=(50, 1))) * d
+    ids = tq.locate(p)
+    out, ok = project_to_zero_set(tq, p, ids, 0.2)
+    assert ok.all()
+    np.testing.assert_allclose(np.linalg.norm(out - CENTER, axis=1), RADIUS, atol=1e-12)
+    np.testing.assert_allclose((out - CENTER) / RADIUS, d, atol=1e-9)  # along the gradient
+    # beyond reach: not moved, reported
+    far, ok = project_to_zero_set(tq, p, ids, 1e-4)
+    moved = np.abs(np.linalg.norm(p - CENTER, axis=1) - RADIUS) > 1e-4
+    assert not ok[moved].any() and np.array_equal(far[moved], p[moved])
+
+
+def test_crop_keeps_the_part_near_the_samples():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=5, jitter=0.1, seed=10)
+    v, f = extract_zero_set(tq)
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    samples = CENTER + RADIUS * d[d[:, 2] > 0.2]  # a cap: the rest is a "hole fill"
+    distance = crop_distance(tq, samples)
+    assert 0.0 < distance < 0.5 * RADIUS
+    cv, cf = crop_to_samples(v, f, samples, distance)
+    assert 0 < len(cf) < len(f) and len(np.unique(cf)) == len(cv)
+    z = (cv[cf].mean(axis=1) - CENTER)[:, 2] / RADIUS
+    assert z.min() > 0.2 - 2 * distance / RADIUS and (cv[cf].mean(axis=1)[:, 2] - CENTER[2] > 0.3 * RADIUS).any()
+    undirected, oriented = edge_counts(cf)
+    assert (undirected == 1).any() and (oriented == 1).all()  # open, still consistently oriented
+    with pytest.raises(TetraQuadError, match="cropping needs the samples"):
+        crop_to_samples(v, f, np.zeros((0, 3)), distance)
+
+
+def test_bad_tolerance():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=2)
+    with pytest.raises(TetraQuadError, match="tolerance must be a finite number"):
+        extract_zero_set(tq, tolerance=-1.0)
