@@ -46,12 +46,16 @@ DEMO_RESOLUTION = 0.06
 
 
 def load_package():
-    """Import this folder as the package ``tetraquads`` (whatever the folder is called)."""
+    """The package ``tetraquads`` of this folder: imported by name where the environment
+    provides it (``scripts/setup.sh`` links the checkout into its venv), else, as when
+    Blender runs this script itself (``blender -b -P batch.py``), loaded from this folder
+    by path under that name: the one place that turns the folder into the package."""
     if PACKAGE in sys.modules:
         return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(
-        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-    )
+    found = importlib.util.find_spec(PACKAGE)
+    if found is not None and found.origin and Path(found.origin).resolve() == ROOT / "__init__.py":
+        return importlib.import_module(PACKAGE)
+    spec = importlib.util.spec_from_file_location(PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[PACKAGE] = module
     spec.loader.exec_module(module)
@@ -142,14 +146,29 @@ class Outputs:
 # Blender access (lazy)
 
 
+_registered_here = False
+
+
 def _blender():
     """Import bpy and register the add-on (once); return (bpy, package)."""
+    global _registered_here
     import bpy
 
     pkg = load_package()
     if not hasattr(bpy.types, "TETRAQUAD_OT_build"):
         pkg.register()
+        _registered_here = True
     return bpy, pkg
+
+
+def _release_blender() -> None:
+    """Unregister the add-on if this script registered it.  Blender frees the Python
+    classes still registered with its space types in static destructors at process
+    exit, after Python is finalised, which crashes (bpy 4.2, Blender 5.2)."""
+    global _registered_here
+    if _registered_here:
+        _registered_here = False
+        load_package().unregister()
 
 
 def _empty_scene():
@@ -190,7 +209,7 @@ def _ensure_gpu() -> None:
 
 
 def _build_params(args: argparse.Namespace):
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     values = {
         "samples": args.samples,
@@ -199,7 +218,7 @@ def _build_params(args: argparse.Namespace):
         "seed": args.seed,
         "max_tets": args.max_tets,
     }
-    params = BuildParams(**{k: v for k, v in values.items() if v is not None})
+    params = BuildParams.from_dict({k: v for k, v in values.items() if v is not None})
     params.validate()  # one-line BuildError on a value out of range, before reading INPUT
     return params
 
@@ -213,23 +232,6 @@ def _run_build(vertices, faces, normals, params, label: str):
     if faces is not None and len(faces):
         return core_build.build_from_mesh(vertices, faces, params, progress=progress)
     return core_build.build_from_points(vertices, normals, params, progress=progress)
-
-
-def _summary(result) -> str:
-    tq = result.tetraquad
-    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
-    residual = getattr(result, "residual", None)
-    if isinstance(residual, dict):
-        for key in ("rms_value_rel", "rms_value", "rms"):
-            if isinstance(residual.get(key), (int, float)):
-                parts.append(f"residual ({key}) {float(residual[key]):.3g}")
-                break
-    elif residual is not None:
-        parts.append(f"residual {float(residual):.3g}")
-    seconds = getattr(result, "seconds", None)
-    if seconds is not None:
-        parts.append(f"{float(seconds):.1f} s")
-    return ", ".join(parts)
 
 
 def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
@@ -317,7 +319,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(npz_path, tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        save_npz(npz_path, tq, result.samples, result.normals)
         if mesh_path is not None:
             _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."), args.subdivisions,
                         result.samples if args.crop else None)
@@ -329,8 +331,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     except BaseException:
         outputs.discard()
         raise
-    print(f"built {_summary(result)}")
-    for warning in getattr(result, "warnings", None) or ():
+    print(f"built {result.summary}")
+    for warning in result.warnings:
         _say(f"warning: {warning}")
     for path in written:
         print(f"wrote {path}")
@@ -484,8 +486,8 @@ def demo_shape():
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from tetraquads.core.build import BuildParams
     from tetraquads.core.io import save_npz
+    from tetraquads.core.params import BuildParams
 
     outdir = Path(args.outdir).expanduser().absolute()
     if outdir.exists() and not outdir.is_dir():
@@ -500,11 +502,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
             "ply": outputs.stage(outdir / "demo_mesh.ply", (".ply",), "mesh"),
         }
         vertices, faces = demo_shape()
-        params = BuildParams(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0)
+        params = BuildParams.from_dict(dict(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0))
         result = _run_build(vertices, faces, None, params, "the demo torus")
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(paths["npz"], tq, getattr(result, "samples", None), getattr(result, "normals", None))
+        save_npz(paths["npz"], tq, result.samples, result.normals)
         _write_mesh(paths["ply"], tq, "ply")
         _save_blend(paths["blend"], tq, "Demo_TetraQuad")
         _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
@@ -512,7 +514,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except BaseException:
         outputs.discard()
         raise
-    print(f"demo: built {_summary(result)}")
+    print(f"demo: built {result.summary}")
     for path in written:
         print(f"wrote {path}")
     return EXIT_OK
@@ -559,12 +561,10 @@ def _extract_default() -> int:
 
 def _build_defaults() -> dict:
     """Default build parameters of the core (for --help)."""
-    from dataclasses import fields
-
     load_package()
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
-    return {f.name: f.default for f in fields(BuildParams)}
+    return BuildParams().as_dict()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -652,5 +652,50 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def inside_blender_binary() -> bool:
+    """True when this script runs in a Blender executable (``blender -b -P batch.py``),
+    not under a Python with the bpy module (whose ``bpy.app.binary_path`` is empty)."""
+    bpy = sys.modules.get("bpy")
+    return bool(bpy is not None and getattr(bpy.app, "binary_path", ""))
+
+
+def run_script() -> int:
+    """:func:`main` with every way out turned into an exit status (argparse's SystemExit
+    for ``--help`` and usage errors keeps its code, an unexpected exception prints its
+    traceback and gives 1), the add-on unregistered before the script ends."""
+    try:
+        try:
+            return main()
+        finally:
+            _release_blender()
+    except SystemExit as exc:
+        code = exc.code
+        if code is None or isinstance(code, int):
+            return code or 0
+        print(code, file=sys.stderr)
+        return 1
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        return 1
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``.
+
+    Under Python, ``sys.exit``.  Inside a Blender executable a SystemExit from a ``-P``
+    script makes Blender finalise Python from inside the script (``Py_Exit``), which
+    crashes some Blender versions after GPU work, and a script that fails by raising
+    still exits 0.  So there success returns from the script (Blender then exits 0 on
+    its own path) and a failure flushes the output and ends the process with its status."""
+    if not inside_blender_binary():
+        sys.exit(status)
+    if status != 0:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_program(run_script())

@@ -36,7 +36,6 @@ Not a test: it prints a table and which targets are met.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
@@ -62,13 +61,6 @@ NORMAL_ANGLE = 30.0
 POISSON_DEPTHS = (8, 9, 10)
 OUTLIER_SHARE = 0.005
 NOISE = (0.002, 0.005)
-
-
-def _load_package():
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch.load_package()
 
 
 # ---------------------------------------------------------------------------------------
@@ -366,7 +358,6 @@ def main(argv=None) -> int:
     ap.add_argument("--no-poisson", action="store_true")
     ap.add_argument("--cli", nargs=argparse.REMAINDER, default=[], help="extra batch.py build options (after everything else)")
     args = ap.parse_args(argv)
-    _load_package()
     try:
         import open3d  # noqa: F401
     except ImportError as exc:

@@ -15,6 +15,7 @@ import bpy
 
 from .. import storage
 from ..properties import BUILD_FIELDS
+from ..shaders.settings import DISPLAY_FIELDS
 
 #: (operator idname, button text, icon)
 BUTTONS = (
@@ -24,15 +25,6 @@ BUTTONS = (
     ("tetraquad.render_screenshot", "Render Screenshot", "RENDER_STILL"),
 )
 
-DISPLAY_FIELDS = (
-    "color",
-    "shading",
-    "normal_mode",
-    "show_wireframe",
-    "wire_color",
-    "newton_iterations",
-    "bisection_iterations",
-)
 
 
 class Button(NamedTuple):
@@ -134,7 +126,7 @@ class TETRAQUAD_PT_main(_Sidebar, bpy.types.Panel):
             if button.available:
                 op = col.operator(button.idname, text=button.text, icon=button.icon)
                 if button.idname == "tetraquad.convert_to_mesh" and storage.is_tetraquad(obj):
-                    apply_mesh_settings(op, obj.tetraquad_display)
+                    apply_mesh_settings(op, obj.tetraquad_surface)
             else:
                 col.label(text=f"{button.text} (not available)", icon="ERROR")
         if obj is None:
@@ -196,7 +188,7 @@ class TETRAQUAD_PT_surface(_ForTetraQuad, _Sidebar, bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        settings = context.active_object.tetraquad_display
+        settings = context.active_object.tetraquad_surface
         for field, _prop in MESH_FIELDS:
             layout.prop(settings, field)
         row = layout.row(align=True)
@@ -212,10 +204,13 @@ class TETRAQUAD_PT_statistics(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_parent_id = "TETRAQUAD_PT_main"
 
     def draw(self, context):
-        grid = self.layout.grid_flow(columns=2, even_columns=True, align=True)
+        # One split per row keeps each label beside its own value for any number of
+        # rows (a two-column grid_flow fills column by column).
+        column = self.layout.column(align=True)
         for label, value in statistics(context.active_object):
-            grid.label(text=label)
-            grid.label(text=value)
+            row = column.split(factor=0.5, align=True)
+            row.label(text=label)
+            row.label(text=value)
 
 
 class TETRAQUAD_PT_screenshot(_Sidebar, bpy.types.Panel):

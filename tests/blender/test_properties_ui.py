@@ -58,6 +58,24 @@ def test_display_properties():
     assert (bisect.default, bisect.hard_min, bisect.hard_max) == (8, 1, 32)
 
 
+def test_display_properties_are_the_draws_settings():
+    """One list of display settings: the property group has DisplaySettings' fields, in
+    its order, with its defaults and its enum values."""
+    from tetraquads.shaders.settings import DISPLAY_FIELDS, NORMAL_MODES, SHADINGS, DisplaySettings
+
+    group = rna(bpy.types.Object, "tetraquad_display").fixed_type
+    names = [p.identifier for p in group.properties if p.identifier not in ("rna_type", "name")]
+    assert tuple(names) == DISPLAY_FIELDS
+    default = DisplaySettings()
+    for name in DISPLAY_FIELDS:
+        prop = group.properties[name]
+        value = tuple(prop.default_array) if getattr(prop, "is_array", False) else prop.default
+        expected = getattr(default, name)
+        assert value == pytest.approx(expected) if isinstance(expected, tuple) else value == expected, name
+    assert tuple(i.identifier for i in group.properties["shading"].enum_items) == SHADINGS
+    assert tuple(i.identifier for i in group.properties["normal_mode"].enum_items) == NORMAL_MODES
+
+
 def test_display_values_clamp_and_redraw_callback_runs():
     obj = sphere_object()
     d = obj.tetraquad_display
@@ -76,14 +94,14 @@ def test_build_properties_defaults():
     obj = bpy.data.objects.new("Holder", None)
     b = obj.tetraquad_build
     # the panel's defaults are the core's (batch.py builds with the same ones)
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     core = BuildParams()
-    assert b.resolution == pytest.approx(core.resolution)
-    assert b.samples == core.samples == 100_000
-    assert b.method == core.method.upper()
-    assert b.gradient_weight == pytest.approx(core.gradient_weight)
-    assert b.refinement_steps == core.refinement_steps
+    assert b.resolution == pytest.approx(core.tets.resolution)
+    assert b.samples == core.sampling.samples == 100_000
+    assert b.method == core.fit.method.upper()
+    assert b.gradient_weight == pytest.approx(core.fit.gradient_weight)
+    assert b.refinement_steps == core.fit.refinement_steps
     assert {i.identifier for i in rna(b, "method").enum_items} == {"LOCAL", "GLOBAL"}
     assert set(b.as_dict()) == set(BUILD)
     assert set(properties.BUILD_FIELDS) == set(BUILD)
@@ -188,9 +206,28 @@ def test_preferences_when_enabled_as_addon():
 def test_panels_are_registered_in_the_sidebar():
     main = bpy.types.TETRAQUAD_PT_main
     assert (main.bl_space_type, main.bl_region_type, main.bl_category) == ("VIEW_3D", "UI", "TetraQuad")
-    for name in ("build", "display", "statistics", "screenshot"):
+    for name in ("build", "display", "surface", "statistics", "screenshot"):
         sub = getattr(bpy.types, f"TETRAQUAD_PT_{name}")
         assert sub.bl_parent_id == "TETRAQUAD_PT_main" and sub.bl_category == "TetraQuad"
+
+
+def test_surface_mesh_settings_reach_the_extraction_operators():
+    from types import SimpleNamespace
+
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    obj = sphere_object()
+    settings = obj.tetraquad_surface
+    assert settings.mesh_subdivisions == DEFAULT_SUBDIVISIONS and settings.mesh_crop is False
+    assert bpy.ops.tetraquad.convert_to_mesh.get_rna_type().properties["subdivisions"].default == DEFAULT_SUBDIVISIONS
+    assert bpy.ops.tetraquad.export_mesh.get_rna_type().properties["crop"].default is False
+    settings.mesh_subdivisions, settings.mesh_crop = 3, True
+    op = SimpleNamespace(subdivisions=None, crop=None)
+    panel.apply_mesh_settings(op, settings)
+    assert (op.subdivisions, op.crop) == (3, True)
+    assert bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
+    bpy.context.view_layer.objects.active = None
+    assert not bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
 
 
 def test_panel_buttons_follow_registration():
@@ -286,3 +323,61 @@ def test_register_unregister_register_of_properties_and_ui():
     assert _our_state() == (props, classes, menus)
     obj = bpy.data.objects.new("After", None)
     assert obj.tetraquad_display.newton_iterations == 4
+
+
+class _RecordingLayout:
+    """Stands in for the UILayout Blender passes to ``Panel.draw`` (panels cannot be
+    drawn in background mode): records each container and the labels put in it, in
+    order, so the test sees which label ends up beside which value."""
+
+    def __init__(self, kind="root"):
+        self.kind, self.items = kind, []
+
+    def _child(self, kind):
+        child = _RecordingLayout(kind)
+        self.items.append(child)
+        return child
+
+    def column(self, **_):
+        return self._child("column")
+
+    def row(self, **_):
+        return self._child("row")
+
+    def split(self, **_):
+        return self._child("split")
+
+    def grid_flow(self, columns=0, **_):
+        return self._child(f"grid_flow:{columns}")
+
+    def label(self, text="", **_):
+        self.items.append(text)
+
+
+def _label_rows(layout):
+    """The rows a reader sees: each split/row container's labels, left to right.  A
+    ``grid_flow`` with ``columns=2`` fills column by column, as Blender lays it out."""
+    rows = []
+    for item in layout.items:
+        if isinstance(item, str):
+            rows.append([item])
+        elif item.kind.startswith("grid_flow:"):
+            labels = [x for x in item.items if isinstance(x, str)]
+            half = (len(labels) + 1) // 2
+            left, right = labels[:half], labels[half:]
+            rows += [[a] + ([right[i]] if i < len(right) else []) for i, a in enumerate(left)]
+        elif item.kind in ("split", "row") and all(isinstance(x, str) for x in item.items):
+            rows.append(list(item.items))
+        else:
+            rows += _label_rows(item)
+    return rows
+
+
+@pytest.mark.parametrize("n_rows", [1, 2, 3, 5, 6])
+def test_statistics_panel_pairs_each_label_with_its_value(n_rows, monkeypatch):
+    fake_rows = [(f"label {k}", f"value {k}") for k in range(n_rows)]
+    monkeypatch.setattr(panel, "statistics", lambda obj: fake_rows)
+    layout = _RecordingLayout()
+    holder = type("PanelSelf", (), {"layout": layout})()
+    panel.TETRAQUAD_PT_statistics.draw(holder, bpy.context)
+    assert _label_rows(layout) == [list(r) for r in fake_rows]
