@@ -2,7 +2,7 @@
 screenshot settings, build progress on the window manager, and add-on preferences.
 
 ``register()`` is idempotent; ``unregister()`` removes every class and every pointer
-property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``,
+property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``, ``Object.tetraquad_surface``,
 ``Scene.tetraquad_screenshot``, ``WindowManager.tetraquad_progress`` and
 ``WindowManager.tetraquad_progress_text``).
 """
@@ -10,16 +10,17 @@ property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``,
 import bpy
 from bpy.props import FloatProperty, PointerProperty, StringProperty
 
-from . import build, display, preferences, screenshot
+from . import build, display, preferences, screenshot, surface
 from .build import BUILD_FIELDS
 from .preferences import addon_preferences, apply_build_defaults, build_defaults
 
-CLASSES = display.CLASSES + build.CLASSES + screenshot.CLASSES + preferences.CLASSES
+CLASSES = display.CLASSES + surface.CLASSES + build.CLASSES + screenshot.CLASSES + preferences.CLASSES
 
 #: (owner type, attribute name, property factory)
 POINTERS = (
     (bpy.types.Object, "tetraquad_display", lambda: PointerProperty(type=display.TETRAQUAD_PG_display)),
     (bpy.types.Object, "tetraquad_build", lambda: PointerProperty(type=build.TETRAQUAD_PG_build)),
+    (bpy.types.Object, "tetraquad_surface", lambda: PointerProperty(type=surface.TETRAQUAD_PG_surface)),
     (bpy.types.Scene, "tetraquad_screenshot", lambda: PointerProperty(type=screenshot.TETRAQUAD_PG_screenshot)),
     (
         bpy.types.WindowManager,

@@ -206,9 +206,28 @@ def test_preferences_when_enabled_as_addon():
 def test_panels_are_registered_in_the_sidebar():
     main = bpy.types.TETRAQUAD_PT_main
     assert (main.bl_space_type, main.bl_region_type, main.bl_category) == ("VIEW_3D", "UI", "TetraQuad")
-    for name in ("build", "display", "statistics", "screenshot"):
+    for name in ("build", "display", "surface", "statistics", "screenshot"):
         sub = getattr(bpy.types, f"TETRAQUAD_PT_{name}")
         assert sub.bl_parent_id == "TETRAQUAD_PT_main" and sub.bl_category == "TetraQuad"
+
+
+def test_surface_mesh_settings_reach_the_extraction_operators():
+    from types import SimpleNamespace
+
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    obj = sphere_object()
+    settings = obj.tetraquad_surface
+    assert settings.mesh_subdivisions == DEFAULT_SUBDIVISIONS and settings.mesh_crop is False
+    assert bpy.ops.tetraquad.convert_to_mesh.get_rna_type().properties["subdivisions"].default == DEFAULT_SUBDIVISIONS
+    assert bpy.ops.tetraquad.export_mesh.get_rna_type().properties["crop"].default is False
+    settings.mesh_subdivisions, settings.mesh_crop = 3, True
+    op = SimpleNamespace(subdivisions=None, crop=None)
+    panel.apply_mesh_settings(op, settings)
+    assert (op.subdivisions, op.crop) == (3, True)
+    assert bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
+    bpy.context.view_layer.objects.active = None
+    assert not bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
 
 
 def test_panel_buttons_follow_registration():
