@@ -1,7 +1,7 @@
 """Command line for TetraQuads: build, render, inspect, demo.
 
-    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
-                          [--image OUT.png] [--samples N] [--resolution F]
+    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply [--subdivisions N] [--crop]]
+                          [--blend OUT.blend] [--image OUT.png] [--samples N] [--resolution F]
                           [--method local|global] [--seed N] [--max-tets N] [--max-memory GIB]
                           [--up z|y]
     python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
@@ -52,12 +52,16 @@ DEMO_RESOLUTION = 0.06
 
 
 def load_package():
-    """Import this folder as the package ``tetraquads`` (whatever the folder is called)."""
+    """The package ``tetraquads`` of this folder: imported by name where the environment
+    provides it (``scripts/setup.sh`` links the checkout into its venv), else, as when
+    Blender runs this script itself (``blender -b -P batch.py``), loaded from this folder
+    by path under that name: the one place that turns the folder into the package."""
     if PACKAGE in sys.modules:
         return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(
-        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-    )
+    found = importlib.util.find_spec(PACKAGE)
+    if found is not None and found.origin and Path(found.origin).resolve() == ROOT / "__init__.py":
+        return importlib.import_module(PACKAGE)
+    spec = importlib.util.spec_from_file_location(PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[PACKAGE] = module
     spec.loader.exec_module(module)
@@ -132,15 +136,30 @@ def _signals_held(function):
     return held
 
 
+_registered_here = False
+
+
 @_signals_held
 def _blender():
     """Import bpy and register the add-on (once); return (bpy, package)."""
+    global _registered_here
     import bpy
 
     pkg = load_package()
     if not hasattr(bpy.types, "TETRAQUAD_OT_build"):
         pkg.register()
+        _registered_here = True
     return bpy, pkg
+
+
+def _release_blender() -> None:
+    """Unregister the add-on if this script registered it.  Blender frees the Python
+    classes still registered with its space types in static destructors at process
+    exit, after Python is finalised, which crashes (bpy 4.2, Blender 5.2)."""
+    global _registered_here
+    if _registered_here:
+        _registered_here = False
+        load_package().unregister()
 
 
 @_signals_held
@@ -183,7 +202,7 @@ def _ensure_gpu() -> None:
 
 
 def _build_params(args: argparse.Namespace):
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     values = {
         "samples": args.samples,
@@ -193,7 +212,7 @@ def _build_params(args: argparse.Namespace):
         "max_tets": args.max_tets,
         "max_memory": args.max_memory,
     }
-    params = BuildParams(**{k: v for k, v in values.items() if v is not None})
+    params = BuildParams.from_dict({k: v for k, v in values.items() if v is not None})
     params.validate()  # one-line BuildError on a value out of range, before reading INPUT
     return params
 
@@ -209,31 +228,22 @@ def _run_build(vertices, faces, normals, params, label: str):
     return core_build.build_from_points(vertices, normals, params, progress=progress)
 
 
-def _summary(result) -> str:
-    tq = result.tetraquad
-    parts = [f"{tq.n_tets} tets", f"{tq.n_vertices} vertices"]
-    residual = getattr(result, "residual", None)
-    if isinstance(residual, dict):
-        for key in ("rms_value_rel", "rms_value", "rms"):
-            if isinstance(residual.get(key), (int, float)):
-                parts.append(f"residual ({key}) {float(residual[key]):.3g}")
-                break
-    elif residual is not None:
-        parts.append(f"residual {float(residual):.3g}")
-    seconds = getattr(result, "seconds", None)
-    if seconds is not None:
-        parts.append(f"{float(seconds):.1f} s")
-    return ", ".join(parts)
-
-
-def _write_mesh(path: Path, tq, file_type: str) -> None:
+def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
+    """The zero set C = 0 of ``tq`` as a triangle mesh file: core.extract's adaptive
+    extraction (``subdivisions`` = its marching level, default the core's), cut down to
+    the parts near ``crop_samples`` when given (core.extract.crop_to_samples)."""
     import trimesh
 
-    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core import extract
 
-    verts, faces = extract_zero_set(tq)
+    n = extract.DEFAULT_SUBDIVISIONS if subdivisions is None else int(subdivisions)
+    verts, faces = extract.extract_zero_set(tq, subdivisions=n)
     if len(faces) == 0:
         raise BadInput("the fitted TetraQuad has no zero set to export (C = 0 nowhere in the band)")
+    if crop_samples is not None:
+        verts, faces = extract.crop_to_samples(verts, faces, crop_samples, extract.crop_distance(tq, crop_samples))
+        if len(faces) == 0:
+            raise BadInput("--crop removed the whole zero set (no part of it lies near the samples)")
     trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
 
 
@@ -299,22 +309,21 @@ def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, 
     return (rgba, depth, view, projection)."""
     _blender()
     _ensure_gpu()
-    from tetraquads.operators.screenshot import write_png
-    from tetraquads.shaders import draw
+    from tetraquads.shaders import offscreen
 
     if camera is None:
         view, projection = auto_framing(*tq.bounds(), width / height, up)
     else:
         view, projection = camera
-    rgba, depth = draw.render_tetraquad(tq, view, projection, width, height)
-    write_png(path, rgba)
+    rgba, depth = offscreen.render_tetraquad(tq, view, projection, width, height)
+    offscreen.write_png(path, rgba)
     return rgba, depth, view, projection
 
 
 def _write_tetraquad(path: Path, result) -> None:
     from tetraquads.core.io import npz_arrays, write_npz
 
-    write_npz(path, npz_arrays(result.tetraquad, getattr(result, "samples", None), getattr(result, "normals", None)))
+    write_npz(path, npz_arrays(result.tetraquad, result.samples, result.normals))
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -325,6 +334,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         mesh_path = outputs.stage(args.mesh, (".ply", ".obj", ".stl", ".off", ".glb"), "mesh") if args.mesh else None
         blend_path = outputs.stage(args.blend, (".blend",), "blend") if args.blend else None
         image_path = outputs.stage(args.image, (".png",), "image") if args.image else None
+        if (args.crop or args.subdivisions is not None) and mesh_path is None:
+            raise BadInput("--crop and --subdivisions shape the --mesh output; give --mesh OUT.ply too")
         params = _build_params(args)
         geometry = load_geometry(args.input)
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
@@ -334,7 +345,8 @@ def cmd_build(args: argparse.Namespace) -> int:
             _write_tetraquad(npz_path, result)
         if mesh_path is not None:
             with outputs.writing(mesh_path):
-                _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
+                _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."), args.subdivisions,
+                            result.samples if args.crop else None)
         if blend_path is not None:
             with outputs.writing(blend_path):
                 _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
@@ -342,8 +354,8 @@ def cmd_build(args: argparse.Namespace) -> int:
             with outputs.writing(image_path):
                 _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
         written = outputs.commit()
-    print(f"built {_summary(result)}")
-    for warning in getattr(result, "warnings", None) or ():
+    print(f"built {result.summary}")
+    for warning in result.warnings:
         _say(f"warning: {warning}")
     for path in written:
         print(f"wrote {path}")
@@ -377,14 +389,14 @@ def _blend_tetraquads(path: Path):
 def _render_blend_png(path: Path, objects, width: int, height: int, camera=None, up: str = "z"):
     """Render the TetraQuad objects of an opened .blend to ``path``; (depth, view, projection)."""
     _ensure_gpu()
-    from tetraquads.operators import screenshot
+    from tetraquads.shaders import offscreen
 
     if camera is None:
-        view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, up)
+        view, projection = auto_framing(*offscreen.world_bounds(objects), width / height, up)
     else:
         view, projection = camera
-    rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
-    screenshot.write_png(path, rgba)
+    rgba, depth = offscreen.render_objects(objects, view, projection, width, height)
+    offscreen.write_png(path, rgba)
     return depth, view, projection
 
 
@@ -505,7 +517,7 @@ def demo_shape():
 
 def _demo_outputs(outdir: Path):
     """Build the demo torus and write its four files into ``outdir``."""
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     with _outputs() as outputs:
         paths = {
@@ -515,7 +527,7 @@ def _demo_outputs(outdir: Path):
             "ply": outputs.stage(outdir / "demo_mesh.ply", (".ply",), "mesh"),
         }
         vertices, faces = demo_shape()
-        params = BuildParams(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0)
+        params = BuildParams.from_dict(dict(samples=DEMO_SAMPLES, resolution=DEMO_RESOLUTION, seed=0))
         result = _run_build(vertices, faces, None, params, "the demo torus")
         tq = result.tetraquad
         _say("writing outputs")
@@ -546,7 +558,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             with contextlib.suppress(OSError):
                 outdir.rmdir()
         raise
-    print(f"demo: built {_summary(result)}")
+    print(f"demo: built {result.summary}")
     for path in written:
         print(f"wrote {path}")
     return EXIT_OK
@@ -573,6 +585,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
+#: largest --subdivisions (the core accepts up to 16; n³ sub-tets per tet)
+MAX_MESH_SUBDIVISIONS = 8
+
+
+def _subdivisions(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_MESH_SUBDIVISIONS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_MESH_SUBDIVISIONS}, got {value}")
+    return value
+
+
+def _extract_default() -> int:
+    load_package()
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    return DEFAULT_SUBDIVISIONS
+
+
 def _size_gib(text: str) -> float:
     try:
         value = float(text)
@@ -595,12 +625,10 @@ def _finite_float(text: str) -> float:
 
 def _build_defaults() -> dict:
     """Default build parameters of the core (for --help)."""
-    from dataclasses import fields
-
     load_package()
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
-    return {f.name: f.default for f in fields(BuildParams)}
+    return BuildParams().as_dict()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -621,6 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("input", metavar="INPUT", help="mesh (OBJ incl. UV seams, PLY, STL, OFF, GLB) or point cloud (PLY, XYZ, PTS)")
     b.add_argument("--tetraquad", metavar="OUT.npz", required=True, help="write the TetraQuad (.npz: vertices, tets, quadrics, samples, normals, metadata)")
     b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
+    b.add_argument("--subdivisions", type=_subdivisions, metavar="N", help=f"--mesh: marching-tetrahedra level of each tetrahedron before the adaptive refinement where the surface curves (1-{MAX_MESH_SUBDIVISIONS}, default {_extract_default()})")
+    b.add_argument("--crop", action="store_true", help="--mesh: drop the parts of the surface far from every sample (open scans keep their holes; the TetraQuad is unchanged)")
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
     b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")
@@ -747,5 +777,67 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def inside_blender_binary() -> bool:
+    """True when this script runs in a Blender executable (``blender -b -P batch.py``),
+    not under a Python with the bpy module (whose ``bpy.app.binary_path`` is empty)."""
+    bpy = sys.modules.get("bpy")
+    return bool(bpy is not None and getattr(bpy.app, "binary_path", ""))
+
+
+def run_script() -> int:
+    """:func:`main` with every way out turned into an exit status (argparse's SystemExit
+    for ``--help`` and usage errors keeps its code, an unexpected exception prints its
+    traceback and gives 1), the add-on unregistered before the script ends."""
+    try:
+        try:
+            return main()
+        finally:
+            _release_blender()
+    except SystemExit as exc:
+        code = exc.code
+        if code is None or isinstance(code, int):
+            return code or 0
+        print(code, file=sys.stderr)
+        return 1
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        return 1
+
+
+def _end_process(status: int) -> None:
+    """Flush the output, remove Blender's session temporary folder (what Blender's own
+    exit does) and end the process with ``status`` without running static destructors."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    bpy = sys.modules.get("bpy")
+    tempdir = getattr(getattr(bpy, "app", None), "tempdir", "") if bpy is not None else ""
+    if tempdir and Path(tempdir).name.startswith("blender_"):
+        import shutil
+
+        shutil.rmtree(tempdir, ignore_errors=True)
+    os._exit(status)
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``, the same way in every Blender.
+
+    - Plain Python without bpy: ``sys.exit``.
+    - Python with the bpy module: the process ends through :func:`_end_process`.  Some
+      bpy wheels fail in their static destructors at process exit, after Python is
+      finalised: 4.2 crashes once any Python property update callback was registered
+      (even after unregistering), 4.5 hangs while one is still registered.
+    - Inside a Blender executable (``blender -b -P batch.py``): a SystemExit from a
+      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``),
+      which crashes some versions after GPU work, and a script that fails by raising
+      still exits 0.  So success returns from the script (Blender exits 0 on its own
+      path) and a failure ends the process through :func:`_end_process`."""
+    if "bpy" not in sys.modules:
+        sys.exit(status)
+    if not inside_blender_binary() or status != 0:
+        _end_process(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_program(run_script())
