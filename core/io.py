@@ -458,7 +458,10 @@ def _load_trimesh(path: Path) -> Geometry:
     try:
         loaded = trimesh.load(str(path), process=False, force=None, skip_materials=True)
     except Exception as exc:  # trimesh raises many types for bad files
-        raise FormatError(f"{name}: not a readable mesh ({_first_line(exc)})") from None
+        detail = _first_line(exc)
+        if isinstance(exc, (KeyError, IndexError, AttributeError, TypeError)):  # a bare name or index says little
+            detail = f"{type(exc).__name__}: {detail}"
+        raise FormatError(f"{name}: not a readable mesh ({detail})") from None
     if isinstance(loaded, trimesh.Scene):
         geoms = [g for g in loaded.dump(concatenate=False) if hasattr(g, "vertices")] if loaded.geometry else []
         meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh)]

@@ -19,14 +19,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
+from .tetraquad import MAX_COORDINATE
 
 #: Relative thickness (smallest principal extent ÷ bounding-box diagonal) below which an
 #: input counts as flat: it encloses no volume, so it cannot become a watertight TetraQuad.
 FLAT_TOLERANCE = 1e-6
-#: Largest coordinate magnitude accepted: a 1e12-sized object 1e12 from the origin with
-#: room to spare, while squares and cubes of lengths (areas, volumes, quadric
-#: coefficients) stay far from float64's overflow.
-MAX_COORDINATE = 1e15
 #: Smallest bounding-box diagonal accepted (cubes of lengths stay normal float64 numbers).
 MIN_SIZE = 1e-30
 

@@ -27,6 +27,10 @@ from .errors import TetraQuadError
 TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: Relative volume below which a tetrahedron counts as degenerate (× diagonal³).
 ZERO_VOLUME_TOLERANCE = 1e-12
+#: Largest coordinate magnitude accepted, of TetraQuads and of the inputs of a build: a
+#: 1e12-sized object 1e12 from the origin with room to spare, while squares and cubes of
+#: lengths (areas, volumes, quadric coefficients) stay far from float64's overflow.
+MAX_COORDINATE = 1e15
 #: Relative asymmetry |Q − Qᵀ| / max|Q| above which a quadric is rejected.
 SYMMETRY_TOLERANCE = 1e-9
 
@@ -130,6 +134,11 @@ class TetraQuad:
         if bad.any():
             raise TetraQuadError(
                 f"vertices contain NaN or infinite values ({int(bad.sum())} vertices, first at index {int(np.argmax(bad))})"
+            )
+        top = float(np.abs(v).max())
+        if top > MAX_COORDINATE:
+            raise TetraQuadError(
+                f"vertices reach {top:.3g}; coordinates up to {MAX_COORDINATE:.0e} in magnitude are supported"
             )
         bad = ~np.isfinite(q).all(axis=(1, 2))
         if bad.any():

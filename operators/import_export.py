@@ -230,6 +230,8 @@ def _export_path(filepath: str, extension: str | None = None) -> Path:
     path = Path(bpy.path.abspath(filepath))
     if path.is_dir():
         raise TetraQuadError(f"cannot write {path}: it is a folder")
+    if path.exists() and not path.is_file():  # a device such as /dev/full: no sibling file either
+        raise TetraQuadError(f"cannot write {path}: it is not a regular file")
     if extension is not None and path.suffix.lower() != extension:
         path = path.with_name(path.name + extension)
     return path
