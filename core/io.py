@@ -313,6 +313,8 @@ def load_geometry(path: str | os.PathLike) -> Geometry:
     except MemoryError:
         raise FormatError(f"{name}: too large to load into memory") from None
     v = geom.vertices
+    if v.ndim != 2 or (len(v) and v.shape[1] != 3):
+        raise FormatError(f"{name}: damaged vertex data (expected x y z per vertex, got shape {v.shape})")
     if len(v) == 0:
         raise FormatError(f"{name}: contains no vertices")
     if not np.isfinite(v).all():
@@ -474,6 +476,8 @@ def _load_trimesh(path: Path) -> Geometry:
     if isinstance(loaded, trimesh.Trimesh):
         v = np.asarray(loaded.vertices, dtype=np.float64)
         f = np.asarray(loaded.faces, dtype=np.int64)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise FormatError(f"{name}: damaged vertex data (expected x y z per vertex, got shape {v.shape})")
         if len(f) == 0:
             return Geometry(v, None, _vertex_normals_attr(loaded))
         if not np.isfinite(v).all():
@@ -494,7 +498,12 @@ def _load_trimesh(path: Path) -> Geometry:
 
 
 def _vertex_normals_attr(mesh: Any) -> NDArray[np.float64] | None:
-    n = getattr(mesh, "_cache", {}).get("vertex_normals") if hasattr(mesh, "_cache") else None
+    """Vertex normals the file itself gave a face-less mesh (trimesh keeps them in its
+    cache; computing them would need faces)."""
+    try:
+        n = mesh._cache.cache.get("vertex_normals")
+    except (AttributeError, KeyError, TypeError):
+        return None
     return None if n is None else np.asarray(n, dtype=np.float64)
 
 
