@@ -127,13 +127,13 @@ def _signals_held(function):
     waits for the Blender call and then unwinds in Python."""
 
     @functools.wraps(function)
-    def held(*args, **kwargs):
-        from tetraquads.core.outputs import signals_held
+    def run_held(*args, **kwargs):
+        from tetraquads.core.signals import held
 
-        with signals_held():
+        with held():
             return function(*args, **kwargs)
 
-    return held
+    return run_held
 
 
 _registered_here = False
@@ -723,16 +723,15 @@ def _interruptible():
 
 def _start_libraries_with_signals_held() -> None:
     """Import numpy and scipy (which start their worker threads) with SIGINT/SIGTERM held
-    back, so those threads never take the signals: they reach the main thread, where
-    Python turns them into exceptions — also while pytetwild runs, which resets SIGINT's
-    action and holds the signals back in the main thread meanwhile (core.tetrahedralize)."""
+    back, so those threads inherit the block and never take the signals: they reach the
+    main thread, also while pytetwild runs with SIGINT's action reset to the default
+    (core.tetrahedralize holds them back in the main thread meanwhile)."""
     import signal
     import threading
 
     if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
         import numpy  # noqa: F401
         import scipy.sparse  # noqa: F401

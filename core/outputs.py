@@ -8,7 +8,7 @@ destination, verified, flushed to disk and moved into place together.
   :meth:`~StagedOutputs.writing` turns the operating system's errors of a write into one
   line (``no space left on device``, a folder that disappeared...); :meth:`~StagedOutputs.commit`
   fsyncs every file and renames them onto their destinations with SIGINT/SIGTERM held
-  back, so an interrupt never leaves half of them; :meth:`~StagedOutputs.discard`
+  back (``core.signals``), so an interrupt never leaves half of them; :meth:`~StagedOutputs.discard`
   removes every temporary file.
 * :func:`atomic_output` — the same for one file.
 * :func:`verify_png` — a PNG read back chunk by chunk (CRCs, IEND, the inflated image
@@ -27,15 +27,14 @@ import errno
 import os
 import re
 import shutil
-import signal
 import struct
 import sys
-import threading
 import zlib
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 from .errors import TetraQuadError
+from .signals import held
 
 #: Below this many free bytes a folder counts as full when a written file does not read back.
 FULL_DISK_BYTES = 1 << 20
@@ -152,26 +151,6 @@ def remove_stale_partials(path: Path) -> list[Path]:
     return removed
 
 
-# ---------------------------------------------------------------------------------------
-# signals held back around the renames
-
-_HELD = tuple(s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGTERM", None)) if s is not None)
-
-
-@contextlib.contextmanager
-def signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM delivered only after the block (POSIX, main thread); elsewhere
-    a no-op."""
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 def _fsync_file(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -282,7 +261,7 @@ class StagedOutputs:
     # -- the end --------------------------------------------------------------------
     def commit(self) -> list[Path]:
         """Flush every staged file to disk and move them onto their destinations."""
-        with signals_held():
+        with held():
             try:
                 for final, tmp, what in self._staged:
                     if not tmp.is_file():
@@ -309,7 +288,7 @@ class StagedOutputs:
 
     def discard(self) -> None:
         """Remove every temporary file (and the writers' scratch files beside them)."""
-        with signals_held():
+        with held():
             self._remove_temporaries()
 
     def _remove_temporaries(self) -> None:

@@ -42,12 +42,9 @@ indices, so "longest" is one global order and neighbours agree.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import signal
 import tempfile
-import threading
 import time
 from typing import Callable
 
@@ -55,6 +52,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
+from .signals import held
 from .params import BandParams
 from .sampling import Normalization, Samples, _as_points
 from .tetraquad import TET_EDGES, orient_tets
@@ -347,7 +345,10 @@ def tetrahedralize_box(
     corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
     # run it from a temporary one so the user's folder (or Blender's) stays clean.
-    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch, _python_signal_handlers():
+    # pytetwild sets SIGINT's action to the default while it runs and leaves it there:
+    # held back meanwhile, Ctrl-C is delivered after it to Python's handler, reinstalled
+    # (core.signals), and unwinds (removing partial outputs) instead of killing the process
+    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch, held():
         previous = os.getcwd()
         os.chdir(scratch)
         try:
@@ -363,31 +364,6 @@ def tetrahedralize_box(
             os.chdir(previous)
     v = np.asarray(v, dtype=np.float64)
     return v, orient_tets(v, np.asarray(t, dtype=np.int64))
-
-
-@contextlib.contextmanager
-def _python_signal_handlers():
-    """Hold SIGINT/SIGTERM back during the block and reinstall Python's handlers after
-    it: pytetwild sets SIGINT's action to the default (terminate) while it runs and leaves
-    it there, so Ctrl-C would end the process without unwinding (and without removing
-    partial output files).  Held back, a signal that arrives meanwhile is handled by
-    Python once the block is over.  (Threads that do not hold it back could still take
-    it in the block: batch.py starts numpy's threads with the signals held back.)"""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    names = ("SIGINT", "SIGTERM")
-    held = [getattr(signal, n) for n in names if hasattr(signal, n)]
-    saved = [(signum, signal.getsignal(signum)) for signum in held]
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
-    try:
-        yield
-    finally:
-        for signum, handler in saved:
-            if handler is not None:
-                signal.signal(signum, handler)
-        if mask is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:

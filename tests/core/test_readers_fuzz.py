@@ -2,7 +2,7 @@
 extension reads — TetraQuad ``.npz`` (compressed and not), camera ``.npz``, OBJ, ASCII
 and binary PLY, STL, OFF, GLB, XYZ — mutated (bytes flipped, overwritten, inserted, deleted,
 slices repeated, the file cut short) must either read as a valid value or raise the
-one-line user error (TetraQuadError); never another exception, never a pickle run, never
+one-line user error (TetraQuadError) naming the file; never another exception, never
 a multi-line message.  Examples are derandomised, so a failure reproduces."""
 
 from __future__ import annotations
