@@ -701,6 +701,8 @@ def unit_band_tets(
             coarse_edge=coarse,
             mean_edge=mean_edge_length(v, t),
             estimate=estimate,
+            memory_estimate=build_bytes(samples, estimate, voxels),
+            grid_voxels=voxels,
             tets=int(len(t)),
             vertices=int(len(v)),
             closure_radius=R,

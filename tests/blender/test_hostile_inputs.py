@@ -597,3 +597,15 @@ def test_zero_scale_camera_and_objects_in_the_screenshot(gpu_ready, tmp_path, ca
     )
     assert "zero scale" in message
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e12])
+def test_import_keeps_the_vertices_at_any_scale(tmp_path, scale):
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    path = _obj(tmp_path / "s.obj", sphere.vertices * scale, sphere.faces)
+    assert bpy.ops.tetraquad.import_file(filepath=str(path)) == {"FINISHED"}
+    mesh = bpy.data.objects["s"].data
+    assert len(mesh.vertices) == len(sphere.vertices) and len(mesh.polygons) == len(sphere.faces)
+    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    np.testing.assert_allclose(co.reshape(-1, 3), sphere.vertices * scale, rtol=1e-6, atol=0)

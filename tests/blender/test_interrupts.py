@@ -117,3 +117,20 @@ def test_the_next_run_removes_what_a_killed_run_left(mesh, tmp_path):
     assert status == 0, lines
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == sorted([*OUTPUTS, alive.name, other.name]), left
+
+
+def test_the_output_folder_deleted_during_a_build(mesh, tmp_path):
+    """The folder vanishes while the build fits: one line naming the output, exit 2."""
+    import shutil
+
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = start(mesh, out, OUTPUTS[:2])
+    seen = wait_for(proc, "%  fit")
+    shutil.rmtree(out)
+    status, lines = finish(proc, seen)
+    assert status == 2, lines
+    messages = [ln for ln in lines if ln.strip() and not ln.startswith(("[tetraquads]", "EGL"))]
+    assert len(messages) == 1 and "no longer exists" in messages[0], messages
+    assert "Traceback" not in "\n".join(lines)
+    assert list(tmp_path.iterdir()) == []
