@@ -118,68 +118,6 @@ def unique_edges(tets: ArrayLike) -> NDArray[np.int64]:
 
 
 # ---------------------------------------------------------------------------------------
-# conformity checks (tests and asserts)
-
-
-def boundary_faces(tets: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """(faces (F,3) sorted, counts (F,)) of the triangular faces of the tets: interior
-    faces of a conforming mesh are shared by exactly two tets, boundary faces by one."""
-    t = np.asarray(tets, dtype=np.int64)
-    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    return uniq, counts
-
-
-def hanging_vertices(vertices: ArrayLike, tets: ArrayLike, tolerance: float = 1e-9) -> int:
-    """Number of (vertex, boundary face) pairs where a used vertex lies inside a face that
-    only one tet has — a hanging node, which a conforming mesh never has in its interior.
-
-    Faces that are on the outer boundary of the region are excluded by requiring the
-    vertex to be surrounded (it must also be a corner of some tet on the other side)."""
-    from scipy.spatial import cKDTree
-
-    v = np.asarray(vertices, dtype=np.float64)
-    faces, counts = boundary_faces(tets)
-    single = faces[counts == 1]
-    if len(single) == 0:
-        return 0
-    used = np.unique(np.asarray(tets).ravel())
-    tri = v[single]
-    centre = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
-    tree = cKDTree(v[used])
-    found = 0
-    cand = tree.query_ball_point(centre, radius * (1 + 1e-9))
-    for fi, ids in enumerate(cand):
-        if not ids:
-            continue
-        ids = used[np.asarray(ids)]
-        ids = ids[~np.isin(ids, single[fi])]
-        if len(ids) == 0:
-            continue
-        a, b, c = tri[fi]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n)
-        p = v[ids]
-        off = np.abs((p - a) @ n) / nn
-        close = off <= tolerance * max(radius[fi], 1e-300)
-        if not close.any():
-            continue
-        p = p[close]
-        # barycentric inside test in the face plane
-        e0, e1 = b - a, c - a
-        d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
-        w = p - a
-        d20, d21 = w @ e0, w @ e1
-        den = d00 * d11 - d01 * d01
-        l1 = (d11 * d20 - d01 * d21) / den
-        l2 = (d00 * d21 - d01 * d20) / den
-        inside = (l1 > -tolerance) & (l2 > -tolerance) & (l1 + l2 < 1 + tolerance)
-        found += int(inside.sum())
-    return found
-
-
-# ---------------------------------------------------------------------------------------
 # refinement
 
 
@@ -335,31 +273,42 @@ def _box_mesh(lower: NDArray[np.float64], upper: NDArray[np.float64]):
     return corners, faces
 
 
+#: The child process that runs fTetWild: it writes a scratch file
+#: (``__tracked_surface.stl``) into its working directory, so it runs in a temporary
+#: folder of its own while this process's directory (Blender's, in a background build)
+#: stays as it is.
+_TETWILD_CHILD = """\
+import numpy as np, pytetwild
+box = np.load("box.npz")
+v, t = pytetwild.tetrahedralize(box["corners"], box["faces"], edge_length_abs=float(box["edge_length"]),
+                                optimize=True, num_threads=int(box["num_threads"]), quiet=True)
+np.savez("tets.npz", vertices=v, tets=t)
+"""
+
+
 def tetrahedralize_box(
     lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge length."""
-    import pytetwild
+    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge
+    length, made in a child process with a scratch folder as its working directory."""
+    import subprocess
+    import sys
 
     corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
-    # run it from a temporary one so the user's folder (or Blender's) stays clean.
+    threads = NUM_THREADS if num_threads is None else int(num_threads)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
     with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch:
-        previous = os.getcwd()
-        os.chdir(scratch)
-        try:
-            v, t = pytetwild.tetrahedralize(
-                corners,
-                faces,
-                edge_length_abs=float(edge_length),
-                optimize=True,
-                num_threads=NUM_THREADS if num_threads is None else int(num_threads),
-                quiet=True,
-            )
-        finally:
-            os.chdir(previous)
-    v = np.asarray(v, dtype=np.float64)
-    return v, orient_tets(v, np.asarray(t, dtype=np.int64))
+        np.savez(os.path.join(scratch, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
+                 num_threads=threads)
+        done = subprocess.run([sys.executable, "-c", _TETWILD_CHILD], cwd=scratch, env=env, stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
+            raise BuildError(f"pytetwild failed to mesh the enclosing box: {lines[-1] if lines else f'exit status {done.returncode}'}")
+        with np.load(os.path.join(scratch, "tets.npz")) as out:
+            v = np.asarray(out["vertices"], dtype=np.float64)
+            t = np.asarray(out["tets"], dtype=np.int64)
+    return v, orient_tets(v, t)
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
@@ -649,27 +598,3 @@ def unit_band_tets(
             closure_radius=R,
         )
     return v, t
-
-
-# ---------------------------------------------------------------------------------------
-# test helper
-
-
-def locate_samples(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """For each point: a tet containing it (−1 if none) and its smallest barycentric
-    coordinate there (NaN if none).  Points strictly inside a tet have min λ > 0; points
-    on a tet face have min λ = 0."""
-    from .tetraquad import TetraQuad
-
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(tets, dtype=np.int64)
-    tq = TetraQuad(v, t, np.zeros((len(v), 4, 4)))
-    p = np.asarray(points, dtype=np.float64)
-    ids = tq.locate(p)
-    lam = np.full(len(p), np.nan)
-    ok = ids >= 0
-    if ok.any():
-        lam[ok] = tq.barycentric(p[ok], ids[ok]).min(axis=1)
-    return ids, lam
