@@ -17,7 +17,7 @@ Marching tetrahedra over a regular subdivision of every tetrahedron:
 4. **Vertices on the cubic.**  A sub-tet edge [p_a, p_b] lies inside one tetrahedron,
    where the quadric is linear along it, so C along the edge is exactly the chord cubic
    ``chord_cubic(p_a, p_b, Q_a, Q_b)``; its sign-change root (bisection + Newton,
-   :func:`core.raycast.nearest_root`) places the vertex on C = 0, not just the linear
+   :func:`core.quadric.nearest_root`) places the vertex on C = 0, not just the linear
    interpolation of the end values.  Each edge is solved once, shared by all its faces.
 
 The result is watertight wherever the surface stays inside the processed tets (it is cut
@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .errors import TetraQuadError
-from .raycast import nearest_root
+from .quadric import nearest_root
 from .tetraquad import TET_EDGES, TetraQuad
 
 #: Largest accepted ``subdivisions`` (n³ sub-tets per tet).

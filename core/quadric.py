@@ -101,6 +101,81 @@ def eval_cubic(coefficients: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
     return k[..., 0] + t * (k[..., 1] + t * (k[..., 2] + t * k[..., 3]))
 
 
+#: |F(t_c)| ≤ this × Σ|F_k| at a critical point t_c of F counts as a tangent root.
+TANGENT_TOLERANCE = 64 * np.finfo(np.float64).eps
+
+
+def critical_points(coefficients: ArrayLike) -> NDArray[np.float64]:
+    """Roots of F′(t) = F1 + 2 F2 t + 3 F3 t² inside (0, 1), shape (..., 2), descending,
+    0.0 where there is none (a zero-length piece that never holds a sign change).
+
+    Uses the cancellation-free quadratic formula q = −(b + sign(b)√Δ)/2, roots q/a, c/q,
+    which also covers F3 → 0 (one root runs off to infinity and is dropped).
+    """
+    F = np.asarray(coefficients, dtype=np.float64)
+    a, b, c = 3.0 * F[..., 3], 2.0 * F[..., 2], F[..., 1]
+    disc = b * b - 4.0 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        q = -0.5 * (b + np.where(b >= 0.0, sq, -sq))
+        r = np.stack([q / a, c / q], axis=-1)  # a = 0: q/a = ±inf, c/q = −c/b
+    r = np.where((disc[..., None] >= 0.0) & (r > 0.0) & (r < 1.0), r, 0.0)
+    return -np.sort(-r, axis=-1)
+
+
+def nearest_root(coefficients: ArrayLike, root_tolerance: float = 1e-12) -> NDArray[np.float64]:
+    """Largest t ∈ [0, 1] where the chord cubic F changes sign (..., ), NaN where none.
+
+    [0, 1] is split at the critical points of F into monotonic pieces; walking from t = 1
+    (the viewer's side) the first piece whose ends differ in sign ("F > 0" against
+    "F ≤ 0") brackets exactly one root: bisection to ``root_tolerance``, then two
+    Newton steps kept inside the bracket.  Tangent roots (no sign change) are not roots:
+    a critical point where |F| ≤ :data:`TANGENT_TOLERANCE` · Σ|F_k| is taken as tangent,
+    so rounding cannot turn a touching root into a pair of crossings; a triple root
+    (which does change sign) is still found.
+    """
+    F = np.asarray(coefficients, dtype=np.float64)
+    shape = F.shape[:-1]
+    F = F.reshape(-1, 4)
+    crit = critical_points(F)
+    # A critical point where F vanishes to rounding is a tangent (double) root: drop it so
+    # its two monotonic pieces merge; their ends have equal signs unless another root (or
+    # a triple root, which does change sign) lies between them.
+    tangent = np.abs(eval_cubic(F[:, None, :], crit)) <= TANGENT_TOLERANCE * np.abs(F).sum(axis=1, keepdims=True)
+    c_hi = np.where(tangent[:, 0], 1.0, crit[:, 0])
+    c_lo = np.where(tangent[:, 1], c_hi, crit[:, 1])
+    breaks = np.stack([np.ones(len(F)), c_hi, c_lo, np.zeros(len(F))], axis=1)
+    positive = eval_cubic(F[:, None, :], breaks) > 0.0
+    change = positive[:, :-1] != positive[:, 1:]
+    has = change.any(axis=1)
+    out = np.full(len(F), np.nan)
+    if not has.any():
+        return out.reshape(shape)
+    idx = np.flatnonzero(has)
+    k = np.argmax(change[idx], axis=1)
+    Fk = F[idx]
+    hi = breaks[idx, k]
+    lo = breaks[idx, k + 1]
+    hi_positive = positive[idx, k]
+    steps = int(np.clip(np.ceil(np.log2(1.0 / max(root_tolerance, 1e-300))), 1, 64))
+    for _ in range(steps):
+        mid = 0.5 * (hi + lo)
+        same = (eval_cubic(Fk, mid) > 0.0) == hi_positive
+        hi = np.where(same, mid, hi)
+        lo = np.where(same, lo, mid)
+        if np.max(hi - lo) <= root_tolerance:
+            break
+    t = 0.5 * (hi + lo)
+    for _ in range(2):  # Newton polish, safeguarded by the bracket
+        f = eval_cubic(Fk, t)
+        df = Fk[:, 1] + t * (2.0 * Fk[:, 2] + 3.0 * t * Fk[:, 3])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = t - f / df
+        t = np.where(np.isfinite(tn) & (tn >= lo) & (tn <= hi), tn, t)
+    out[idx] = t
+    return out.reshape(shape)
+
+
 # ---------------------------------------------------------------------------------------
 # Analytic quadrics (C < 0 inside, |∇C| = 1 on the surface)
 

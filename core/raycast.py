@@ -12,7 +12,7 @@ cross:
    Along p(t) = t p_in + (1 − t) p_out the field is exactly the chord cubic
    F(t) = ``chord_cubic(p_in, p_out, Q_in, Q_out)``; t = 1 is the entry point.
 3. **The root nearest the viewer** is the largest t ∈ [0, 1] at which F changes sign
-   (:func:`nearest_root`): the critical points of F (roots of the quadratic F′) split
+   (core.quadric.nearest_root): the critical points of F (roots of the quadratic F′) split
    [0, 1] into at most three monotonic pieces; the first piece from t = 1 whose ends have
    different signs holds exactly one root, found by bisection and polished by Newton.
 4. **Nearest hit over all tets**: the smallest s = t s_enter + (1 − t) s_exit.
@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
+from .quadric import TANGENT_TOLERANCE, critical_points, nearest_root  # noqa: F401  (the oracle's root rule)
 from .camera import pixel_rays, window_depth
 from .errors import TetraQuadError
 from .tetraquad import TET_EDGES, TetraQuad
@@ -51,8 +52,6 @@ from .tetraquad import TET_EDGES, TetraQuad
 CHUNK_PAIRS = 1 << 17
 #: Margin (pixels) added to each projected bounding box; the exact test is the clipping.
 BBOX_MARGIN = 1e-3
-#: |F(t_c)| ≤ this × Σ|F_k| at a critical point t_c of F counts as a tangent root.
-TANGENT_TOLERANCE = 64 * np.finfo(np.float64).eps
 
 
 @dataclass
@@ -74,79 +73,6 @@ class RaycastResult:
     normal_blended: NDArray[np.float64]
     tet: NDArray[np.int64]
     t: NDArray[np.float64] | None = None
-
-
-# ---------------------------------------------------------------------------------------
-# the cubic root nearest the viewer
-
-
-def critical_points(coefficients: ArrayLike) -> NDArray[np.float64]:
-    """Roots of F′(t) = F1 + 2 F2 t + 3 F3 t² inside (0, 1), shape (..., 2), descending,
-    0.0 where there is none (a zero-length piece that never holds a sign change).
-
-    Uses the cancellation-free quadratic formula q = −(b + sign(b)√Δ)/2, roots q/a, c/q,
-    which also covers F3 → 0 (one root runs off to infinity and is dropped).
-    """
-    F = np.asarray(coefficients, dtype=np.float64)
-    a, b, c = 3.0 * F[..., 3], 2.0 * F[..., 2], F[..., 1]
-    disc = b * b - 4.0 * a * c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        q = -0.5 * (b + np.where(b >= 0.0, sq, -sq))
-        r = np.stack([q / a, c / q], axis=-1)  # a = 0: q/a = ±inf, c/q = −c/b
-    r = np.where((disc[..., None] >= 0.0) & (r > 0.0) & (r < 1.0), r, 0.0)
-    return -np.sort(-r, axis=-1)
-
-
-def nearest_root(coefficients: ArrayLike, root_tolerance: float = 1e-12) -> NDArray[np.float64]:
-    """Largest t ∈ [0, 1] where the chord cubic F changes sign (..., ), NaN where none.
-
-    [0, 1] is split at the critical points of F into monotonic pieces; walking from t = 1
-    (the viewer's side) the first piece whose ends differ in sign ("F > 0" against
-    "F ≤ 0") brackets exactly one root: bisection to ``root_tolerance``, then two
-    Newton steps kept inside the bracket.  Tangent roots (no sign change) are not roots
-    here — see the module docstring.
-    """
-    F = np.asarray(coefficients, dtype=np.float64)
-    shape = F.shape[:-1]
-    F = F.reshape(-1, 4)
-    crit = critical_points(F)
-    # A critical point where F vanishes to rounding is a tangent (double) root: drop it so
-    # its two monotonic pieces merge; their ends have equal signs unless another root (or
-    # a triple root, which does change sign) lies between them.
-    tangent = np.abs(_q.eval_cubic(F[:, None, :], crit)) <= TANGENT_TOLERANCE * np.abs(F).sum(axis=1, keepdims=True)
-    c_hi = np.where(tangent[:, 0], 1.0, crit[:, 0])
-    c_lo = np.where(tangent[:, 1], c_hi, crit[:, 1])
-    breaks = np.stack([np.ones(len(F)), c_hi, c_lo, np.zeros(len(F))], axis=1)
-    positive = _q.eval_cubic(F[:, None, :], breaks) > 0.0
-    change = positive[:, :-1] != positive[:, 1:]
-    has = change.any(axis=1)
-    out = np.full(len(F), np.nan)
-    if not has.any():
-        return out.reshape(shape)
-    idx = np.flatnonzero(has)
-    k = np.argmax(change[idx], axis=1)
-    Fk = F[idx]
-    hi = breaks[idx, k]
-    lo = breaks[idx, k + 1]
-    hi_positive = positive[idx, k]
-    steps = int(np.clip(np.ceil(np.log2(1.0 / max(root_tolerance, 1e-300))), 1, 64))
-    for _ in range(steps):
-        mid = 0.5 * (hi + lo)
-        same = (_q.eval_cubic(Fk, mid) > 0.0) == hi_positive
-        hi = np.where(same, mid, hi)
-        lo = np.where(same, lo, mid)
-        if np.max(hi - lo) <= root_tolerance:
-            break
-    t = 0.5 * (hi + lo)
-    for _ in range(2):  # Newton polish, safeguarded by the bracket
-        f = _q.eval_cubic(Fk, t)
-        df = Fk[:, 1] + t * (2.0 * Fk[:, 2] + 3.0 * t * Fk[:, 3])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tn = t - f / df
-        t = np.where(np.isfinite(tn) & (tn >= lo) & (tn <= hi), tn, t)
-    out[idx] = t
-    return out.reshape(shape)
 
 
 # ---------------------------------------------------------------------------------------

@@ -254,7 +254,7 @@ def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
 
 
 # ---------------------------------------------------------------------------------------
-# inside / outside
+# sample density
 
 
 def sample_areas(points: ArrayLike, k: int = 16, probes: int = 4000, seed: int = 0) -> float:
@@ -268,44 +268,6 @@ def sample_areas(points: ArrayLike, k: int = 16, probes: int = 4000, seed: int =
     probe = p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
     d, _ = cKDTree(p).query(probe, k=k + 1)
     return float(np.mean(np.pi * d[:, -1] ** 2 / k))
-
-
-def winding_numbers(
-    points: ArrayLike,
-    normals: ArrayLike,
-    query: ArrayLike,
-    cell: float,
-    area_per_sample: float | None = None,
-    chunk: int = 4_000_000,
-) -> NDArray[np.float64]:
-    """Generalised winding number of oriented samples at query points (Barill et al. 2018):
-
-        w(x) = Σ_i a_i (p_i − x) · n_i / (4π |p_i − x|³),
-
-    ≈ 1 inside a closed surface with outward normals, ≈ 0 outside, and a smooth
-    transition across holes.  Samples are aggregated per cube of edge ``cell`` (summed
-    a_i n_i at the area-weighted mean position: the dipole far field), so values are
-    accurate at distances of a few cells from the samples.  a_i = ``area_per_sample``
-    (estimated by :func:`sample_areas` when None)."""
-    p = _as_points(points)
-    n = np.asarray(normals, dtype=np.float64)
-    x = np.asarray(query, dtype=np.float64).reshape(-1, 3)
-    a = sample_areas(p) if area_per_sample is None else float(area_per_sample)
-    cells = np.floor(p / float(cell)).astype(np.int64)
-    _, inv = np.unique(cells, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    m = int(inv.max()) + 1
-    count = np.bincount(inv, minlength=m).astype(np.float64)
-    centre = np.stack([np.bincount(inv, weights=p[:, k], minlength=m) for k in range(3)], axis=1) / count[:, None]
-    dipole = a * np.stack([np.bincount(inv, weights=n[:, k], minlength=m) for k in range(3)], axis=1)
-    w = np.zeros(len(x))
-    step = max(1, int(chunk // max(m, 1)))
-    for s in range(0, len(x), step):
-        d = centre[None, :, :] - x[s : s + step, None, :]
-        r2 = np.einsum("qmk,qmk->qm", d, d)
-        np.maximum(r2, 1e-300, out=r2)
-        w[s : s + step] = np.einsum("qmk,mk->qm", d, dipole).__truediv__(r2 * np.sqrt(r2)).sum(axis=1)
-    return w / (4.0 * np.pi)
 
 
 # ---------------------------------------------------------------------------------------
@@ -367,7 +329,3 @@ class Normalization:
         """Q = Tᵀ Q' T / s (normalised-unit field → field in input units), (..., 4, 4)."""
         T = self.matrix()
         return np.einsum("ki,...kl,lj->...ij", T, np.asarray(quadrics, dtype=np.float64), T) / self.scale
-
-    def forward_normals(self, normals: ArrayLike) -> NDArray[np.float64]:
-        """Normals are unchanged by a uniform scale and a translation."""
-        return np.asarray(normals, dtype=np.float64).copy()

@@ -13,14 +13,6 @@ import bpy
 _ready = False
 
 
-def gpu_available() -> bool:
-    """True when ``gpu`` drawing calls can be made now (interactive session, or
-    background mode after :func:`ensure_gpu`)."""
-    if not bpy.app.background:
-        return True
-    return _ready
-
-
 def ensure_gpu() -> None:
     """Initialise the GPU backend if needed; raise RuntimeError with one line if not possible."""
     global _ready

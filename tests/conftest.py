@@ -1,14 +1,18 @@
 """The package under test is ``tetraquads``, imported by name exactly as Blender imports
 an extension (``bl_ext.<repo>.tetraquads`` uses the same relative imports);
-``scripts/setup.sh`` makes this checkout importable under that name."""
+``scripts/setup.sh`` makes this checkout importable under that name.  Helpers only the
+tests use live beside this file (mesh_checks.py, fit_reference.py)."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the tests' own helper modules (mesh_checks, fit_reference) import by name
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 try:
     import tetraquads

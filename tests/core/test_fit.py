@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fit_reference
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -110,7 +111,7 @@ def test_normal_equations_equal_those_of_the_stacked_rows(extra):
     h = F.vertex_scales(v, F.tet_edges(t), len(v))
     s = F._locate(v, t, p, nrm)
     _, dist, near = F._plane_prior(v, h, p, nrm, params.distance_neighbours)
-    A, b = F._global_system(v, t, h, s, dist, near, params)
+    A, b = fit_reference.global_system(v, t, h, s, dist, near, params)
     N, r = F._normal_equations(v, t, h, s, dist, near, params)
     AtA = (A.T @ A).toarray()
     scale = np.abs(AtA).max()

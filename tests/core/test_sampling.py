@@ -217,21 +217,13 @@ def test_normalization_refuses_a_single_point():
 
 
 # ---------------------------------------------------------------------------------------
-# winding numbers
+# area per sample
 
 
-def test_area_per_sample_and_winding_numbers_of_a_sphere():
-    from tetraquads.core.sampling import sample_areas, winding_numbers
+def test_area_per_sample_of_a_sphere():
+    from tetraquads.core.sampling import sample_areas
 
     m = trimesh.creation.icosphere(4)
     p, n = sample_surface(m.vertices, m.faces, 20_000, seed=1)
     a = sample_areas(p)
     assert a == pytest.approx(m.area / len(p), rel=0.1)
-    inside = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.0, 0.5, 0.0]])
-    outside = np.array([[2.0, 0.0, 0.0], [0.0, -1.6, 0.9], [5.0, 5.0, 5.0]])
-    w = winding_numbers(p, n, np.vstack([inside, outside]), cell=0.05, area_per_sample=m.area / len(p))
-    np.testing.assert_allclose(w[:3], 1.0, atol=0.02)
-    np.testing.assert_allclose(w[3:], 0.0, atol=0.02)
-    # flipped normals flip the sign: an independent check of the orientation convention
-    w_flip = winding_numbers(p, -n, inside, cell=0.05, area_per_sample=m.area / len(p))
-    np.testing.assert_allclose(w_flip, -1.0, atol=0.02)

@@ -3,6 +3,7 @@ core.tetrahedralize (no bpy).  Coarse resolutions keep this file fast."""
 
 from __future__ import annotations
 
+import mesh_checks
 import numpy as np
 import pytest
 import trimesh
@@ -27,7 +28,7 @@ def _assert_conforming(v, t, boundary_area=None, rel=1e-9):
     """Every face is shared by at most two tets, and (when the region is known) the faces
     used once add up to the region's surface — a hanging node or a crack would add
     interior faces used once."""
-    faces, counts = T.boundary_faces(t)
+    faces, counts = mesh_checks.boundary_faces(t)
     assert counts.max() <= 2, "a face is shared by more than two tets"
     if boundary_area is not None:
         area = _face_areas(v, faces[counts == 1]).sum()
@@ -79,7 +80,7 @@ def test_refine_tets_is_conforming_oriented_and_conserves_volume(grid):
     vol = tet_volumes(v2, t2)
     assert (vol > 0).all()
     _assert_conforming(v2, t2, boundary_area=6.0)
-    assert T.hanging_vertices(v2, t2) == 0
+    assert mesh_checks.hanging_vertices(v2, t2) == 0
     # each output tet lies in its parent and the parents' volumes are conserved
     np.testing.assert_allclose(np.bincount(parent, weights=vol, minlength=len(t)), tet_volumes(v, t), rtol=1e-12)
     c = v2[t2].mean(axis=1)
@@ -154,7 +155,7 @@ def sphere_band():
 
 def test_band_contains_the_samples_in_tet_interiors(sphere_band):
     p, _, v, t, _ = sphere_band
-    ids, lam = T.locate_samples(v, t, p[::4])
+    ids, lam = mesh_checks.locate_samples(v, t, p[::4])
     assert (ids >= 0).all(), f"{(ids < 0).sum()} samples outside the band"
     # the surface crosses tet interiors: no sample sits on a tet face
     assert np.mean(lam > 1e-9) > 0.999
@@ -200,7 +201,7 @@ def test_band_closes_holes_in_the_input():
     assert not _rays_blocked(open_v, open_t, np.zeros(3), cone, 2.0).all()
     assert _rays_blocked(closed_v, closed_t, np.zeros(3), cone, 2.0).all()
     _assert_conforming(closed_v, closed_t)
-    ids, _ = T.locate_samples(closed_v, closed_t, p[::10])
+    ids, _ = mesh_checks.locate_samples(closed_v, closed_t, p[::10])
     assert (ids >= 0).all()
 
 
@@ -212,7 +213,7 @@ def test_band_on_an_open_sheet_and_several_components():
     b, _ = _sphere_samples(6000, radius=1.2, center=(4.0, 3.5, 1.0), seed=4)
     pts = np.vstack([sheet, a, b])
     v, t = T.band_tets(Samples.of(pts), T.BandParams(resolution=0.03, band=1.5))
-    ids, lam = T.locate_samples(v, t, pts[::5])
+    ids, lam = mesh_checks.locate_samples(v, t, pts[::5])
     assert (ids >= 0).all()
     assert np.mean(lam > 1e-9) > 0.999
     # the spheres' centres are not filled and the gap between the parts is empty
@@ -231,7 +232,7 @@ def test_band_works_in_tiny_and_huge_units(unit, offset):
     lo, hi = v.min(axis=0), v.max(axis=0)
     assert np.all(lo > offset - 2.5 * unit) and np.all(hi < offset + 2.5 * unit)
     assert np.all(lo < offset - 0.9 * unit) and np.all(hi > offset + 0.9 * unit)
-    ids, lam = T.locate_samples(v, t, q[::4])
+    ids, lam = mesh_checks.locate_samples(v, t, q[::4])
     assert (ids >= 0).all() and np.mean(lam > 1e-9) > 0.999
 
 

@@ -12,7 +12,7 @@ from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
 
 @pytest.mark.parametrize("int64_keys", [True, False])
 def test_faces_met_once_are_the_boundary(int64_keys, rng):
-    from tetraquads.core.tetrahedralize import boundary_faces
+    from mesh_checks import boundary_faces
 
     v, t = tet_grid((0, 0, 0), (1, 1, 1), 3, jitter=0.1, seed=1)
     t = t[rng.permutation(len(t))]
