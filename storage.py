@@ -1,4 +1,4 @@
-"""TetraQuad ⇄ Blender mesh object (brief §4).
+"""TetraQuad ⇄ Blender mesh object.
 
 A TetraQuad lives in an ordinary mesh datablock, in the object's local space:
 
@@ -198,8 +198,8 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
 
 def _corner_vertices(mesh: bpy.types.Mesh) -> NDArray[np.int32]:
     """The vertex of every face corner, in corner order: Blender's ``.corner_vert``
-    attribute read as one block (about 100× faster than the loops' ``vertex_index``,
-    which it falls back to where the attribute is absent)."""
+    attribute read as one block (far faster than the loops' ``vertex_index``, which it
+    falls back to where the attribute is absent)."""
     out = np.empty(len(mesh.loops), dtype=np.int32)
     attr = mesh.attributes.get(".corner_vert")
     if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
@@ -229,9 +229,8 @@ def _mesh_arrays(mesh: bpy.types.Mesh) -> tuple[NDArray[np.int32], NDArray[np.in
 def geometry_fingerprint(obj: Any) -> bytes:
     """A 16-byte digest (BLAKE2b) of everything a TetraQuad is read from (faces, corners,
     positions, quadrics, the float64 side channels): equal digests, equal TetraQuads.
-    About 0.1 s per million tets, against seconds to read and upload them again; lets
-    the viewport keep its upload when an update touched something else (a display
-    setting, an undo step)."""
+    A fraction of the cost of reading and uploading them again, so the viewport keeps
+    its upload when an update touched something else (a display setting, an undo step)."""
     import hashlib
 
     mesh = _mesh_of(obj)

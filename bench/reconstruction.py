@@ -38,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
-#: measured before (issue 4): Poisson Chamfer ÷ diagonal, better of cropped / as is
+#: from an earlier run: Poisson Chamfer ÷ diagonal, better of cropped / as is
 REFERENCE_POISSON = {"bunny": (1.6e-4, 8.1e-5), "spot": (1.1e-4, 5.0e-5), "fandisk": (1.9e-4, 7.0e-5)}
 FILES = {"bunny": "stanford-bunny.obj", "spot": "spot.obj", "fandisk": "fandisk.obj"}
 WATERTIGHT = {"spot", "fandisk", "torus", "blob"}

@@ -70,7 +70,7 @@ _SYMMETRISED = np.array([[16 * b + 4 * a + c for (a, b, c) in ((i, j, k), (j, i,
 def _packed_bernstein_chunk(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> NDArray[np.float64]:
     """(M, 20) :func:`packed_bernstein` of one chunk: A_i = Q_i V̂ᵀ and T = V̂ A as two
     products of 16×4 and 4×16 blocks per tet (no broadcast operand, which numpy runs
-    4× slower), then the 20 symmetrised entries."""
+    much slower), then the 20 symmetrised entries."""
     t = np.asarray(tets)
     m = len(t)
     vh = _q.homogeneous(np.asarray(vertices, dtype=np.float64))[t]  # (m, 4, 4) [j, a]

@@ -23,10 +23,9 @@ from .errors import FormatError
 
 def inverse(m: ArrayLike) -> NDArray[np.float64]:
     """The inverse of one 4×4 matrix in float64, by 2×2 minors (the Laplace expansion
-    along the top and bottom row pairs), without LAPACK: numpy's threaded LAPACK costs
-    0.1–0.5 ms per small call in a draw callback while the rasteriser's threads hold
-    the cores (measured on llvmpipe, 2 cores), this about 15 µs.  Raises
-    numpy.linalg.LinAlgError for a singular matrix."""
+    along the top and bottom row pairs), without LAPACK: numpy's threaded LAPACK waits
+    for the cores that a software rasteriser's threads hold during a draw callback.
+    Raises numpy.linalg.LinAlgError for a singular matrix."""
     (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = (
         [float(x) for x in row] for row in np.asarray(m, dtype=np.float64)
     )

@@ -1,4 +1,4 @@
-"""Zero-set extraction: a watertight triangle mesh of C = 0 (issue 4 item 4).
+"""Zero-set extraction: a watertight triangle mesh of C = 0.
 
 Marching tetrahedra over a regular subdivision of every tetrahedron:
 

@@ -1,4 +1,4 @@
-"""Least-squares quadrics for a band tetrahedral mesh (brief §5, the seed's chapter 4).
+"""Least-squares quadrics for a band tetrahedral mesh (the fit of the TetraQuads thesis).
 
 The field of a TetraQuad, ``C(p) = Σ_k λ_k(p) p̂ Q_k p̂ᵀ``, is linear in all quadric
 coefficients, so fitting it to oriented surface samples (p_s, n_s) is linear least
@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp

@@ -13,7 +13,7 @@ so that ``p̂Qp̂ᵀ = a x² + b y² + c z² + 2d xy + 2e xz + 2f yz + 2g x + 2h
 
 Sign convention: C < 0 inside, C > 0 outside, |∇C| ≈ 1 near the surface.
 
-Chord cubic (brief §2, corrected): along ``p(t) = t p_in + (1−t) p_out`` with
+Chord cubic (the TetraQuads thesis's, with its t² and t¹ coefficients corrected): along ``p(t) = t p_in + (1−t) p_out`` with
 ``Q(t) = t Q_in + (1−t) Q_out``, and with a = p̂_in, b = p̂_out, A = Q_in, B = Q_out,
 d = a − b, D = A − B::
 
@@ -215,6 +215,6 @@ def plane(normal: ArrayLike, offset: float) -> NDArray[np.float64]:
 def transform(Q: ArrayLike, matrix: ArrayLike) -> NDArray[np.float64]:
     """Quadric in new coordinates p' = M p (M 4×4 affine): Q' = M⁻ᵀ Q M⁻¹."""
     Minv = np.linalg.inv(np.asarray(matrix, dtype=np.float64))
-    # two broadcast products (numpy runs each as one matrix product over the stack):
-    # 10x faster than the three-operand einsum on 175k quadrics
+    # two broadcast products: numpy runs each as one matrix product over the stack
+    # (a three-operand einsum loops in C over every quadric)
     return np.matmul(np.matmul(Minv.T, np.asarray(Q, dtype=np.float64)), Minv)

@@ -1,4 +1,4 @@
-"""CPU reference ray caster: the oracle the GPU renderer is tested against (brief §2 step 4).
+"""CPU reference ray caster: the oracle the GPU renderer is tested against.
 
 Per pixel, the ray runs from the near plane (ray parameter s = 0) to the far plane
 (s = 1), r(s) = p_near + s (p_far − p_near).  For every tetrahedron T that the ray may
@@ -61,7 +61,7 @@ class RaycastResult:
     ``hit`` bool; ``depth`` window depth (0.5·ndc_z + 0.5, 1.0 where no hit); ``points``
     world hit points (H, W, 3); ``normal_exact`` / ``normal_blended`` unit world-space
     normals (H, W, 3) along ∇C (pointing to C > 0, i.e. outwards), from the exact gradient
-    and from the seed's blended-quadric gradient 2 Q(p)[0:3, :] p̂; ``tet`` index of the hit
+    and from the thesis's blended-quadric gradient 2 Q(p)[0:3, :] p̂; ``tet`` index of the hit
     tetrahedron (−1 where none); ``t`` chord parameter of the hit in that tet (t = 1 at its
     entry point p_in).  Points, normals and ``t`` are NaN where there is no hit.
     """

@@ -1,4 +1,4 @@
-"""Surface samples for reconstruction (brief §5, issue "Build TetraQuads", item 1).
+"""Surface samples for reconstruction.
 
 * :func:`sample_surface` — area-uniform points on a triangle mesh with their unit face
   normals (seedable, deterministic).

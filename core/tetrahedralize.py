@@ -1,5 +1,5 @@
-"""The band tetrahedral mesh around a sampled surface (brief §5, issue "Build TetraQuads",
-item 2), and conforming refinement of tetrahedra.
+"""The band tetrahedral mesh around a sampled surface, and conforming refinement of
+tetrahedra.
 
 The TetraQuad surface must cross tetrahedron *interiors*, so the input surface is never
 given to the mesher.  :func:`band_tets` instead
@@ -8,7 +8,7 @@ given to the mesher.  :func:`band_tets` instead
 2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* edge length
    H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
    quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
-   a few thousand tets (~1 s).  Its mean edge strays from the requested length, so the
+   a few thousand tets.  Its mean edge strays from the requested length, so the
    mesh of a slightly larger box is scaled to a mean edge of exactly H₀;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
@@ -26,11 +26,6 @@ given to the mesher.  :func:`band_tets` instead
 
 fTetWild is not deterministic (not even with one thread), so two calls on the same
 samples give different (equally good) bands; everything after it is deterministic.
-
-Measured on the bunny, 100k samples, this machine (2 shared cores): resolution 0.03 →
-40k tets / 8.6k vertices in ~1.7 s (fTetWild ~1 s); 0.02 → 90k / 19k in ~2.8 s;
-0.015 → 165k / 35k in ~4 s.  Asking fTetWild for the fine mesh directly takes 6 s at
-0.03 for the whole box before any culling.
 
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has

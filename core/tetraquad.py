@@ -1,4 +1,4 @@
-"""The TetraQuad value: a tetrahedral mesh with one quadric per vertex (brief §1).
+"""The TetraQuad value: a tetrahedral mesh with one quadric per vertex (the TetraQuads thesis).
 
 For a point p in tetrahedron T with barycentric coordinates λ_0..λ_3,
 
@@ -9,7 +9,7 @@ with C < 0 inside.  Its exact gradient is
 
     ∇C(p) = Σ_i λ_i(p) · 2 Q_i[0:3, :] p̂  +  Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i,
 
-where the first sum alone is the seed's "blended-quadric" normal.
+where the first sum alone is the thesis's "blended-quadric" normal.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ def tet_volumes(vertices: NDArray, tets: NDArray) -> NDArray[np.float64]:
 def inverse_edges(vertices: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
     """(M, 3, 3) the inverse of E = [v1 − v0, v2 − v0, v3 − v0] (columns) of each tet:
     its rows are ∇λ_1..3 (λ_1..3 = E⁻¹ (p − v0)).  By the adjugate, rows
-    (e2 × e3, e3 × e1, e1 × e2) / det E, 4–7× faster than numpy's batched LAPACK
-    inverse; raises numpy.linalg.LinAlgError for a flat tet, as that does."""
+    (e2 × e3, e3 × e1, e1 × e2) / det E (vectorised cross products, not numpy's batched
+    LAPACK inverse); raises numpy.linalg.LinAlgError for a flat tet, as that does."""
     P = np.asarray(vertices, dtype=np.float64)[np.asarray(tets)]
     e1, e2, e3 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]
     rows = np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1)
@@ -281,7 +281,7 @@ class TetraQuad:
     def gradient(
         self, points: ArrayLike, tet_ids: ArrayLike | None = None, mode: str = "exact"
     ) -> NDArray[np.float64]:
-        """∇C at points (P,3).  mode='exact' (true gradient) or 'blended' (the seed's
+        """∇C at points (P,3).  mode='exact' (true gradient) or 'blended' (the thesis's
         Σ λ_i ∇(p̂Q_ip̂ᵀ), i.e. 2 Q(p)[0:3,:] p̂).  NaN rows outside the mesh."""
         if mode not in ("exact", "blended"):
             raise ValueError("mode must be 'exact' or 'blended'")

@@ -1,5 +1,5 @@
 """``bpy.ops.tetraquad.build`` and ``bpy.ops.tetraquad.rebuild``: TetraQuads from a mesh
-or point-cloud object (the reconstruction of brief §5, driven from Blender).
+or point-cloud object (the reconstruction of core.build, driven from Blender).
 
 The input is the source object's *evaluated* mesh (modifiers applied) in object space;
 the new TetraQuad object gets the source's world matrix, so it sits where the source
@@ -18,13 +18,11 @@ synchronously in ``execute()``.  Both operators register an undo step.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any

@@ -1,4 +1,4 @@
-"""``Object.tetraquad_build``: parameters of the reconstruction (brief §5): band
+"""``Object.tetraquad_build``: parameters of the reconstruction (core.build): band
 resolution, surface samples, local or global least squares with value, gradient and
 smoothness weights, adaptive refinement steps and the tetrahedron budget."""
 

@@ -1,6 +1,7 @@
-"""``Object.tetraquad_display``: how the viewport ray caster draws a TetraQuad (drawing
-issue: shading of the hit point, normal = exact ∇C or the seed's blended-quadric
-normal Q(p)[0:3,:]·p̂, root finding = bisection then Newton on the chord cubic)."""
+"""``Object.tetraquad_display``: how the viewport ray caster draws a TetraQuad: shading
+of the hit point, normal = exact ∇C or the thesis's blended-quadric normal
+2·Q(p)[0:3,:]·p̂, root finding = bisection then Newton on the chord cubic.  Names and
+defaults are those of shaders.settings.DisplaySettings."""
 
 
 import bpy

@@ -1,4 +1,4 @@
-"""Make Blender's ``gpu`` module usable in background mode (brief §3).
+"""Make Blender's ``gpu`` module usable in background mode.
 
 In ``blender -b`` and with the ``bpy`` wheel every ``gpu`` call raises until Blender has
 created its GPU context.  Rendering one tiny Workbench frame from a temporary scene (with

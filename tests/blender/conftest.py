@@ -1,5 +1,5 @@
 """bpy in background mode: the add-on registered once per session, a fresh empty scene
-before every test, and a session fixture that initialises the GPU (brief §3).
+before every test, and a session fixture that initialises the GPU (shaders/gpu_init.py).
 
 When the environment variable ``CI`` is set, a GPU initialisation failure fails the
 run instead of skipping the GPU tests."""

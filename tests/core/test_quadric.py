@@ -65,7 +65,7 @@ def test_gradient_keeps_the_linear_terms():
     Q = q.unpack(k)
     g = q.gradient(Q, [[0.3, -0.2, 0.9]])
     np.testing.assert_allclose(g, [[1.0, -2.0, 4.0]])
-    assert np.allclose(2 * Q[:3, :3] @ [0.3, -0.2, 0.9], 0.0)  # the seed's 3×3 normal would be 0
+    assert np.allclose(2 * Q[:3, :3] @ [0.3, -0.2, 0.9], 0.0)  # a normal from the 3×3 block alone would be 0
 
 
 def test_chord_cubic_matches_direct_evaluation(rng):

@@ -300,7 +300,7 @@ def test_blended_gradient_differs_from_exact_by_the_barycentric_term(rng):
     p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
     exact = tq.gradient(p, ids, mode="exact")
     blended = tq.gradient(p, ids, mode="blended")
-    # blended = 2 Q(p)[0:3, :] p̂ (the seed's normal)
+    # blended = 2 Q(p)[0:3, :] p̂ (the thesis's blended-quadric normal)
     Qp = np.einsum("pk,pkij->pij", lam, Q[t[ids]])
     np.testing.assert_allclose(blended, q.gradient(Qp, p), atol=1e-10)
     # exact − blended = Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i
