@@ -331,10 +331,27 @@ def _jobs_folder() -> str | None:
 class _BuildBase:
     """Shared synchronous / modal machinery of build and rebuild."""
 
+    bl_options = {"REGISTER", "UNDO"}
     _job: BuildJob | None = None
     _timer: Any = None
 
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return _poll(cls, cls._problem(context))
+
+    def _checked(self, context: bpy.types.Context) -> bpy.types.Object:
+        """The active object, once it is known that the operator can run on it."""
+        problem = self._problem(context)
+        if problem:
+            raise TetraQuadError(problem)
+        return context.active_object
+
     # -- what differs between build and rebuild ---------------------------------------
+    @staticmethod
+    def _problem(context: bpy.types.Context) -> str | None:
+        """Why the operator cannot run now (None when it can)."""
+        raise NotImplementedError
+
     def _source_and_settings(self, context):  # -> (source object, settings dict)
         raise NotImplementedError
 
@@ -435,29 +452,29 @@ class _BuildBase:
         clear_progress(context)
 
 
+BUILD_RUNNING = "A TetraQuad build is already running"
+
+
+def _poll(cls, problem: str | None) -> bool:
+    """``poll`` of an operator: False with ``problem`` as the greyed-out button's tooltip."""
+    if problem:
+        cls.poll_message_set(problem)
+        return False
+    return True
+
+
 class TETRAQUAD_OT_build(_BuildBase, bpy.types.Operator):
     """Fit TetraQuads to the active mesh or point cloud (modifiers applied); Esc cancels"""
 
     bl_idname = "tetraquad.build"
     bl_label = "Build TetraQuads"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context: bpy.types.Context) -> bool:
-        if build_running(context):
-            cls.poll_message_set("A TetraQuad build is already running")
-            return False
-        problem = source_problem(context.active_object)
-        if problem:
-            cls.poll_message_set(problem)
-            return False
-        return True
+    @staticmethod
+    def _problem(context: bpy.types.Context) -> str | None:
+        return BUILD_RUNNING if build_running(context) else source_problem(context.active_object)
 
     def _source_and_settings(self, context):
-        source = context.active_object
-        problem = source_problem(source)
-        if problem:
-            raise TetraQuadError(problem)
+        source = self._checked(context)
         return source, build_settings(source)
 
     def _store(self, context, source, result, settings) -> str:
@@ -475,20 +492,11 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
 
     bl_idname = "tetraquad.rebuild"
     bl_label = "Rebuild TetraQuads"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context: bpy.types.Context) -> bool:
-        problem = cls._problem(context)
-        if problem:
-            cls.poll_message_set(problem)
-            return False
-        return True
 
     @staticmethod
     def _problem(context: bpy.types.Context) -> str | None:
         if build_running(context):
-            return "A TetraQuad build is already running"
+            return BUILD_RUNNING
         obj = context.active_object
         if obj is None or not storage.is_tetraquad(obj):
             return "The active object is not a TetraQuad"
@@ -501,10 +509,7 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
         return source_problem(source)
 
     def _source_and_settings(self, context):
-        problem = self._problem(context)
-        if problem:
-            raise TetraQuadError(problem)
-        target = context.active_object
+        target = self._checked(context)
         self._target_name = target.name
         return bpy.data.objects[storage.source_object_name(target)], build_settings(target)
 

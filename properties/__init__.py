@@ -10,6 +10,7 @@ property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``,
 import bpy
 from bpy.props import FloatProperty, PointerProperty, StringProperty
 
+from ..registration import part
 from . import build, display, preferences, screenshot
 from .build import BUILD_FIELDS
 from .preferences import addon_preferences, apply_build_defaults, build_defaults
@@ -46,31 +47,18 @@ POINTERS = (
     ),
 )
 
-_registered = False
-
-
-def register() -> None:
-    global _registered
-    if _registered:
-        return
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+def _attach() -> None:
     for owner, name, factory in POINTERS:
         setattr(owner, name, factory())
-    _registered = True
 
 
-def unregister() -> None:
-    global _registered
-    if not _registered:
-        return
+def _detach() -> None:
     for owner, name, _factory in reversed(POINTERS):
         if hasattr(owner, name):
             delattr(owner, name)
-    for cls in reversed(CLASSES):
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)
-    _registered = False
+
+
+register, unregister = part(CLASSES, _attach, _detach)
 
 
 __all__ = [

@@ -20,7 +20,7 @@ CPU once per upload, as plain numpy arrays (no ``gpu``: testable without a GPU).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,14 +77,11 @@ class PreparedTetraQuad:
     lambda_map: NDArray[np.float32] | None = None
     cover: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
     culling: BackfaceCulling | None = None
+    n_drawn: int = field(init=False)
+    n_vertices: int = field(init=False)
 
-    @property
-    def n_drawn(self) -> int:
-        return int(len(self.tets))
-
-    @property
-    def n_vertices(self) -> int:
-        return int(len(self.vertices))
+    def __post_init__(self) -> None:
+        self.n_drawn, self.n_vertices = int(len(self.tets)), int(len(self.vertices))
 
     @property
     def cull_ok(self) -> bool:

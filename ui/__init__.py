@@ -7,6 +7,7 @@ File > Export menu entries of the import/export operators.
 import bpy
 
 from ..operators.import_export import menu_export, menu_import
+from ..registration import part
 from . import panel
 
 CLASSES = panel.CLASSES
@@ -16,27 +17,14 @@ MENUS = (
     (bpy.types.TOPBAR_MT_file_export, menu_export),
 )
 
-_registered = False
-
-
-def register() -> None:
-    global _registered
-    if _registered:
-        return
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+def _attach() -> None:
     for menu, func in MENUS:
         menu.append(func)
-    _registered = True
 
 
-def unregister() -> None:
-    global _registered
-    if not _registered:
-        return
+def _detach() -> None:
     for menu, func in reversed(MENUS):
         menu.remove(func)
-    for cls in reversed(CLASSES):
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)
-    _registered = False
+
+
+register, unregister = part(CLASSES, _attach, _detach)

@@ -96,6 +96,14 @@ def build_progress(context: Any) -> tuple[float, str] | None:
     return float(progress), getattr(wm, "tetraquad_progress_text", "") or f"{progress * 100:.0f} %"
 
 
+def _split_layout(panel):
+    """The panel's layout with labels beside the values and no animation decorators."""
+    layout = panel.layout
+    layout.use_property_split = True
+    layout.use_property_decorate = False
+    return layout
+
+
 class _Sidebar:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -141,9 +149,7 @@ class TETRAQUAD_PT_build(_Sidebar, bpy.types.Panel):
         return context.active_object is not None
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.active_object.tetraquad_build
         for field in BUILD_FIELDS:
             layout.prop(settings, field)
@@ -156,9 +162,7 @@ class TETRAQUAD_PT_display(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_parent_id = "TETRAQUAD_PT_main"
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.active_object.tetraquad_display
         for field in DISPLAY_FIELDS:
             row = layout.row()
@@ -189,9 +193,7 @@ class TETRAQUAD_PT_screenshot(_Sidebar, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.scene.tetraquad_screenshot
         for field in ("filepath", "width", "height", "use_scene_camera", "composite_scene"):
             layout.prop(settings, field)

@@ -33,6 +33,15 @@ def one_line(exc_info):
     assert "\n" not in str(exc_info.value)
 
 
+def refused(path, message):
+    """load_npz refuses ``path`` with a one-line FormatError containing ``message``;
+    returns the exception info."""
+    with raises(message) as e:
+        io.load_npz(path)
+    one_line(e)
+    return e
+
+
 def write_npz(path, **arrays):
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
@@ -85,9 +94,7 @@ def test_reader_accepts_full_matrices_and_no_metadata(tmp_path, tq):
 
 
 def test_missing_file_and_directory(tmp_path):
-    with raises("nope.npz: file not found") as e:
-        io.load_npz(tmp_path / "nope.npz")
-    one_line(e)
+    refused(tmp_path / "nope.npz", "nope.npz: file not found")
     with raises(f"{tmp_path.name}: not a file"):
         io.load_npz(tmp_path)
 
@@ -96,9 +103,7 @@ def test_missing_file_and_directory(tmp_path):
 def test_not_a_zip(tmp_path, content):
     path = tmp_path / "x.npz"
     path.write_bytes(content)
-    with raises("x.npz: not a TetraQuad .npz file (not a zip archive)") as e:
-        io.load_npz(path)
-    one_line(e)
+    refused(path, "x.npz: not a TetraQuad .npz file (not a zip archive)")
 
 
 def test_truncated_file(tmp_path, tq):
@@ -106,9 +111,7 @@ def test_truncated_file(tmp_path, tq):
     io.save_npz(path, tq)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with raises("t.npz: damaged or truncated file") as e:
-        io.load_npz(path)
-    one_line(e)
+    refused(path, "t.npz: damaged or truncated file")
 
 
 def test_corrupted_member(tmp_path, tq):
@@ -143,9 +146,7 @@ def test_missing_key(tmp_path, tq, drop):
     arrays = good_arrays(tq)
     del arrays[drop]
     path = write_npz(tmp_path / "k.npz", **arrays)
-    with raises(f"k.npz: missing key(s) {drop} (found: ") as e:
-        io.load_npz(path)
-    one_line(e)
+    refused(path, f"k.npz: missing key(s) {drop} (found: ")
 
 
 def test_object_array_is_refused(tmp_path, tq):
@@ -174,9 +175,7 @@ def test_bad_arrays(tmp_path, tq, key, value, message):
     arrays = good_arrays(tq)
     arrays[key] = value(tq)
     path = write_npz(tmp_path / "s.npz", **arrays)
-    with raises(f"s.npz: {message}") as e:
-        io.load_npz(path)
-    one_line(e)
+    e = refused(path, f"s.npz: {message}")
     assert isinstance(e.value, TetraQuadError)
 
 
@@ -194,9 +193,7 @@ def test_nan_values(tmp_path, tq, key):
 @pytest.mark.parametrize("meta", ["{not json", "[1, 2, 3]", "42"])
 def test_metadata_not_a_json_object(tmp_path, tq, meta):
     path = write_npz(tmp_path / "j.npz", **good_arrays(tq), metadata=np.array(meta))
-    with raises("j.npz: metadata is not a JSON object") as e:
-        io.load_npz(path)
-    one_line(e)
+    refused(path, "j.npz: metadata is not a JSON object")
 
 
 def test_bad_samples_and_normals(tmp_path, tq, rng):

@@ -265,13 +265,20 @@ def test_field_at_vertices_is_the_vertex_quadric(rng):
     np.testing.assert_allclose(tq.field(v[corners], ids), q.evaluate(Q[corners], v[corners]), atol=1e-12)
 
 
-def test_field_is_the_barycentric_blend(rng):
-    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=8)
+def random_points_in_tets(rng, grid_seed, count):
+    """A TetraQuad of random quadrics on a jittered grid and ``count`` random points in
+    random tets: (tq, Q, tet ids, barycentric coordinates, points)."""
+    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=grid_seed)
     Q = random_quadrics(rng, len(v))
     tq = TetraQuad(v, t, Q)
-    ids = rng.integers(0, len(t), 50)
-    lam = rng.dirichlet(np.ones(4), 50)
-    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    ids = rng.integers(0, len(t), count)
+    lam = rng.dirichlet(np.ones(4), count)
+    return tq, Q, ids, lam, np.einsum("pk,pkd->pd", lam, v[t[ids]])
+
+
+def test_field_is_the_barycentric_blend(rng):
+    tq, Q, ids, lam, p = random_points_in_tets(rng, 8, 50)
+    t = tq.tets
     ph = np.concatenate([p, np.ones((50, 1))], axis=1)
     expected = [ph[k] @ sum(lam[k, i] * Q[t[ids[k], i]] for i in range(4)) @ ph[k] for k in range(50)]
     np.testing.assert_allclose(tq.field(p, ids), expected, rtol=1e-10, atol=1e-12)
@@ -279,11 +286,7 @@ def test_field_is_the_barycentric_blend(rng):
 
 
 def test_exact_gradient_matches_finite_differences(rng):
-    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=9)
-    tq = TetraQuad(v, t, random_quadrics(rng, len(v)))
-    ids = rng.integers(0, len(t), 100)
-    lam = rng.dirichlet(np.ones(4), 100)
-    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    tq, _, ids, _, p = random_points_in_tets(rng, 9, 100)
     h = 1e-6
     fd = np.stack(
         [(tq.field(p + h * e, ids) - tq.field(p - h * e, ids)) / (2 * h) for e in np.eye(3)], axis=1
@@ -292,12 +295,8 @@ def test_exact_gradient_matches_finite_differences(rng):
 
 
 def test_blended_gradient_differs_from_exact_by_the_barycentric_term(rng):
-    v, t = tet_grid((0, 0, 0), (1, 1, 1), 2, jitter=0.2, seed=10)
-    Q = random_quadrics(rng, len(v))
-    tq = TetraQuad(v, t, Q)
-    ids = rng.integers(0, len(t), 60)
-    lam = rng.dirichlet(np.ones(4), 60)
-    p = np.einsum("pk,pkd->pd", lam, v[t[ids]])
+    tq, Q, ids, lam, p = random_points_in_tets(rng, 10, 60)
+    t = tq.tets
     exact = tq.gradient(p, ids, mode="exact")
     blended = tq.gradient(p, ids, mode="blended")
     # blended = 2 Q(p)[0:3, :] p̂ (the thesis's blended-quadric normal)
