@@ -9,7 +9,10 @@ given to the mesher.  :func:`band_tets` instead
    H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
    quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
    a few thousand tets.  Its mean edge strays from the requested length, so the
-   mesh of a slightly larger box is scaled to a mean edge of exactly H₀;
+   mesh of a slightly larger box is scaled to a mean edge of exactly H₀.  fTetWild runs
+   in a child process whose working directory is a scratch folder (it writes a scratch
+   file there; this process's directory is never changed), while this process computes
+   the distance field of step 4;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
    by construction and halves the mean edge — culling, before each subdivision, the
@@ -281,29 +284,54 @@ np.savez("tets.npz", vertices=v, tets=t)
 """
 
 
+class _BoxTets:
+    """One fTetWild mesh of the box [lower, upper] at an ideal edge length, made by a
+    child process (``_TETWILD_CHILD``) that runs while this process goes on;
+    :meth:`result` waits for it, :meth:`cancel` stops it."""
+
+    def __init__(self, lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None) -> None:
+        import subprocess
+        import sys
+
+        corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
+        self._scratch = tempfile.TemporaryDirectory(prefix="tetraquads_")
+        folder = self._scratch.name
+        np.savez(os.path.join(folder, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
+                 num_threads=NUM_THREADS if num_threads is None else int(num_threads))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
+        self._child = subprocess.Popen([sys.executable, "-c", _TETWILD_CHILD], cwd=folder, env=env,
+                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                       text=True)
+
+    def result(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """(vertices, tets positively oriented); BuildError (one line) when fTetWild fails."""
+        try:
+            _, errors = self._child.communicate()
+            if self._child.returncode != 0:
+                lines = [ln for ln in errors.strip().splitlines() if ln.strip()]
+                reason = lines[-1] if lines else f"exit status {self._child.returncode}"
+                raise BuildError(f"pytetwild failed to mesh the enclosing box: {reason}")
+            with np.load(os.path.join(self._scratch.name, "tets.npz")) as out:
+                v = np.asarray(out["vertices"], dtype=np.float64)
+                t = np.asarray(out["tets"], dtype=np.int64)
+        finally:
+            self.cancel()
+        return v, orient_tets(v, t)
+
+    def cancel(self) -> None:
+        """Stop the child (if it still runs) and remove its folder."""
+        if self._child.poll() is None:
+            self._child.kill()
+            self._child.wait()
+        self._scratch.cleanup()
+
+
 def tetrahedralize_box(
     lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge
     length, made in a child process with a scratch folder as its working directory."""
-    import subprocess
-    import sys
-
-    corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-    threads = NUM_THREADS if num_threads is None else int(num_threads)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
-    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch:
-        np.savez(os.path.join(scratch, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
-                 num_threads=threads)
-        done = subprocess.run([sys.executable, "-c", _TETWILD_CHILD], cwd=scratch, env=env, stdin=subprocess.DEVNULL,
-                              capture_output=True, text=True)
-        if done.returncode != 0:
-            lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
-            raise BuildError(f"pytetwild failed to mesh the enclosing box: {lines[-1] if lines else f'exit status {done.returncode}'}")
-        with np.load(os.path.join(scratch, "tets.npz")) as out:
-            v = np.asarray(out["vertices"], dtype=np.float64)
-            t = np.asarray(out["tets"], dtype=np.int64)
-    return v, orient_tets(v, t)
+    return _BoxTets(lower, upper, edge_length, num_threads).result()
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
@@ -312,22 +340,38 @@ def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> 
     return float(np.linalg.norm(vertices[e[:, 1]] - vertices[e[:, 0]], axis=1).mean())
 
 
+def _padded_box(lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float):
+    """(centre, half-size) of the box :func:`coarse_box_tets` asks fTetWild for."""
+    centre = 0.5 * (lower + upper)
+    return centre, 0.5 * (upper - lower) * pad + edge_length
+
+
+def start_coarse_box(lower: ArrayLike, upper: ArrayLike, edge_length: float, pad: float = 1.25) -> _BoxTets:
+    """The first fTetWild request of :func:`coarse_box_tets`, started now (its child
+    process runs while the caller does other work; pass it as ``first``)."""
+    centre, half = _padded_box(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64),
+                               float(edge_length), pad)
+    return _BoxTets(centre - half, centre + half, float(edge_length))
+
+
 def coarse_box_tets(
-    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25
+    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25,
+    first: _BoxTets | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """fTetWild tets covering [lower, upper] whose mean edge length is ``edge_length``.
 
     fTetWild's mean edge strays from the requested ideal length (0.5–1.1× of it on
     boxes), so a box ``pad`` times larger about the centre is meshed and the result
     scaled by k = edge_length / (its mean edge); if the scaled mesh no longer covers
-    [lower, upper], the request is corrected by k and repeated."""
+    [lower, upper], the request is corrected by k and repeated.  ``first``: the first
+    request, already started (:func:`start_coarse_box` with the same arguments)."""
     lower = np.asarray(lower, dtype=np.float64)
     upper = np.asarray(upper, dtype=np.float64)
-    centre = 0.5 * (lower + upper)
-    half = 0.5 * (upper - lower) * pad + edge_length
+    centre, half = _padded_box(lower, upper, float(edge_length), pad)
     ideal = float(edge_length)
-    for _ in range(4):
-        v, t = tetrahedralize_box(centre - half, centre + half, ideal)
+    for attempt in range(4):
+        job = first if attempt == 0 and first is not None else _BoxTets(centre - half, centre + half, ideal)
+        v, t = job.result()
         # the mean edge where the band will be (fTetWild grades towards the box faces)
         c = v[t].mean(axis=1)
         inner = ((c >= lower) & (c <= upper)).all(axis=1)
@@ -523,17 +567,22 @@ def unit_band_tets(
     a = float(params.close)
     R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
     voxel = max(h / 2.0, (R + 1.0) / 256.0)
-    report("band: distance field", 0.0)
-    field = _VoxelField(q, r, R, voxel)
 
-    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L
+    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L; its
+    # child process meshes the box while this one computes the distance field
     levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
     coarse = h * 2.0**levels
     lo = q.min(axis=0) - (r + h)
     hi = q.max(axis=0) + (r + h)
-    report("band: tetrahedralizing the box (pytetwild)", 0.1)
     t0 = time.perf_counter()
-    v, t = coarse_box_tets(lo, hi, coarse)
+    first = start_coarse_box(lo, hi, coarse)
+    try:
+        report("band: distance field", 0.0)
+        field = _VoxelField(q, r, R, voxel)
+        report("band: tetrahedralizing the box (pytetwild)", 0.1)
+        v, t = coarse_box_tets(lo, hi, coarse, first=first)
+    finally:
+        first.cancel()
     t_tetwild = time.perf_counter() - t0
 
     nearest = _NearestSamples(q, h)
