@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .errors import TetraQuadError
-from .projection import may_contain_surface
+from .bernstein import may_contain_surface
 from .raycast import nearest_root
 from .tetraquad import TET_EDGES, TetraQuad
 

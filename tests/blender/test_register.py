@@ -93,6 +93,7 @@ def test_register_is_cheap_and_makes_no_gpu_call():
         pkg.unregister()
         pkg.register()
         print("OK")
+        from tetraquads import batch
         batch.exit_program(0)
         """
     )
