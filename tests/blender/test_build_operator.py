@@ -150,8 +150,7 @@ def test_read_source_point_cloud_and_mesh():
     assert not g.is_point_cloud and g.faces.shape == (2, 3)  # the quad, triangulated
     assert set(g.faces.ravel()) == {0, 1, 2, 3}
     # a Blender point-cloud object, with normals in the tq_normal attribute
-    bpy.ops.object.pointcloud_random_add()
-    pc = bpy.context.active_object
+    pc = add_point_cloud_object()
     n = len(pc.data.points)
     co = np.array([tuple(p.co) for p in pc.data.points])
     normals = np.tile([0.0, 0.0, 1.0], (n, 1))
@@ -161,6 +160,19 @@ def test_read_source_point_cloud_and_mesh():
     assert g.is_point_cloud and g.vertices.shape == (n, 3)
     np.testing.assert_allclose(g.vertices, co, atol=1e-6)
     np.testing.assert_allclose(g.normals, normals)
+
+
+def add_point_cloud_object():
+    """A point-cloud object holding Blender's random points: ``pointcloud_random_add``
+    (Blender 4.3+), or 4.2's ``pointcloud_add`` behind its experimental flag."""
+    try:
+        bpy.ops.object.pointcloud_random_add.get_rna_type()
+    except KeyError:
+        bpy.context.preferences.experimental.use_new_point_cloud_type = True
+        bpy.ops.object.pointcloud_add()
+    else:
+        bpy.ops.object.pointcloud_random_add()
+    return bpy.context.active_object
 
 
 def test_undo_returns_to_before_the_build():
