@@ -17,8 +17,23 @@ import numpy as np
 
 from .errors import BuildError
 
-#: Fewest samples a build accepts.
+#: Fewest samples (distinct points) a build accepts.
 MIN_SAMPLES = 16
+#: Most samples a build accepts (the memory budget usually binds first).
+MAX_SAMPLES = 10_000_000
+
+
+def _check_types(params: Any, integers: tuple[str, ...], numbers: tuple[str, ...]) -> None:
+    """BuildError naming a parameter of the wrong type (a string or None from a job file
+    or a script, a bool where a count belongs)."""
+    for name in integers:
+        value = getattr(params, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise BuildError(f"{name} must be an integer, got {value!r}")
+    for name in numbers:
+        value = getattr(params, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise BuildError(f"{name} must be a number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -37,8 +52,11 @@ class SamplingParams:
 
     def validate(self) -> None:
         """Raise BuildError (one line) on a value out of range."""
-        if int(self.samples) < MIN_SAMPLES:
-            raise BuildError(f"samples must be at least {MIN_SAMPLES}, got {self.samples}")
+        _check_types(self, ("samples", "seed", "normal_neighbours"), ())
+        if not MIN_SAMPLES <= int(self.samples) <= MAX_SAMPLES:
+            raise BuildError(f"samples must be between {MIN_SAMPLES} and {MAX_SAMPLES:,}, got {self.samples}")
+        if not 0 <= int(self.seed) < 2**63:
+            raise BuildError(f"seed must be between 0 and 2**63 - 1, got {self.seed}")
         if int(self.normal_neighbours) < 3:
             raise BuildError(f"normal_neighbours must be at least 3, got {self.normal_neighbours}")
 
@@ -51,15 +69,19 @@ class BandParams:
     band:       keep tets whose centroid ball comes within band × resolution of a sample.
     close:      radius (÷ diagonal) of the largest hole in the samples the band still spans.
     max_tets:   tetrahedron budget: BuildError (naming it) rather than exceed it.
+    max_memory: memory budget of the whole build in GiB (0: half of this machine's
+                memory): BuildError (naming it), before allocating, rather than exceed it.
     """
 
     resolution: float = 0.017
     band: float = 0.7
     close: float = 0.05
     max_tets: int = 2_000_000
+    max_memory: float = 0.0
 
     def validate(self) -> None:
         """Raise BuildError (one line) on a value out of range."""
+        _check_types(self, ("max_tets",), ("resolution", "band", "close", "max_memory"))
         if not (np.isfinite(self.resolution) and 0.0 < self.resolution <= 0.5):
             raise BuildError(f"resolution must be in (0, 0.5] (edge length ÷ bounding-box diagonal), got {self.resolution}")
         if not (np.isfinite(self.band) and self.band > 0):
@@ -68,6 +90,8 @@ class BandParams:
             raise BuildError(f"close must be a finite number ≥ 0, got {self.close}")
         if int(self.max_tets) < 1:
             raise BuildError(f"max_tets must be positive, got {self.max_tets}")
+        if not (np.isfinite(self.max_memory) and self.max_memory >= 0):
+            raise BuildError(f"max_memory must be a size in GiB (0: half of this machine's memory), got {self.max_memory}")
 
 
 @dataclass(frozen=True)
@@ -145,6 +169,12 @@ class BuildParams:
         self.sampling.validate()
         self.tets.validate()
         self.fit.validate()
+
+    def budget(self):
+        """The tetrahedron and memory budget of these parameters (core.budget.Budget)."""
+        from .budget import Budget
+
+        return Budget.of(int(self.tets.max_tets), float(self.tets.max_memory))
 
     def as_dict(self) -> dict[str, Any]:
         """Every parameter by its flat name."""
