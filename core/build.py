@@ -99,7 +99,7 @@ def build_from_points(
 ) -> BuildResult:
     """TetraQuad of an oriented point cloud; without normals they are estimated (PCA,
     consistently oriented) and the result carries a warning saying so."""
-    from .sampling import check_not_flat, estimate_normals
+    from .sampling import check_not_flat, estimate_normals, normal_neighbours, outliers
 
     params = params or BuildParams()
     params.validate()
@@ -109,10 +109,18 @@ def build_from_points(
     check_not_flat(samples.points, "the point cloud")
     warnings: list[str] = []
     timings: dict[str, float] = {}
+    # a scan's stray points are dropped before they reach the band and the fit
+    t0 = time.perf_counter()
+    _report(progress, "outliers", 0.0)
+    bad = outliers(samples.points)
+    if bad.any() and (~bad).sum() >= MIN_SAMPLES:
+        samples = Samples(samples.points[~bad], None if samples.normals is None else samples.normals[~bad])
+        warnings.append(f"dropped {int(bad.sum())} of {len(bad)} points as outliers (off the surface the others describe)")
+    timings["outliers"] = time.perf_counter() - t0
     if samples.normals is None:
         t0 = time.perf_counter()
         _report(progress, "normals", 0.0)
-        k = int(params.sampling.normal_neighbours)
+        k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
         samples = Samples(samples.points, estimate_normals(samples.points, k=k))
         warnings.append(f"the points had no normals; estimated them from {k} neighbours (orientation may be wrong in places)")
         timings["normals"] = time.perf_counter() - t0

@@ -172,21 +172,140 @@ def sample_surface(
 
 
 # ---------------------------------------------------------------------------------------
+# scans: outliers and noise
+
+#: Neighbours joined in the orientation graph of :func:`estimate_normals`.
+GRAPH_NEIGHBOURS = 12
+#: The normals' neighbourhood radius is at least this many noise levels.
+NOISE_RADII = 8.0
+#: Most neighbours of the PCA normals of a noisy scan.
+MAX_NORMAL_NEIGHBOURS = 128
+
+
+#: A point is an outlier when its k-th neighbour is this many times farther than the
+#: median k-th-neighbour distance of its own neighbours (a local density test, so an
+#: unevenly sampled scan keeps its sparse parts).
+OUTLIER_RATIO = 4.0
+#: Neighbours of the outlier density test.
+OUTLIER_NEIGHBOURS = 8
+#: A point is an outlier when it is this many RMS distances of its neighbours from
+#: their plane.
+PLANE_SIGMAS = 4.0
+
+
+def outliers(points: ArrayLike, k: int = OUTLIER_NEIGHBOURS, ratio: float = OUTLIER_RATIO,
+             plane_neighbours: int = 16, plane_sigmas: float = PLANE_SIGMAS) -> NDArray[np.bool_]:
+    """(S,) True for the points of a scan that lie off every surface, by two tests.
+
+    1. Density: r_k(p), the distance to the k-th nearest neighbour, exceeds ``ratio`` ×
+       the median of r_k over p's own k neighbours (a local density ratio in the spirit
+       of the local outlier factor of Breunig et al. 2000): isolated points far from the
+       surface have neighbours on it whose r_k is small, while the points of a sparsely
+       sampled region have neighbours as sparse as themselves.  Run twice, the second
+       time on the points the first kept, so pairs of outliers do not vouch for each other.
+    2. Plane: p is farther from the least-squares plane of its other ``plane_neighbours``
+       neighbours than ``plane_sigmas`` × their RMS distance to it (at least the scan's
+       :func:`noise_level`): a point hovering near the surface, outside its noise.  At a
+       crease or a tip that RMS distance is large, so features are kept.
+    """
+    from scipy.spatial import cKDTree
+
+    p = _as_points(points)
+    bad = np.zeros(len(p), dtype=bool)
+    for _ in range(2):
+        idx = np.flatnonzero(~bad)
+        if len(idx) <= k + 1:
+            return bad
+        q = p[idx]
+        d, nbr = cKDTree(q).query(q, k=k + 1, workers=-1)
+        rk = d[:, -1]
+        local = np.median(rk[nbr[:, 1:]], axis=1)
+        bad[idx[rk > ratio * np.maximum(local, 1e-300)]] = True
+    idx = np.flatnonzero(~bad)
+    m = int(min(plane_neighbours, len(idx) - 1))
+    if m < 4:
+        return bad
+    q = p[idx]
+    _, nbr = cKDTree(q).query(q, k=m + 1, workers=-1)
+    height, spread = _plane_fit(q, nbr[:, 1:])
+    floor = np.median(spread)
+    bad[idx[height > plane_sigmas * np.maximum(spread, floor)]] = True
+    return bad
+
+
+def _plane_fit(points: NDArray[np.float64], nbr: NDArray[np.int64]) -> tuple[NDArray, NDArray]:
+    """Per point: (its distance to the least-squares plane of its neighbours ``nbr``, the
+    neighbours' RMS distance to that plane)."""
+    out_h = np.empty(len(points))
+    out_s = np.empty(len(points))
+    for lo in range(0, len(points), 50_000):
+        sl = slice(lo, lo + 50_000)
+        nb = points[nbr[sl]]
+        c = nb.mean(axis=1)
+        local = nb - c[:, None]
+        w, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local) / nbr.shape[1])
+        out_s[sl] = np.sqrt(np.maximum(w[:, 0], 0.0))
+        out_h[sl] = np.abs(np.einsum("nd,nd->n", points[sl] - c, vecs[:, :, 0]))
+    return out_h, out_s
+
+
+def normal_neighbours(points: ArrayLike, k: int = 16, probes: int = 20_000, seed: int = 0) -> tuple[int, float]:
+    """(neighbours for the PCA normals, the scan's noise level): at least ``k``, and
+    enough that their radius is NOISE_RADII × the noise (the area of a disc of that
+    radius at the scan's density), at most MAX_NORMAL_NEIGHBOURS.  The noise is
+    :func:`noise_level` over that many neighbours (a small neighbourhood fits part of
+    the noise into its plane and underestimates it), iterated once."""
+    from scipy.spatial import cKDTree
+
+    p = _as_points(points)
+    rng = np.random.default_rng(seed)
+    probe = p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
+    k = int(max(3, min(k, len(p) - 1)))
+    r_k = float(np.median(cKDTree(p).query(probe, k=k + 1, workers=-1)[0][:, -1]))
+    kk, sigma = k, noise_level(p, k, probes, seed)
+    for _ in range(2):
+        kk = int(np.clip(np.ceil(k * (NOISE_RADII * sigma / max(r_k, 1e-300)) ** 2), k, MAX_NORMAL_NEIGHBOURS))
+        kk = min(kk, len(p) - 1)
+        sigma = noise_level(p, kk, probes, seed)
+    return kk, sigma
+
+
+def noise_level(points: ArrayLike, k: int = 16, probes: int = 20_000, seed: int = 0) -> float:
+    """Noise of a scan (its units): the median over ``probes`` points of the RMS distance
+    of their k nearest neighbours to the neighbours' least-squares plane (√ of the
+    smallest covariance eigenvalue).  Curvature adds about r_k²κ/4, so a clean sampling
+    of a smooth surface gives a small fraction of its sample spacing."""
+    from scipy.spatial import cKDTree
+
+    p = _as_points(points)
+    k = int(max(4, min(k, len(p))))
+    rng = np.random.default_rng(seed)
+    probe = p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
+    _, nbr = cKDTree(p).query(probe, k=k, workers=-1)
+    local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", local, local) / k
+    return float(np.median(np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 0], 0.0))))
+
+
+# ---------------------------------------------------------------------------------------
 # normals of point clouds
 
 
-def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
+def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRAPH_NEIGHBOURS) -> NDArray[np.float64]:
     """Unit normals of a point cloud, consistently oriented and pointing outward.
 
     1. PCA: the normal at p is the eigenvector of the smallest eigenvalue of the
-       covariance of its k nearest neighbours (scipy cKDTree).
+       covariance of its k nearest neighbours (scipy cKDTree); a noisy scan needs a k
+       whose neighbourhood is wide against the noise (:func:`normal_neighbours`).
     2. Consistent orientation: propagate signs along a minimum spanning tree of the
-       symmetric kNN graph with weights 1 − |n_i · n_j| (Hoppe 1992), so the sign
-       travels across nearly parallel neighbours first.  The product of the edge signs
-       along each tree path is computed by pointer jumping (vectorised).
-    3. Outward: per connected component, the points extreme along ±x, ±y, ±z vote —
-       at the point of largest x the outward normal has n_x > 0, and so on; the
-       component is flipped when the weighted vote is negative.
+       symmetric graph of the ``graph_neighbours`` nearest neighbours with weights
+       1 − |n_i · n_j| (Hoppe 1992), so the sign travels across nearly parallel
+       neighbours first.  The product of the edge signs along each tree path is
+       computed by pointer jumping (vectorised).
+    3. Outward: per connected component, by the divergence theorem — for outward
+       normals of a closed surface Σ a_i n_i · (p_i − c) ≈ ∫ n · (p − c) dA = 3·volume
+       > 0 for any centre c — the component is flipped when the sum over its points
+       is negative (robust to stray points, which add little to it).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
@@ -198,16 +317,19 @@ def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
         raise BuildError(f"need at least 3 points to estimate normals, got {n}")
     k = int(max(3, min(k, n)))
     tree = cKDTree(p)
-    _, nbr = tree.query(p, k=k)
+    _, nbr = tree.query(p, k=k, workers=-1)
     nbr = nbr.reshape(n, k)
-    local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", local, local)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0].copy()  # eigenvalues ascending
+    normals = np.empty((n, 3))
+    for lo in range(0, n, 8192):  # in chunks: k × 3 coordinates per point
+        nb = p[nbr[lo : lo + 8192]]
+        local = nb - nb.mean(axis=1, keepdims=True)
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+        normals[lo : lo + 8192] = vecs[:, :, 0]  # eigenvalues ascending
 
     # MST over the kNN graph, weight 1 − |cos| (+ tiny term so weights are > 0)
-    rows = np.repeat(np.arange(n), k - 1)
-    cols = nbr[:, 1:].ravel()
+    g = int(max(2, min(graph_neighbours, k)))
+    rows = np.repeat(np.arange(n), g - 1)
+    cols = nbr[:, 1:g].ravel()
     cosang = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
     w = 1.0 - cosang + 1e-9
     graph = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
@@ -240,15 +362,10 @@ def estimate_normals(points: ArrayLike, k: int = 16) -> NDArray[np.float64]:
     # sign now holds the product along the path to the root (the root's own is 1)
     normals *= sign[:, None]
 
-    # outward per component: at its extreme points along ±x, ±y, ±z the outward normal
-    # points along +x, −x, ...; the weighted vote decides the flip
-    vote = np.zeros(ncomp)
-    for axis in range(3):
-        order = np.lexsort((p[:, axis], labels))
-        lab = labels[order]
-        last = np.flatnonzero(np.r_[lab[1:] != lab[:-1], True])
-        firsts = np.r_[0, last[:-1] + 1]
-        vote += normals[order[last], axis] - normals[order[firsts], axis]
+    # outward per component: the sign of Σ n_i · (p_i − c), c the component's centroid
+    count = np.bincount(labels, minlength=ncomp).astype(np.float64)
+    centre = np.stack([np.bincount(labels, weights=p[:, a], minlength=ncomp) for a in range(3)], axis=1) / count[:, None]
+    vote = np.bincount(labels, weights=np.einsum("ij,ij->i", normals, p - centre[labels]), minlength=ncomp)
     normals[vote[labels] < 0] *= -1.0
     return normals
 

@@ -8,7 +8,14 @@ import trimesh
 
 from tetraquads.core import quadric as Qm
 from tetraquads.core.errors import BuildError
-from tetraquads.core.sampling import Normalization, estimate_normals, sample_surface
+from tetraquads.core.sampling import (
+    Normalization,
+    estimate_normals,
+    noise_level,
+    normal_neighbours,
+    outliers,
+    sample_surface,
+)
 
 
 def _box(extents=(1.0, 2.0, 3.0)):
@@ -151,6 +158,45 @@ def test_normals_of_many_small_components(rng):
     n = estimate_normals(np.vstack(parts), k=10)
     dot = np.einsum("ij,ij->i", n, np.vstack(truth))
     assert (dot > 0).mean() > 0.995
+
+
+def _noisy_scan(rng, sigma, n=20_000, outlier_count=100):
+    """Points of a torus (diagonal ≈ 3.4) with Gaussian noise σ and uniform outliers in
+    its box; (points, true normals of the clean points, outlier mask)."""
+    m = trimesh.creation.torus(1.0, 0.35, major_sections=64, minor_sections=32)
+    p, n = sample_surface(m.vertices, m.faces, n, seed=3)
+    p = p + rng.normal(scale=sigma, size=p.shape)
+    lo, hi = m.bounds
+    out = rng.uniform(lo - 0.1, hi + 0.1, size=(outlier_count, 3))
+    return np.vstack([p, out]), n, np.r_[np.zeros(len(p), bool), np.ones(outlier_count, bool)]
+
+
+def test_outliers_of_a_noisy_scan_are_found_and_its_points_kept(rng):
+    p, _, truth = _noisy_scan(rng, 0.005)
+    bad = outliers(p)
+    far = truth.copy()
+    # outliers that landed in the noise shell of the surface are harmless: count the rest
+    torus_distance = np.abs(np.hypot(np.hypot(p[:, 0], p[:, 1]) - 1.0, p[:, 2]) - 0.35)
+    far &= torus_distance > 0.05
+    assert bad[far].mean() > 0.9
+    assert bad[~truth].mean() < 0.01
+    # uneven density: a sparsely sampled half keeps its points
+    sparse = p[~truth][(p[~truth][:, 0] < 0) | (rng.random((~truth).sum()) < 0.1)]
+    assert outliers(sparse).mean() < 0.01
+
+
+def test_noise_level_and_normals_of_a_noisy_scan(rng):
+    clean, _, _ = _noisy_scan(rng, 0.0, n=10_000, outlier_count=0)
+    assert noise_level(clean) < 0.003
+    for sigma in (0.015, 0.03):  # 8 σ above the sample spacing (0.037)
+        p, n_true, truth = _noisy_scan(rng, sigma, n=10_000, outlier_count=0)
+        k, noise = normal_neighbours(p)
+        assert 0.5 * sigma < noise < 1.5 * sigma
+        assert k > 16
+        dot = np.einsum("ij,ij->i", estimate_normals(p, k=k), n_true)
+        assert (dot > 0).mean() > 0.999  # consistently outward
+        assert np.median(dot) > 0.97
+    assert normal_neighbours(clean)[0] == 16  # a clean sampling keeps the default
 
 
 def test_normals_of_a_mesh_sample_agree_with_its_face_normals():
