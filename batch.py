@@ -291,15 +291,14 @@ def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, 
     return (rgba, depth, view, projection)."""
     _blender()
     _ensure_gpu()
-    from tetraquads.operators.screenshot import write_png
-    from tetraquads.shaders import draw
+    from tetraquads.shaders import offscreen
 
     if camera is None:
         view, projection = auto_framing(*tq.bounds(), width / height, up)
     else:
         view, projection = camera
-    rgba, depth = draw.render_tetraquad(tq, view, projection, width, height)
-    write_png(path, rgba)
+    rgba, depth = offscreen.render_tetraquad(tq, view, projection, width, height)
+    offscreen.write_png(path, rgba)
     return rgba, depth, view, projection
 
 
@@ -387,15 +386,15 @@ def cmd_render(args: argparse.Namespace) -> int:
         else:
             objects = _blend_tetraquads(source)
             _ensure_gpu()
-            from tetraquads.operators import screenshot
+            from tetraquads.shaders import offscreen
 
             if camera is None:
-                view, projection = auto_framing(*screenshot.world_bounds(objects), width / height, args.up)
+                view, projection = auto_framing(*offscreen.world_bounds(objects), width / height, args.up)
             else:
                 view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
-            rgba, depth = screenshot.render_objects(objects, view, projection, width, height)
-            screenshot.write_png(image_path, rgba)
+            rgba, depth = offscreen.render_objects(objects, view, projection, width, height)
+            offscreen.write_png(image_path, rgba)
         if depth_path is not None:
             with open(depth_path, "wb") as fh:
                 np.savez(
@@ -681,20 +680,37 @@ def run_script() -> int:
         return 1
 
 
-def exit_program(status: int) -> None:
-    """End the program with ``status``.
+def _end_process(status: int) -> None:
+    """Flush the output, remove Blender's session temporary folder (what Blender's own
+    exit does) and end the process with ``status`` without running static destructors."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    bpy = sys.modules.get("bpy")
+    tempdir = getattr(getattr(bpy, "app", None), "tempdir", "") if bpy is not None else ""
+    if tempdir and Path(tempdir).name.startswith("blender_"):
+        import shutil
 
-    Under Python, ``sys.exit``.  Inside a Blender executable a SystemExit from a ``-P``
-    script makes Blender finalise Python from inside the script (``Py_Exit``), which
-    crashes some Blender versions after GPU work, and a script that fails by raising
-    still exits 0.  So there success returns from the script (Blender then exits 0 on
-    its own path) and a failure flushes the output and ends the process with its status."""
-    if not inside_blender_binary():
+        shutil.rmtree(tempdir, ignore_errors=True)
+    os._exit(status)
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``, the same way in every Blender.
+
+    - Plain Python without bpy: ``sys.exit``.
+    - Python with the bpy module: the process ends through :func:`_end_process`.  Some
+      bpy wheels fail in their static destructors at process exit, after Python is
+      finalised: 4.2 crashes once any Python property update callback was registered
+      (even after unregistering), 4.5 hangs while one is still registered.
+    - Inside a Blender executable (``blender -b -P batch.py``): a SystemExit from a
+      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``),
+      which crashes some versions after GPU work, and a script that fails by raising
+      still exits 0.  So success returns from the script (Blender exits 0 on its own
+      path) and a failure ends the process through :func:`_end_process`."""
+    if "bpy" not in sys.modules:
         sys.exit(status)
-    if status != 0:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
+    if not inside_blender_binary() or status != 0:
+        _end_process(status)
 
 
 if __name__ == "__main__":

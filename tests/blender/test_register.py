@@ -93,6 +93,8 @@ def test_register_is_cheap_and_makes_no_gpu_call():
         pkg.unregister()
         pkg.register()
         print("OK")
+        from tetraquads import batch
+        batch.exit_program(0)
         """
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
