@@ -39,7 +39,7 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
         name="Normal",
         description="Which normal the shading uses",
         items=(
-            ("GRADIENT", "Exact Gradient", "Exact gradient of the field C, smooth across tets"),
+            ("GRADIENT", "Exact Gradient", "Exact gradient of the field C: exact inside each tet, but C is only continuous across tet faces, so the shading may show faint seams there"),
             ("BLENDED", "Blended Quadrics", "Gradient of the barycentrically blended quadric, as in the original method"),
         ),
         default=_DEFAULT.normal_mode,
