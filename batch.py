@@ -1,8 +1,9 @@
 """Command line for TetraQuads: build, render, inspect, demo.
 
-    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply] [--blend OUT.blend]
-                          [--image OUT.png] [--samples N] [--resolution F]
-                          [--method local|global] [--seed N] [--max-tets N] [--up z|y]
+    python batch.py build INPUT --tetraquad OUT.npz [--mesh OUT.ply [--subdivisions N] [--crop]]
+                          [--blend OUT.blend] [--image OUT.png] [--samples N] [--resolution F]
+                          [--method local|global] [--seed N] [--max-tets N] [--max-memory GIB]
+                          [--up z|y]
     python batch.py render INPUT.npz|INPUT.blend --image OUT.png [--depth OUT.npz]
                            [--resolution W H] [--camera CAMERA.npz] [--up z|y]
     python batch.py info FILE.npz
@@ -14,8 +15,12 @@ arguments after ``--``).  ``bpy`` is imported only by the commands that need it
 
 Exit status: 0 on success; 2 with one line on stderr for bad input (missing or
 unreadable file, a file that is not a mesh, NaN coordinates, a flat mesh, more
-tetrahedra than the budget...), in which case no output file is left behind.  Progress
-of the long stages is printed on stderr; results on stdout.
+tetrahedra or memory than the budget, a full disk...), in which case no output file is
+left behind; 130 after Ctrl-C and 143 after SIGTERM, also with nothing left behind.
+Outputs are written under temporary names beside their destination, read back, and
+moved into place together; a killed run's partial files are removed by the next run
+writing the same output.  Progress of the long stages is printed on stderr; results
+on stdout.
 
 Camera files (``--camera``) hold ``view_matrix`` and ``projection_matrix`` (4×4, column
 vectors, OpenGL clip space, window depth = 0.5·ndc_z + 0.5).  Depth files (``--depth``)
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib.util
 import os
 import sys
@@ -76,6 +82,21 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (BadInput, TetraQuadError)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that staged outputs are discarded."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _outputs(*inputs):
+    """Staged outputs of one command (``core.outputs``); ``inputs`` may not be overwritten."""
+    from tetraquads.core.outputs import StagedOutputs
+
+    return StagedOutputs(inputs)
+
+
 def _say(message: str) -> None:
     print(f"[tetraquads] {message}", file=sys.stderr, flush=True)
 
@@ -95,60 +116,30 @@ class StderrProgress:
             _say(f"{time.perf_counter() - self._t0:7.1f} s  {key[1] * 10:3d} %  {stage}")
 
 
-class Outputs:
-    """Output files written under temporary names next to their destination and moved
-    into place only when every output of the command succeeded (``commit``); on failure
-    (``discard``) nothing is left behind."""
-
-    def __init__(self) -> None:
-        self._staged: list[tuple[Path, Path]] = []
-
-    def stage(self, path: str | os.PathLike, suffixes: tuple[str, ...], what: str) -> Path:
-        """Check ``path`` (extension, writable folder, not a folder) and return the
-        temporary path to write it to."""
-        path = Path(path).expanduser().absolute()
-        if suffixes and path.suffix.lower() not in suffixes:
-            raise BadInput(f"{what} file {path.name} must end in {' or '.join(suffixes)}")
-        if path.is_dir():
-            raise BadInput(f"{what} path {path} is a folder, not a file")
-        parent = path.parent
-        if not parent.is_dir():
-            raise BadInput(f"cannot write {what} file {path}: folder {parent} does not exist")
-        if not os.access(parent, os.W_OK):
-            raise BadInput(f"cannot write {what} file {path}: folder {parent} is not writable")
-        if any(final == path for final, _ in self._staged):
-            raise BadInput(f"{path.name} is given for two outputs")
-        tmp = parent / f".{path.stem}.part{os.getpid()}{path.suffix}"
-        self._staged.append((path, tmp))
-        return tmp
-
-    def commit(self) -> list[Path]:
-        for final, tmp in self._staged:
-            if not tmp.is_file():
-                raise RuntimeError(f"internal error: {final.name} was not written")
-        for final, tmp in self._staged:
-            os.replace(tmp, final)
-        done = [final for final, _ in self._staged]
-        self._staged = []
-        return done
-
-    def discard(self) -> None:
-        for _final, tmp in self._staged:
-            for p in (tmp, tmp.with_name(tmp.name + "1")):  # Blender's .blend1 backup
-                try:
-                    p.unlink()
-                except FileNotFoundError:
-                    pass
-        self._staged = []
-
-
 # ---------------------------------------------------------------------------------------
 # Blender access (lazy)
+
+
+def _signals_held(function):
+    """Run ``function`` with SIGINT/SIGTERM held back until it returns: Blender's C code
+    cannot be unwound by an exception raised in the middle of it (``import bpy`` cut
+    short that way crashes the process at exit, past any clean-up), so an interrupt
+    waits for the Blender call and then unwinds in Python."""
+
+    @functools.wraps(function)
+    def held(*args, **kwargs):
+        from tetraquads.core.outputs import signals_held
+
+        with signals_held():
+            return function(*args, **kwargs)
+
+    return held
 
 
 _registered_here = False
 
 
+@_signals_held
 def _blender():
     """Import bpy and register the add-on (once); return (bpy, package)."""
     global _registered_here
@@ -171,6 +162,7 @@ def _release_blender() -> None:
         load_package().unregister()
 
 
+@_signals_held
 def _empty_scene():
     bpy, _pkg = _blender()
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -194,6 +186,7 @@ def _quiet(fd: int):
         os.close(saved)
 
 
+@_signals_held
 def _ensure_gpu() -> None:
     from tetraquads.shaders.gpu_init import ensure_gpu
 
@@ -217,6 +210,7 @@ def _build_params(args: argparse.Namespace):
         "method": args.method,
         "seed": args.seed,
         "max_tets": args.max_tets,
+        "max_memory": args.max_memory,
     }
     params = BuildParams.from_dict({k: v for k, v in values.items() if v is not None})
     params.validate()  # one-line BuildError on a value out of range, before reading INPUT
@@ -234,26 +228,57 @@ def _run_build(vertices, faces, normals, params, label: str):
     return core_build.build_from_points(vertices, normals, params, progress=progress)
 
 
-def _write_mesh(path: Path, tq, file_type: str) -> None:
+def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
+    """The zero set C = 0 of ``tq`` as a triangle mesh file: core.extract's adaptive
+    extraction (``subdivisions`` = its marching level, default the core's), cut down to
+    the parts near ``crop_samples`` when given (core.extract.crop_to_samples)."""
     import trimesh
 
-    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core import extract
 
-    verts, faces = extract_zero_set(tq)
+    n = extract.DEFAULT_SUBDIVISIONS if subdivisions is None else int(subdivisions)
+    verts, faces = extract.extract_zero_set(tq, subdivisions=n)
     if len(faces) == 0:
         raise BadInput("the fitted TetraQuad has no zero set to export (C = 0 nowhere in the band)")
+    if crop_samples is not None:
+        verts, faces = extract.crop_to_samples(verts, faces, crop_samples, extract.crop_distance(tq, crop_samples))
+        if len(faces) == 0:
+            raise BadInput("--crop removed the whole zero set (no part of it lies near the samples)")
     trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
 
 
+@_signals_held
 def _save_blend(path: Path, tq, name: str) -> None:
+    """Save a .blend holding ``tq`` as object ``name`` and read it back: Blender reports
+    success even when the disk filled up mid-write (OSError then, as for any writer)."""
+    import errno
+
+    from tetraquads.core.outputs import check_written
+
     bpy = _empty_scene()
     from tetraquads import storage
 
     obj = storage.create_tetraquad_object(bpy.context.scene.collection, tq, name)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
-    with _quiet(1):
-        bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+    try:
+        with _quiet(1):
+            bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
+    except RuntimeError as exc:
+        raise OSError(errno.EIO, f"Blender could not save it ({' '.join(str(exc).split())})") from None
+    check_written(path, _blend_problem(bpy, path, obj.name))
+
+
+def _blend_problem(bpy, path: Path, name: str) -> str | None:
+    """Why the .blend at ``path`` does not read back with object ``name`` (None if it does)."""
+    try:
+        with bpy.data.libraries.load(str(path), link=False) as (source, _target):
+            names = list(source.objects)
+    except (OSError, RuntimeError, ValueError) as exc:
+        return f"the saved .blend does not read back ({' '.join(str(exc).split())})"
+    if name not in names:
+        return f"the saved .blend does not hold the object {name}"
+    return None
 
 
 #: world → "Z up" rotation of a Y-up input ((x, y, z) ↦ (x, −z, y))
@@ -278,6 +303,7 @@ def auto_framing(lower, upper, aspect: float, up: str = "z"):
     return view @ R, projection
 
 
+@_signals_held
 def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, up: str = "z"):
     """Render ``tq`` (auto-framed unless ``camera`` = (view, projection)) to ``path``;
     return (rgba, depth, view, projection)."""
@@ -294,31 +320,40 @@ def _render_tetraquad_png(path: Path, tq, width: int, height: int, camera=None, 
     return rgba, depth, view, projection
 
 
-def cmd_build(args: argparse.Namespace) -> int:
-    from tetraquads.core.io import load_geometry, save_npz
+def _write_tetraquad(path: Path, result) -> None:
+    from tetraquads.core.io import npz_arrays, write_npz
 
-    outputs = Outputs()
-    try:
+    write_npz(path, npz_arrays(result.tetraquad, result.samples, result.normals))
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from tetraquads.core.io import load_geometry
+
+    with _outputs(args.input) as outputs:
         npz_path = outputs.stage(args.tetraquad, (".npz",), "TetraQuad")
         mesh_path = outputs.stage(args.mesh, (".ply", ".obj", ".stl", ".off", ".glb"), "mesh") if args.mesh else None
         blend_path = outputs.stage(args.blend, (".blend",), "blend") if args.blend else None
         image_path = outputs.stage(args.image, (".png",), "image") if args.image else None
+        if (args.crop or args.subdivisions is not None) and mesh_path is None:
+            raise BadInput("--crop and --subdivisions shape the --mesh output; give --mesh OUT.ply too")
         params = _build_params(args)
         geometry = load_geometry(args.input)
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(npz_path, tq, result.samples, result.normals)
+        with outputs.writing(npz_path):
+            _write_tetraquad(npz_path, result)
         if mesh_path is not None:
-            _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."))
+            with outputs.writing(mesh_path):
+                _write_mesh(mesh_path, tq, Path(args.mesh).suffix.lower().lstrip("."), args.subdivisions,
+                            result.samples if args.crop else None)
         if blend_path is not None:
-            _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
+            with outputs.writing(blend_path):
+                _save_blend(blend_path, tq, f"{Path(args.input).stem}_TetraQuad")
         if image_path is not None:
-            _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
+            with outputs.writing(image_path):
+                _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
         written = outputs.commit()
-    except BaseException:
-        outputs.discard()
-        raise
     print(f"built {result.summary}")
     for warning in result.warnings:
         _say(f"warning: {warning}")
@@ -331,6 +366,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 # render
 
 
+@_signals_held
 def _blend_tetraquads(path: Path):
     """Open a .blend; return its visible TetraQuad objects (raises BadInput if none)."""
     bpy, _pkg = _blender()
@@ -340,13 +376,28 @@ def _blend_tetraquads(path: Path):
         raise BadInput(f"{path.name}: file not found")
     try:
         with _quiet(1):
-            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False, use_scripts=False)
     except RuntimeError as exc:
         raise BadInput(f"{path.name}: not a readable .blend file ({str(exc).strip().splitlines()[-1]})") from None
     objects = [o for o in bpy.context.scene.objects if storage.is_tetraquad(o) and o.visible_get()]
     if not objects:
         raise BadInput(f"{path.name}: contains no visible TetraQuad object")
     return objects
+
+
+@_signals_held
+def _render_blend_png(path: Path, objects, width: int, height: int, camera=None, up: str = "z"):
+    """Render the TetraQuad objects of an opened .blend to ``path``; (depth, view, projection)."""
+    _ensure_gpu()
+    from tetraquads.shaders import offscreen
+
+    if camera is None:
+        view, projection = auto_framing(*offscreen.world_bounds(objects), width / height, up)
+    else:
+        view, projection = camera
+    rgba, depth = offscreen.render_objects(objects, view, projection, width, height)
+    offscreen.write_png(path, rgba)
+    return depth, view, projection
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -361,8 +412,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     suffix = source.suffix.lower()
     if suffix not in (".npz", ".blend"):
         raise BadInput(f"{source.name}: render reads a TetraQuad .npz or a .blend file")
-    outputs = Outputs()
-    try:
+    with _outputs(args.input, args.camera) as outputs:
         image_path = outputs.stage(args.image, (".png",), "image")
         depth_path = outputs.stage(args.depth, (".npz",), "depth") if args.depth else None
         camera = load_camera(args.camera) if args.camera else None
@@ -371,31 +421,23 @@ def cmd_render(args: argparse.Namespace) -> int:
 
             tq = load_npz(source).tetraquad
             _say(f"rendering {tq.n_tets} tets at {width}x{height}")
-            _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
+            with outputs.writing(image_path):
+                _rgba, depth, view, projection = _render_tetraquad_png(image_path, tq, width, height, camera, args.up)
         else:
             objects = _blend_tetraquads(source)
-            _ensure_gpu()
-            from tetraquads.shaders import offscreen
-
-            if camera is None:
-                view, projection = auto_framing(*offscreen.world_bounds(objects), width / height, args.up)
-            else:
-                view, projection = camera
             _say(f"rendering {len(objects)} TetraQuad object(s) at {width}x{height}")
-            rgba, depth = offscreen.render_objects(objects, view, projection, width, height)
-            offscreen.write_png(image_path, rgba)
+            with outputs.writing(image_path):
+                depth, view, projection = _render_blend_png(image_path, objects, width, height, camera, args.up)
         if depth_path is not None:
-            with open(depth_path, "wb") as fh:
-                np.savez(
-                    fh,
-                    depth=np.ascontiguousarray(depth, dtype=np.float32),
-                    view_matrix=np.asarray(view, dtype=np.float64),
-                    projection_matrix=np.asarray(projection, dtype=np.float64),
-                )
+            from tetraquads.core.io import write_npz
+
+            with outputs.writing(depth_path):
+                write_npz(depth_path, {
+                    "depth": np.ascontiguousarray(depth, dtype=np.float32),
+                    "view_matrix": np.asarray(view, dtype=np.float64),
+                    "projection_matrix": np.asarray(projection, dtype=np.float64),
+                })
         written = outputs.commit()
-    except BaseException:
-        outputs.discard()
-        raise
     covered = int((np.asarray(depth) < 1.0).sum())
     print(f"rendered {width}x{height}, {covered} pixels on the surface")
     for path in written:
@@ -473,16 +515,11 @@ def demo_shape():
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from tetraquads.core.io import save_npz
+def _demo_outputs(outdir: Path):
+    """Build the demo torus and write its four files into ``outdir``."""
     from tetraquads.core.params import BuildParams
 
-    outdir = Path(args.outdir).expanduser().absolute()
-    if outdir.exists() and not outdir.is_dir():
-        raise BadInput(f"{outdir} exists and is not a folder")
-    outdir.mkdir(parents=True, exist_ok=True)
-    outputs = Outputs()
-    try:
+    with _outputs() as outputs:
         paths = {
             "npz": outputs.stage(outdir / "demo.npz", (".npz",), "TetraQuad"),
             "blend": outputs.stage(outdir / "demo.blend", (".blend",), "blend"),
@@ -494,13 +531,32 @@ def cmd_demo(args: argparse.Namespace) -> int:
         result = _run_build(vertices, faces, None, params, "the demo torus")
         tq = result.tetraquad
         _say("writing outputs")
-        save_npz(paths["npz"], tq, result.samples, result.normals)
-        _write_mesh(paths["ply"], tq, "ply")
-        _save_blend(paths["blend"], tq, "Demo_TetraQuad")
-        _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
-        written = outputs.commit()
+        with outputs.writing(paths["npz"]):
+            _write_tetraquad(paths["npz"], result)
+        with outputs.writing(paths["ply"]):
+            _write_mesh(paths["ply"], tq, "ply")
+        with outputs.writing(paths["blend"]):
+            _save_blend(paths["blend"], tq, "Demo_TetraQuad")
+        with outputs.writing(paths["png"]):
+            _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
+        return result, outputs.commit()
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    outdir = Path(args.outdir).expanduser().absolute()
+    if outdir.exists() and not outdir.is_dir():
+        raise BadInput(f"{outdir} exists and is not a folder")
+    created = not outdir.exists()
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create the folder {outdir}: {exc.strerror or exc}") from None
+    try:
+        result, written = _demo_outputs(outdir)
     except BaseException:
-        outputs.discard()
+        if created:  # leave no empty folder behind either
+            with contextlib.suppress(OSError):
+                outdir.rmdir()
         raise
     print(f"demo: built {result.summary}")
     for path in written:
@@ -526,6 +582,44 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+#: largest --subdivisions (the core accepts up to 16; n³ sub-tets per tet)
+MAX_MESH_SUBDIVISIONS = 8
+
+
+def _subdivisions(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_MESH_SUBDIVISIONS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_MESH_SUBDIVISIONS}, got {value}")
+    return value
+
+
+def _extract_default() -> int:
+    load_package()
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    return DEFAULT_SUBDIVISIONS
+
+
+def _size_gib(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a size in GiB, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive size in GiB, got {text}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
     return value
 
 
@@ -555,14 +649,17 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("input", metavar="INPUT", help="mesh (OBJ incl. UV seams, PLY, STL, OFF, GLB) or point cloud (PLY, XYZ, PTS)")
     b.add_argument("--tetraquad", metavar="OUT.npz", required=True, help="write the TetraQuad (.npz: vertices, tets, quadrics, samples, normals, metadata)")
     b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
+    b.add_argument("--subdivisions", type=_subdivisions, metavar="N", help=f"--mesh: marching-tetrahedra level of each tetrahedron before the adaptive refinement where the surface curves (1-{MAX_MESH_SUBDIVISIONS}, default {_extract_default()})")
+    b.add_argument("--crop", action="store_true", help="--mesh: drop the parts of the surface far from every sample (open scans keep their holes; the TetraQuad is unchanged)")
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
     b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")
-    b.add_argument("--resolution", type=float, metavar="F", help=f"tetrahedron edge length relative to the bounding-box diagonal, in (0, 0.5] (default {defaults['resolution']})")
+    b.add_argument("--resolution", type=_finite_float, metavar="F", help=f"tetrahedron edge length relative to the bounding-box diagonal, in (0, 0.5] (default {defaults['resolution']})")
     b.add_argument("--method", choices=("local", "global"), help=f"least-squares fit: fast per-vertex 'local' or sparse 'global' (default {defaults['method']})")
     b.add_argument("--seed", type=int, metavar="N", help=f"random seed of the sampling (default {defaults['seed']})")
     b.add_argument("--up", choices=("z", "y"), default="z", help="up axis of INPUT for the --image framing (default z, Blender's; most OBJ/glTF files are y)")
     b.add_argument("--max-tets", type=_positive_int, metavar="N", dest="max_tets", help=f"tetrahedron budget; the build fails rather than exceed it (default {defaults['max_tets']})")
+    b.add_argument("--max-memory", type=_size_gib, metavar="GIB", dest="max_memory", help="memory budget in GiB, checked before anything large is allocated; the build fails rather than exceed it (default: half of this machine's memory)")
     b.set_defaults(func=cmd_build)
 
     r = sub.add_parser(
@@ -599,17 +696,77 @@ def script_arguments(argv: list[str]) -> list[str]:
     return argv[1:]
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """SIGTERM raises Terminated in the main thread (like Ctrl-C's KeyboardInterrupt), so
+    both unwind through the staged outputs, which then leave nothing behind; numpy's
+    RuntimeWarnings (overflow in a hostile file's numbers...) stay off stderr, whose
+    contract is progress lines and one error line."""
+    import signal
+    import threading
+    import warnings
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            yield
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def _start_libraries_with_signals_held() -> None:
+    """Import numpy and scipy (which start their worker threads) with SIGINT/SIGTERM held
+    back, so those threads never take the signals: they reach the main thread, where
+    Python turns them into exceptions — also while pytetwild runs, which resets SIGINT's
+    action and holds the signals back in the main thread meanwhile (core.tetrahedralize)."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        import numpy  # noqa: F401
+        import scipy.sparse  # noqa: F401
+        import scipy.spatial  # noqa: F401
+    except ImportError:  # reported where the command needs them
+        pass
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
+    _start_libraries_with_signals_held()
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
     load_package()
     try:
-        return args.func(args)
+        with _interruptible():
+            return args.func(args)
     except _user_errors() as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"batch.py {args.command}: error: {message}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
+    except MemoryError:
+        print(
+            f"batch.py {args.command}: error: out of memory (lower --samples or raise --resolution)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"batch.py {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr, flush=True)
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     except ModuleNotFoundError as exc:  # a dependency missing from this Python
         print(
             f"batch.py {args.command}: error: Python module '{exc.name}' is not installed for {sys.executable} "
@@ -649,20 +806,37 @@ def run_script() -> int:
         return 1
 
 
-def exit_program(status: int) -> None:
-    """End the program with ``status``.
+def _end_process(status: int) -> None:
+    """Flush the output, remove Blender's session temporary folder (what Blender's own
+    exit does) and end the process with ``status`` without running static destructors."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    bpy = sys.modules.get("bpy")
+    tempdir = getattr(getattr(bpy, "app", None), "tempdir", "") if bpy is not None else ""
+    if tempdir and Path(tempdir).name.startswith("blender_"):
+        import shutil
 
-    Under Python, ``sys.exit``.  Inside a Blender executable a SystemExit from a ``-P``
-    script makes Blender finalise Python from inside the script (``Py_Exit``), which
-    crashes some Blender versions after GPU work, and a script that fails by raising
-    still exits 0.  So there success returns from the script (Blender then exits 0 on
-    its own path) and a failure flushes the output and ends the process with its status."""
-    if not inside_blender_binary():
+        shutil.rmtree(tempdir, ignore_errors=True)
+    os._exit(status)
+
+
+def exit_program(status: int) -> None:
+    """End the program with ``status``, the same way in every Blender.
+
+    - Plain Python without bpy: ``sys.exit``.
+    - Python with the bpy module: the process ends through :func:`_end_process`.  Some
+      bpy wheels fail in their static destructors at process exit, after Python is
+      finalised: 4.2 crashes once any Python property update callback was registered
+      (even after unregistering), 4.5 hangs while one is still registered.
+    - Inside a Blender executable (``blender -b -P batch.py``): a SystemExit from a
+      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``),
+      which crashes some versions after GPU work, and a script that fails by raising
+      still exits 0.  So success returns from the script (Blender exits 0 on its own
+      path) and a failure ends the process through :func:`_end_process`."""
+    if "bpy" not in sys.modules:
         sys.exit(status)
-    if status != 0:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
+    if not inside_blender_binary() or status != 0:
+        _end_process(status)
 
 
 if __name__ == "__main__":

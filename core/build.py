@@ -26,13 +26,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
-from .params import MIN_SAMPLES, BuildParams
+from .params import MAX_SAMPLES, MIN_SAMPLES, BuildParams
 from .sampling import Samples
 from .tetraquad import TetraQuad
 
 Progress = Callable[[str, float], None]
 
 __all__ = ["MIN_SAMPLES", "BuildParams", "BuildResult", "BuildSummary", "build_from_mesh", "build_from_points"]
+
+#: Area of the zero set ÷ the input's area outside which the result gets a warning.
+AREA_RATIO_WARNING = 2.0
+#: |C| error at the vertices, ÷ the diagonal, from evaluating the returned quadrics in the
+#: input's coordinates, above which the input lies too far from the origin for them.
+PRECISION_LIMIT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -89,8 +95,11 @@ def build_from_mesh(
     _report(progress, "sampling", 0.0)
     if faces is None:
         raise BuildError("the mesh has no faces")
+    surface = mesh_surface(vertices, faces)
+    if surface is not None:  # before drawing the samples: the whole build must fit
+        check_budget(params, int(params.sampling.samples), surface.area)
     samples = sample_surface(vertices, faces, int(params.sampling.samples), seed=params.sampling.seed)
-    return _build(samples, params, progress, [], {"sampling": time.perf_counter() - t0})
+    return _build(samples, params, progress, [], {"sampling": time.perf_counter() - t0}, surface)
 
 
 def build_from_points(
@@ -99,29 +108,48 @@ def build_from_points(
 ) -> BuildResult:
     """TetraQuad of an oriented point cloud; without normals they are estimated (PCA,
     consistently oriented) and the result carries a warning saying so."""
-    from .sampling import check_not_flat, estimate_normals
+    from .sampling import check_not_flat, estimate_normals, normal_neighbours, outliers
 
     params = params or BuildParams()
     params.validate()
     samples = Samples.of(points, normals)
-    if len(samples.points) < MIN_SAMPLES:
-        raise BuildError(f"need at least {MIN_SAMPLES} points to build a TetraQuad, got {len(samples.points)}")
-    check_not_flat(samples.points, "the point cloud")
+    p = samples.points
+    if len(p) < MIN_SAMPLES:
+        raise BuildError(f"need at least {MIN_SAMPLES} points to build a TetraQuad, got {len(p)}")
+    if len(p) > MAX_SAMPLES:
+        raise BuildError(f"the point cloud has {len(p):,} points; at most {MAX_SAMPLES:,} are supported (subsample it)")
+    distinct = len(np.unique(p, axis=0))
+    if distinct < MIN_SAMPLES:
+        raise BuildError(
+            f"need at least {MIN_SAMPLES} distinct points to build a TetraQuad, got {distinct} (of {len(p)} points, the others repeat them)"
+        )
+    check_not_flat(p, "the point cloud")
+    surface = cloud_surface(p)
+    check_budget(params, len(p), surface.area, estimated_normals=samples.normals is None)
     warnings: list[str] = []
     timings: dict[str, float] = {}
+    # a scan's stray points are dropped before they reach the band and the fit
+    t0 = time.perf_counter()
+    _report(progress, "outliers", 0.0)
+    bad = outliers(samples.points)
+    if bad.any() and (~bad).sum() >= MIN_SAMPLES:
+        samples = Samples(samples.points[~bad], None if samples.normals is None else samples.normals[~bad])
+        warnings.append(f"dropped {int(bad.sum())} of {len(bad)} points as outliers (off the surface the others describe)")
+    timings["outliers"] = time.perf_counter() - t0
     if samples.normals is None:
         t0 = time.perf_counter()
         _report(progress, "normals", 0.0)
-        k = int(params.sampling.normal_neighbours)
+        k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
         samples = Samples(samples.points, estimate_normals(samples.points, k=k))
         warnings.append(f"the points had no normals; estimated them from {k} neighbours (orientation may be wrong in places)")
         timings["normals"] = time.perf_counter() - t0
-    return _build(samples, params, progress, warnings, timings)
+    return _build(samples, params, progress, warnings, timings, surface)
 
 
 def _build(samples: Samples, params: BuildParams, progress: Progress | None, warnings: list[str],
-           timings: dict[str, float]) -> BuildResult:
-    """Normalise, band-tetrahedralize, fit (with refinement), return in input units;
+           timings: dict[str, float], surface: "Surface | None" = None) -> BuildResult:
+    """Normalise, band-tetrahedralize, fit (with refinement), check the result (a zero
+    set, the input's area and openness, float64's precision), return in input units;
     ``timings`` holds the seconds of the stages before (sampling, normals)."""
     from .fit import fit
     from .sampling import Normalization
@@ -134,7 +162,8 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     _report(progress, "tetrahedralize", 0.0)
     band_info: dict[str, Any] = {}
     v, t = unit_band_tets(unit.points, params.tets, info=band_info,
-                          progress=None if progress is None else (lambda stage, f=0.0: _report(progress, "tetrahedralize", f)))
+                          progress=None if progress is None else (lambda stage, f=0.0: _report(progress, "tetrahedralize", f)),
+                          area=None if surface is None else surface.area, budget=params.budget())
     t_band = time.perf_counter() - t_start
     _report(progress, "fit", 0.0)
     fitted = fit(v, t, unit, params.fit, max_tets=int(params.tets.max_tets),
@@ -164,6 +193,9 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     # the band and its refinement are positively oriented, and a similarity keeps them so
     tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),
                    metadata)
+    check_precision(tq, fitted.vertices, fitted.quadrics, norm)
+    warnings.extend(check_zero_set(tq, surface, norm.scale))
+    tq.metadata["warnings"] = list(warnings)
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
 
@@ -171,3 +203,126 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
 def _report(progress: Progress | None, stage: str, fraction: float) -> None:
     if progress is not None:
         progress(stage, float(min(max(fraction, 0.0), 1.0)))
+
+
+# ---------------------------------------------------------------------------------------
+# budgets and the checks of the result
+
+
+@dataclass(frozen=True)
+class Surface:
+    """What the build knows of the input surface before fitting: its area ÷ diagonal²
+    and whether it is closed (None: unknown, for point clouds)."""
+
+    area: float
+    closed: bool | None
+
+
+def mesh_surface(vertices: ArrayLike, faces: ArrayLike) -> Surface | None:
+    """Area (÷ diagonal²) and closedness (every edge in exactly two faces) of a triangle
+    mesh; None when it cannot be measured (the sampler then names the fault)."""
+    from .sampling import bounding_diagonal, face_areas_normals
+
+    try:
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+            return None
+        f = f.astype(np.int64)
+        if len(f) == 0 or f.min() < 0 or f.max() >= len(v) or not np.isfinite(v).all():
+            return None
+    except (TypeError, ValueError):
+        return None
+    used = v[np.unique(f)]
+    diag = bounding_diagonal(used)
+    if not (np.isfinite(diag) and diag > 0):
+        return None
+    areas, _ = face_areas_normals((v - used.min(axis=0)) / diag, f)
+    edges = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return Surface(float(areas.sum()), bool((counts == 2).all()))
+
+
+def cloud_surface(points: NDArray) -> Surface:
+    """Area (÷ diagonal²) of the surface a point cloud samples: points × the area per
+    point from the k-nearest-neighbour radius (core.sampling.sample_areas)."""
+    from .sampling import Normalization, sample_areas
+
+    q = Normalization.from_points(points).forward(points)
+    return Surface(float(len(q) * sample_areas(q)), None)
+
+
+def check_budget(params: BuildParams, samples: int, area: float, estimated_normals: bool = False) -> None:
+    """BuildError (naming the budget) when the band the area implies, or the memory of
+    the whole build, exceeds the parameters' budgets."""
+    from .budget import band_tets_from_area
+
+    params.budget().check(samples, band_tets_from_area(area, float(params.tets.resolution)), estimated_normals=estimated_normals)
+
+
+def check_precision(tq: TetraQuad, vertices: NDArray, quadrics: NDArray, norm) -> None:
+    """BuildError when the quadrics, once in the input's coordinates, no longer hold the
+    fitted field: C at each vertex, evaluated in input units, against the normalised
+    fit's value (÷ s).  Rounding grows as (distance from the origin ÷ diagonal)², so an
+    input far from the origin for its size (an offset of 1e11 on a unit object) cannot
+    keep its surface in float64."""
+    from . import quadric as _qm
+
+    with np.errstate(all="ignore"):
+        normalised = _qm.evaluate(quadrics, vertices) / norm.scale
+        in_input = _qm.evaluate(tq.quadrics, tq.vertices)
+        error = float(np.max(np.abs(in_input - normalised))) * norm.scale
+    if not (error <= PRECISION_LIMIT):
+        offset = float(np.max(np.abs(norm.c)))
+        raise BuildError(
+            f"the input lies too far from the origin for its size (offset {offset:.3g}, diagonal {1.0 / norm.scale:.3g}): "
+            f"the quadrics in its coordinates lose the surface to rounding (error {error:.2g} of the diagonal); move it nearer the origin"
+        )
+
+
+def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list[str]:
+    """Refuse a TetraQuad without a zero set; warn (returned lines) when the zero set's
+    area or openness contradicts the input's.  Measured on the zero set of the tets
+    whose corner values change sign (marching tetrahedra without subdivision: cheap,
+    and within a few per cent of the area)."""
+    from .extract import extract_zero_set
+    from .sampling import face_areas_normals
+
+    c = _corner_values(tq)
+    mixed = (c > 0).any(axis=1) & (c <= 0).any(axis=1)
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed) if mixed.any() else (None, np.zeros((0, 3)))
+    if len(faces) == 0:
+        verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
+    if len(faces) == 0:
+        lo, hi = tq.bounds()
+        raise BuildError(
+            "the fitted field has no zero set (C = 0 nowhere in the band): the surface's parts are smaller than the "
+            f"tetrahedra (resolution {tq.metadata.get('build_params', {}).get('resolution', '?')} of the diagonal "
+            f"{float(np.linalg.norm(hi - lo)):.3g}); lower the resolution value or build the parts separately"
+        )
+    warnings = []
+    if surface is not None and surface.area > 0:
+        area, _ = face_areas_normals((verts - verts.min(axis=0)) * scale, faces)
+        ratio = float(area.sum()) / surface.area
+        if not (1.0 / AREA_RATIO_WARNING <= ratio <= AREA_RATIO_WARNING):
+            warnings.append(
+                f"the fitted surface's area is {ratio:.2g} times the input's: the normals may be inconsistent or the input too "
+                "sparse for the resolution (check the result)"
+            )
+    if surface is not None and surface.closed:
+        edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        open_edges = int((counts == 1).sum())
+        if open_edges:
+            warnings.append(
+                f"the fitted surface is open ({open_edges} boundary edges) although the input mesh is closed: "
+                "it reaches the band's boundary (check the result)"
+            )
+    return warnings
+
+
+def _corner_values(tq: TetraQuad) -> NDArray[np.float64]:
+    """(M, 4) C at each tet corner, by the corner's own quadric."""
+    from . import quadric as _qm
+
+    return _qm.evaluate(tq.quadrics, tq.vertices)[tq.tets]

@@ -397,16 +397,28 @@ def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     return int(len(np.unique(cells, axis=0)))
 
 
-def estimate_band_tets(points: ArrayLike, params: BandParams) -> int:
-    """A-priori size of :func:`band_tets`' result (before any meshing): the number of
-    occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
+def estimate_band_tets(points: ArrayLike, params: BandParams, area: float | None = None) -> float:
+    """A-priori size of :func:`band_tets`' result (before any meshing), see :func:`_estimate`."""
     p = _as_points(points)
-    return _estimate(Normalization.from_points(p).forward(p), params)
+    return _estimate(Normalization.from_points(p).forward(p), params, area)
 
 
-def _estimate(q: NDArray[np.float64], params: BandParams) -> int:
-    """:func:`estimate_band_tets` of samples ``q`` in the unit-diagonal frame."""
-    return int(TETS_PER_VOXEL * (2.0 * params.band + BALL_THICKNESS) * occupied_voxels(q, params.resolution))
+def _estimate(q: NDArray[np.float64], params: BandParams, area: float | None = None) -> float:
+    """:func:`estimate_band_tets` of samples ``q`` in the unit-diagonal frame: the larger
+    of the number of occupied voxels of edge h × the band thickness in h (dense samples)
+    and the surface's normalised area ÷ h² (core.budget; samples sparser than h leave
+    voxels empty that the band and its closure still fill).  ``area`` defaults to the
+    samples' own estimate (core.sampling.sample_areas)."""
+    from .budget import band_tets_from_area
+    from .sampling import sample_areas
+
+    h = float(params.resolution)
+    if area is None:
+        area = len(q) * sample_areas(q)
+    estimate = band_tets_from_area(area, h)
+    if h >= 1e-6:  # voxel keys stay well inside int64
+        estimate = max(estimate, TETS_PER_VOXEL * (2.0 * params.band + BALL_THICKNESS) * occupied_voxels(q, h))
+    return float(estimate)
 
 
 class _VoxelField:
@@ -512,20 +524,28 @@ class _NearestSamples:
         return self.representatives[np.asarray(self.coarse.query(x, workers=-1)[1], dtype=np.int64)]
 
 
-def _budget_error(estimate: int, max_tets: int) -> BuildError:
-    if estimate >= 1_000_000:
-        est = f"{estimate / 1e6:.1f}M"
-    elif estimate >= 10_000:
-        est = f"{estimate / 1e3:.0f}k"
-    else:
-        est = str(estimate)
-    return BuildError(
-        f"the band tetrahedralization would need about {est} tets, more than the budget of {max_tets:,}; raise the resolution value or the budget"
-    )
+#: Most voxels along an axis of the closure grid (its memory is counted in the budget).
+MAX_GRID_CELLS = 256
+#: Voxels along an axis of the coarse grid that bounds a large closure from below.
+COARSE_GRID_CELLS = 64
+
+
+def _grid_voxel(q: NDArray[np.float64], R: float, h: float) -> float:
+    """Voxel edge of the closure grid: h/2, coarser where the grid (box + 2·(R + 3 voxels)
+    of padding) would exceed MAX_GRID_CELLS along an axis."""
+    extent = float((q.max(axis=0) - q.min(axis=0)).max()) + 2.0 * R
+    return max(h / 2.0, (R + 1.0) / 256.0, extent / (MAX_GRID_CELLS - 8))
+
+
+def _grid_voxels(q: NDArray[np.float64], R: float, voxel: float) -> float:
+    pad = R + 3 * voxel
+    dims = np.ceil((q.max(axis=0) - q.min(axis=0) + 2 * pad) / voxel) + 1
+    return float(np.prod(dims))
 
 
 def band_tets(
-    samples: Samples, params: BandParams, progress: Progress | None = None, info: dict | None = None
+    samples: Samples, params: BandParams, progress: Progress | None = None, info: dict | None = None,
+    area: float | None = None, budget=None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Tets of a band around the samples (any units) whose interiors the surface
     crosses: :func:`unit_band_tets` of the samples normalised to a unit diagonal
@@ -533,12 +553,13 @@ def band_tets(
     if len(samples.points) < 4:
         raise BuildError(f"need at least 4 samples to build a band, got {len(samples.points)}")
     norm = Normalization.from_points(samples.points)
-    v, t = unit_band_tets(norm.forward(samples.points), params, progress, info)
+    v, t = unit_band_tets(norm.forward(samples.points), params, progress, info, area, budget)
     return norm.inverse(v), t  # a similarity keeps the orientation
 
 
 def unit_band_tets(
-    q: NDArray[np.float64], params: BandParams, progress: Progress | None = None, info: dict | None = None
+    q: NDArray[np.float64], params: BandParams, progress: Progress | None = None, info: dict | None = None,
+    area: float | None = None, budget=None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Tets of a band around samples ``q`` (S ≥ 4, 3) given in the unit-diagonal frame
     (validated, :class:`core.sampling.Samples`), whose interiors the surface crosses.
@@ -546,7 +567,10 @@ def unit_band_tets(
     Keeps tets whose bounding ball comes within ``params.band`` × ``params.resolution``
     of a sample, and spans holes up to ``params.close`` (module doc).  BuildError
     (naming the budget and the estimate) when the band would hold more than
-    ``params.max_tets`` tets — checked before meshing, and again on the way.
+    ``params.max_tets`` tets, or the build more memory than ``params.max_memory`` —
+    checked against the estimates before each large allocation (``budget``, a
+    core.budget.Budget, overrides the memory part).  ``area`` is the surface's area ÷
+    diagonal² when known (a mesh's), else estimated from the samples.
     progress(stage, fraction) is called per stage.  ``info``, if given, is filled with
     timings and counts.
 
@@ -556,17 +580,40 @@ def unit_band_tets(
     params.validate()
     t_start = time.perf_counter()
     h, band, max_tets = float(params.resolution), float(params.band), int(params.max_tets)
+    from .budget import BYTES_PER_CHILD, Budget, build_bytes, closure_tets, shell_volume
+    from .sampling import sample_areas
+
     report = progress or (lambda stage, fraction=0.0: None)
     r = band * h
+    if budget is None:
+        budget = Budget.of(max_tets, float(params.max_memory))
+    samples = len(q)
+    if area is None:
+        area = samples * sample_areas(q)
 
-    estimate = _estimate(q, params)
-    if estimate > max_tets:
-        raise _budget_error(estimate, max_tets)
+    estimate = _estimate(q, params, area)
+    budget.check(samples, estimate)
 
     # closure radius: a hole of radius a stays spanned when a² < 2Rr − r²
     a = float(params.close)
     R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
-    voxel = max(h / 2.0, (R + 1.0) / 256.0)
+    voxel = _grid_voxel(q, R, h)
+    voxels = _grid_voxels(q, R, voxel)
+    budget.check(samples, estimate, voxels)
+    report("band: distance field", 0.0)
+    if voxels > 8 * COARSE_GRID_CELLS**3:
+        # a closure that fills a volume (fine resolutions widen it) can need far more tets
+        # than the shell: a lower bound of it from a coarse grid refuses those in a
+        # fraction of the fine grid's time
+        coarse_voxel = max(voxel, float((q.max(axis=0) - q.min(axis=0)).max() + 2.0 * R) / (COARSE_GRID_CELLS - 8))
+        coarse = _VoxelField(q, r, R, coarse_voxel)
+        if coarse.closes:
+            from scipy import ndimage
+
+            inner = float(np.count_nonzero(ndimage.binary_erosion(coarse.keep))) * coarse_voxel**3
+            lower = estimate + closure_tets(max(inner - shell_volume(area, h), 0.0), h)
+            budget.check(samples, lower, voxels, what="the band and its closure")
+        del coarse
 
     # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L; its
     # child process meshes the box while this one computes the distance field
@@ -577,8 +624,13 @@ def unit_band_tets(
     t0 = time.perf_counter()
     first = start_coarse_box(lo, hi, coarse)
     try:
-        report("band: distance field", 0.0)
         field = _VoxelField(q, r, R, voxel)
+        if field.closes:
+            # tets fill the closure beyond the band's own shell (the volume of the tets the
+            # area estimate counts) too
+            extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
+            estimate += closure_tets(max(extra, 0.0), h)
+            budget.check(samples, estimate, voxels, what="the band and its closure")
         report("band: tetrahedralizing the box (pytetwild)", 0.1)
         v, t = coarse_box_tets(lo, hi, coarse, first=first)
     finally:
@@ -604,10 +656,11 @@ def unit_band_tets(
             t = t[keep]
             if level == levels - 1:
                 # about half of the last subdivision's children survive the final cull
-                predicted = int(SURVIVING_CHILDREN * 8 * len(t))
-                if predicted > max_tets:
-                    raise _budget_error(predicted, max_tets)
+                predicted = SURVIVING_CHILDREN * 8 * len(t)
+                budget.check(samples, predicted, voxels)
+            budget.check_memory(build_bytes(samples, 0, voxels) + BYTES_PER_CHILD * 8 * len(t), "refining the band")
             v, t, _ = red_refine(v, t)
+
             report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
         else:
             # the tet's bounding ball comes within r of a sample: decided on the voxel
@@ -620,8 +673,7 @@ def unit_band_tets(
             keep = in_band.copy()
             keep |= field.contains(c)
             t = t[keep]
-    if len(t) > max_tets:
-        raise _budget_error(len(t), max_tets)
+    budget.check_tets(len(t))
     if len(t) == 0:
         raise BuildError("the band is empty: no tets near the samples")
     used, inverse = np.unique(t, return_inverse=True)

@@ -169,6 +169,7 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
 
         contents = load_npz(path)
         obj = storage.create_tetraquad_object(context.collection, contents.tetraquad, path.stem)
+        storage.set_samples(obj, contents.samples)
         from ..properties import apply_build_defaults
 
         apply_build_defaults(obj.tetraquad_build, context)
@@ -219,17 +220,21 @@ def _active_tetraquad_poll(cls, context) -> bool:
     return True
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename onto ``path`` (no partial file on failure)."""
-    if not path.parent.is_dir():
-        raise TetraQuadError(f"{path.name}: folder {path.parent} does not exist")
-    tmp = path.with_name(path.name + ".part" + path.suffix)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+def _export_path(filepath: str, extension: str | None = None) -> Path:
+    """The file an export writes: ``filepath`` made absolute, ``extension`` appended
+    when it lacks it; a path naming a folder is refused (it would become a sibling file)."""
+    if not filepath:
+        raise TetraQuadError("no output file path given")
+    if filepath.endswith(("/", "\\", os.sep)):
+        raise TetraQuadError(f"cannot write {filepath}: it is a folder, not a file name")
+    path = Path(bpy.path.abspath(filepath))
+    if path.is_dir():
+        raise TetraQuadError(f"cannot write {path}: it is a folder")
+    if path.exists() and not path.is_file():  # a device such as /dev/full: no sibling file either
+        raise TetraQuadError(f"cannot write {path}: it is not a regular file")
+    if extension is not None and path.suffix.lower() != extension:
+        path = path.with_name(path.name + extension)
+    return path
 
 
 class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
@@ -249,42 +254,61 @@ class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         from ..core.io import save_npz
 
-        path = Path(bpy.path.abspath(self.filepath))
-        if path.suffix.lower() != ".npz":
-            path = path.with_name(path.name + ".npz")
         obj = context.active_object
         try:
+            path = _export_path(self.filepath, ".npz")
             tq = storage.object_to_tetraquad(obj)
-            _atomic_write(path, lambda tmp: save_npz(tmp, tq))
+            save_npz(path, tq)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        except OSError as exc:
-            self.report({"ERROR"}, f"{path.name}: cannot write ({_one_line(exc)})")
+        except MemoryError:
+            self.report({"ERROR"}, f"'{obj.name}': out of memory while exporting")
             return {"CANCELLED"}
         self.report({"INFO"}, f"Exported {obj.name}: {tq.n_tets} tets, {tq.n_vertices} vertices to {path.name}")
         return {"FINISHED"}
 
 
-def zero_set_of(obj: bpy.types.Object, subdivisions: int):
-    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space."""
-    from ..core.extract import extract_zero_set
+def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
+    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space
+    (core.extract's adaptive extraction); with ``crop`` only the parts near the samples
+    its fit used (core.extract.crop_to_samples)."""
+    from ..core.extract import crop_distance, crop_to_samples, extract_zero_set
 
     tq = storage.object_to_tetraquad(obj)
+    samples = storage.get_samples(obj) if crop else None
+    if crop and samples is None:
+        raise TetraQuadError(f"'{obj.name}' keeps no fit samples to crop against (build it again, or import an .npz that has samples)")
     verts, faces = extract_zero_set(tq, subdivisions=subdivisions)
     verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(faces) == 0:
         raise TetraQuadError(f"'{obj.name}': the zero set C = 0 is empty (the surface does not cross any tetrahedron)")
+    if crop:
+        verts, faces = crop_to_samples(verts, faces, samples, crop_distance(tq, samples))
+        if len(faces) == 0:
+            raise TetraQuadError(f"'{obj.name}': cropping removed the whole zero set (no part of it lies near the samples)")
     return verts, faces
+
+
+def _extract_default() -> int:
+    from ..core.extract import DEFAULT_SUBDIVISIONS
+
+    return DEFAULT_SUBDIVISIONS
 
 
 SUBDIVISIONS = IntProperty(
     name="Subdivisions",
-    description="Subdivision level of each tetrahedron when extracting the zero set",
-    default=2,
+    description="Marching-tetrahedra level of each tetrahedron; the triangles are then refined where the surface curves",
+    default=_extract_default(),
     min=1,
     max=6,
+)
+
+CROP = BoolProperty(
+    name="Crop",
+    description="Drop the parts of the surface far from every sample the fit used (open scans keep their holes; the TetraQuad is unchanged)",
+    default=False,
 )
 
 
@@ -299,6 +323,7 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
     check_extension = None  # keep .obj when the user typed it
     filter_glob: StringProperty(default="*.ply;*.obj", options={"HIDDEN"})
     subdivisions: SUBDIVISIONS
+    crop: CROP
     use_world_space: BoolProperty(
         name="World Space",
         description="Apply the object's transform (otherwise write object-space coordinates, like the .npz)",
@@ -312,19 +337,25 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         import trimesh
 
-        path = Path(bpy.path.abspath(self.filepath))
+        from ..core.outputs import atomic_output
+
+        try:
+            path = _export_path(self.filepath)
+        except TetraQuadError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
         ext = path.suffix.lower()
         if ext not in MESH_EXPORT_EXTENSIONS:
             self.report({"ERROR"}, f"{path.name}: mesh export writes {' or '.join(MESH_EXPORT_EXTENSIONS)}, not '{ext or 'no extension'}'")
             return {"CANCELLED"}
         obj = context.active_object
         try:
-            verts, faces = zero_set_of(obj, self.subdivisions)
+            verts, faces = zero_set_of(obj, self.subdivisions, self.crop)
             if self.use_world_space:
                 m = np.array(obj.matrix_world, dtype=np.float64)
                 verts = verts @ m[:3, :3].T + m[:3, 3]
             mesh = trimesh.Trimesh(verts, faces, process=False)
-            _atomic_write(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]))
+            atomic_output(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]), "mesh", MESH_EXPORT_EXTENSIONS)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

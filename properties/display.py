@@ -32,7 +32,7 @@ class TETRAQUAD_PG_display(bpy.types.PropertyGroup):
         ("FIELD", "Field", "Colour by the field along the ray (debugging)"),
     ), default=_DEFAULT.shading, update=tag_view3d_redraw)
     normal_mode: EnumProperty(name="Normal", description="Which normal the shading uses", items=(
-        ("GRADIENT", "Exact Gradient", "Exact gradient of the field C, smooth across tets"),
+        ("GRADIENT", "Exact Gradient", "Exact gradient of the field C: exact inside each tet, but C is only continuous across tet faces, so the shading may show faint seams there"),
         ("BLENDED", "Blended Quadrics", "Gradient of the barycentrically blended quadric, as in the original method"),
     ), default=_DEFAULT.normal_mode, update=tag_view3d_redraw)
     show_wireframe: BoolProperty(name="Wireframe", description="Draw the tetrahedra edges over the surface",
