@@ -101,14 +101,8 @@ def set_samples(obj: Any, samples: Any) -> None:
 def get_samples(obj: Any) -> NDArray[np.float64] | None:
     """The samples stored by :func:`set_samples` as (S, 3) float64, or None."""
     mesh = _mesh_of(obj)
-    raw = None if mesh is None else mesh.get(SAMPLES_KEY)
-    if raw is None:
-        return None
-    try:
-        a = np.asarray(raw, dtype=np.float64).ravel()
-    except (TypeError, ValueError):
-        return None
-    return a.reshape(-1, 3) if a.size and a.size % 3 == 0 else None
+    a = None if mesh is None else _float_channel(mesh, SAMPLES_KEY)
+    return a.reshape(-1, 3) if a is not None and a.size and a.size % 3 == 0 else None
 
 
 def source_object_name(obj: Any) -> str | None:
@@ -315,13 +309,18 @@ def _symmetric(q: NDArray[np.float64]) -> bool:
     return bool(np.array_equal(q, np.swapaxes(q, 1, 2)))
 
 
-def _exact_channel(mesh: bpy.types.Mesh, key: str, size: int) -> NDArray[np.float64] | None:
-    """The float64 side channel ``key`` if present and of the expected length."""
+def _float_channel(mesh: bpy.types.Mesh, key: str) -> NDArray[np.float64] | None:
+    """The custom property ``key`` as a flat float64 array (None if absent or not numbers)."""
     raw = mesh.get(key)
     if raw is None:
         return None
     try:
-        a = np.asarray(raw, dtype=np.float64).ravel()
+        return np.asarray(raw, dtype=np.float64).ravel()
     except (TypeError, ValueError):
         return None
-    return a if a.shape == (size,) else None
+
+
+def _exact_channel(mesh: bpy.types.Mesh, key: str, size: int) -> NDArray[np.float64] | None:
+    """The float64 side channel ``key`` if present and of the expected length."""
+    a = _float_channel(mesh, key)
+    return a if a is not None and a.shape == (size,) else None

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .. import storage
 from ..core.errors import TetraQuadError
+from .reports import report_failure
 
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
 ADDON_PACKAGE = __package__.rpartition(".")[0]
@@ -381,15 +382,8 @@ class _BuildBase:
             else:
                 result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
             message = self._store(context, source, result, settings)
-        except TetraQuadError as exc:
-            self.report({"ERROR"}, " ".join(str(exc).split()))
-            return {"CANCELLED"}
-        except Exception as exc:  # a bug or a library failure: one line here, details on the console
-            import traceback
-
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Build failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_failure(self, "Build", exc)
         finally:
             clear_progress(context)
         self._report_result(message, result)

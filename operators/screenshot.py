@@ -28,6 +28,7 @@ from .. import storage
 from ..core.errors import TetraQuadError
 from ..properties.screenshot import BLEND_RELATIVE_PATH
 from ..shaders.offscreen import composite_over, frame_objects, read_png, render_objects, scene_depth, write_png
+from .reports import report_failure
 
 
 def tetraquad_objects(context: bpy.types.Context, visible_only: bool = True) -> list[bpy.types.Object]:
@@ -220,15 +221,11 @@ class TETRAQUAD_OT_render_screenshot(bpy.types.Operator):
     def execute(self, context: bpy.types.Context) -> set[str]:
         try:
             path, width, height = self._render(context)
-        except (TetraQuadError, RuntimeError) as exc:
+        except RuntimeError as exc:  # the GPU could not start: its one-line message
             self.report({"ERROR"}, " ".join(str(exc).split()))
             return {"CANCELLED"}
-        except Exception as exc:  # a bug or a library failure: one line here, details on the console
-            import traceback
-
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Screenshot failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_failure(self, "Screenshot", exc)
         self.report({"INFO"}, f"Saved {width}x{height} screenshot to {path}")
         return {"FINISHED"}
 
