@@ -326,14 +326,6 @@ class _BoxTets:
         self._scratch.cleanup()
 
 
-def tetrahedralize_box(
-    lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge
-    length, made in a child process with a scratch folder as its working directory."""
-    return _BoxTets(lower, upper, edge_length, num_threads).result()
-
-
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
     """Mean length of the distinct edges of a tet mesh."""
     e = unique_edges(tets)

@@ -45,15 +45,6 @@ CHILD_MODULE = "tetraquads.core.job"
 NORMAL_ATTRIBUTE = "tq_normal"
 TIMER_SECONDS = 0.1
 
-#: the child process: load the package by path under a private name, run the core's job
-CHILD_SCRIPT = (
-    "import importlib, importlib.util, sys\n"
-    "root, name = sys.argv[1], '_tetraquads_build_job'\n"
-    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py', submodule_search_locations=[root])\n"
-    "pkg = importlib.util.module_from_spec(spec); sys.modules[name] = pkg; spec.loader.exec_module(pkg)\n"
-    "sys.exit(importlib.import_module(name + '.core.build').main(sys.argv[2:]))\n"
-)
-
 
 # ---------------------------------------------------------------------------------------
 # source geometry and parameters
