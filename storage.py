@@ -1,4 +1,4 @@
-"""TetraQuad ⇄ Blender mesh object (brief §4).
+"""TetraQuad ⇄ Blender mesh object.
 
 A TetraQuad lives in an ordinary mesh datablock, in the object's local space:
 
@@ -21,7 +21,6 @@ million tets convert in about a second.
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import bpy
@@ -30,7 +29,7 @@ from numpy.typing import NDArray
 
 from .core import quadric as _q
 from .core.errors import TetraQuadError
-from .core.io import metadata_json
+from .core.io import load_metadata_json, metadata_json
 from .core.tetraquad import TetraQuad
 
 QUADRIC_ATTRIBUTE = "tq_quadric"
@@ -73,10 +72,9 @@ def get_metadata(obj: Any) -> dict[str, Any]:
     if not isinstance(raw, str):
         return {}
     try:
-        value = json.loads(raw)
-    except ValueError:
+        return load_metadata_json(raw)
+    except ValueError:  # not JSON, not an object, or nested too deeply
         return {}
-    return value if isinstance(value, dict) else {}
 
 
 def set_metadata(obj: Any, metadata: dict[str, Any]) -> None:
@@ -226,8 +224,8 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
 
 def _corner_vertices(mesh: bpy.types.Mesh) -> NDArray[np.int32]:
     """The vertex of every face corner, in corner order: Blender's ``.corner_vert``
-    attribute read as one block (about 100× faster than the loops' ``vertex_index``,
-    which it falls back to where the attribute is absent)."""
+    attribute read as one block (far faster than the loops' ``vertex_index``, which it
+    falls back to where the attribute is absent)."""
     out = np.empty(len(mesh.loops), dtype=np.int32)
     attr = mesh.attributes.get(".corner_vert")
     if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
@@ -257,9 +255,8 @@ def _mesh_arrays(mesh: bpy.types.Mesh) -> tuple[NDArray[np.int32], NDArray[np.in
 def geometry_fingerprint(obj: Any) -> bytes:
     """A 16-byte digest (BLAKE2b) of everything a TetraQuad is read from (faces, corners,
     positions, quadrics, the float64 side channels): equal digests, equal TetraQuads.
-    About 0.1 s per million tets, against seconds to read and upload them again; lets
-    the viewport keep its upload when an update touched something else (a display
-    setting, an undo step)."""
+    A fraction of the cost of reading and uploading them again, so the viewport keeps
+    its upload when an update touched something else (a display setting, an undo step)."""
     import hashlib
 
     mesh = _mesh_of(obj)

@@ -1,5 +1,5 @@
-"""The band tetrahedral mesh around a sampled surface (brief §5, issue "Build TetraQuads",
-item 2), and conforming refinement of tetrahedra.
+"""The band tetrahedral mesh around a sampled surface, and conforming refinement of
+tetrahedra.
 
 The TetraQuad surface must cross tetrahedron *interiors*, so the input surface is never
 given to the mesher.  :func:`band_tets` instead
@@ -8,7 +8,7 @@ given to the mesher.  :func:`band_tets` instead
 2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* edge length
    H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
    quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
-   a few thousand tets (~1 s).  Its mean edge strays from the requested length, so the
+   a few thousand tets.  Its mean edge strays from the requested length, so the
    mesh of a slightly larger box is scaled to a mean edge of exactly H₀;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
@@ -26,11 +26,6 @@ given to the mesher.  :func:`band_tets` instead
 
 fTetWild is not deterministic (not even with one thread), so two calls on the same
 samples give different (equally good) bands; everything after it is deterministic.
-
-Measured on the bunny, 100k samples, this machine (2 shared cores): resolution 0.03 →
-40k tets / 8.6k vertices in ~1.7 s (fTetWild ~1 s); 0.02 → 90k / 19k in ~2.8 s;
-0.015 → 165k / 35k in ~4 s.  Asking fTetWild for the fine mesh directly takes 6 s at
-0.03 for the whole box before any culling.
 
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
@@ -115,68 +110,6 @@ def unique_edges(tets: ArrayLike) -> NDArray[np.int64]:
     keys = np.unique(edge_keys(np.asarray(tets, dtype=np.int64)).ravel())
     lo, hi = _key_ends(keys)
     return np.stack([lo, hi], axis=1)
-
-
-# ---------------------------------------------------------------------------------------
-# conformity checks (tests and asserts)
-
-
-def boundary_faces(tets: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """(faces (F,3) sorted, counts (F,)) of the triangular faces of the tets: interior
-    faces of a conforming mesh are shared by exactly two tets, boundary faces by one."""
-    t = np.asarray(tets, dtype=np.int64)
-    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    return uniq, counts
-
-
-def hanging_vertices(vertices: ArrayLike, tets: ArrayLike, tolerance: float = 1e-9) -> int:
-    """Number of (vertex, boundary face) pairs where a used vertex lies inside a face that
-    only one tet has — a hanging node, which a conforming mesh never has in its interior.
-
-    Faces that are on the outer boundary of the region are excluded by requiring the
-    vertex to be surrounded (it must also be a corner of some tet on the other side)."""
-    from scipy.spatial import cKDTree
-
-    v = np.asarray(vertices, dtype=np.float64)
-    faces, counts = boundary_faces(tets)
-    single = faces[counts == 1]
-    if len(single) == 0:
-        return 0
-    used = np.unique(np.asarray(tets).ravel())
-    tri = v[single]
-    centre = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
-    tree = cKDTree(v[used])
-    found = 0
-    cand = tree.query_ball_point(centre, radius * (1 + 1e-9))
-    for fi, ids in enumerate(cand):
-        if not ids:
-            continue
-        ids = used[np.asarray(ids)]
-        ids = ids[~np.isin(ids, single[fi])]
-        if len(ids) == 0:
-            continue
-        a, b, c = tri[fi]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n)
-        p = v[ids]
-        off = np.abs((p - a) @ n) / nn
-        close = off <= tolerance * max(radius[fi], 1e-300)
-        if not close.any():
-            continue
-        p = p[close]
-        # barycentric inside test in the face plane
-        e0, e1 = b - a, c - a
-        d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
-        w = p - a
-        d20, d21 = w @ e0, w @ e1
-        den = d00 * d11 - d01 * d01
-        l1 = (d11 * d20 - d01 * d21) / den
-        l2 = (d00 * d21 - d01 * d20) / den
-        inside = (l1 > -tolerance) & (l2 > -tolerance) & (l1 + l2 < 1 + tolerance)
-        found += int(inside.sum())
-    return found
 
 
 # ---------------------------------------------------------------------------------------
@@ -335,31 +268,42 @@ def _box_mesh(lower: NDArray[np.float64], upper: NDArray[np.float64]):
     return corners, faces
 
 
+#: The child process that runs fTetWild: it writes a scratch file
+#: (``__tracked_surface.stl``) into its working directory, so it runs in a temporary
+#: folder of its own while this process's directory (Blender's, in a background build)
+#: stays as it is.
+_TETWILD_CHILD = """\
+import numpy as np, pytetwild
+box = np.load("box.npz")
+v, t = pytetwild.tetrahedralize(box["corners"], box["faces"], edge_length_abs=float(box["edge_length"]),
+                                optimize=True, num_threads=int(box["num_threads"]), quiet=True)
+np.savez("tets.npz", vertices=v, tets=t)
+"""
+
+
 def tetrahedralize_box(
     lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge length."""
-    import pytetwild
+    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge
+    length, made in a child process with a scratch folder as its working directory."""
+    import subprocess
+    import sys
 
     corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
-    # run it from a temporary one so the user's folder (or Blender's) stays clean.
+    threads = NUM_THREADS if num_threads is None else int(num_threads)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
     with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch:
-        previous = os.getcwd()
-        os.chdir(scratch)
-        try:
-            v, t = pytetwild.tetrahedralize(
-                corners,
-                faces,
-                edge_length_abs=float(edge_length),
-                optimize=True,
-                num_threads=NUM_THREADS if num_threads is None else int(num_threads),
-                quiet=True,
-            )
-        finally:
-            os.chdir(previous)
-    v = np.asarray(v, dtype=np.float64)
-    return v, orient_tets(v, np.asarray(t, dtype=np.int64))
+        np.savez(os.path.join(scratch, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
+                 num_threads=threads)
+        done = subprocess.run([sys.executable, "-c", _TETWILD_CHILD], cwd=scratch, env=env, stdin=subprocess.DEVNULL,
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            lines = [ln for ln in done.stderr.strip().splitlines() if ln.strip()]
+            raise BuildError(f"pytetwild failed to mesh the enclosing box: {lines[-1] if lines else f'exit status {done.returncode}'}")
+        with np.load(os.path.join(scratch, "tets.npz")) as out:
+            v = np.asarray(out["vertices"], dtype=np.float64)
+            t = np.asarray(out["tets"], dtype=np.int64)
+    return v, orient_tets(v, t)
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
@@ -409,16 +353,28 @@ def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     return int(len(np.unique(cells, axis=0)))
 
 
-def estimate_band_tets(points: ArrayLike, params: BandParams) -> int:
-    """A-priori size of :func:`band_tets`' result (before any meshing): the number of
-    occupied voxels of edge h (∝ surface area / h²) × the band thickness in h."""
+def estimate_band_tets(points: ArrayLike, params: BandParams, area: float | None = None) -> float:
+    """A-priori size of :func:`band_tets`' result (before any meshing), see :func:`_estimate`."""
     p = _as_points(points)
-    return _estimate(Normalization.from_points(p).forward(p), params)
+    return _estimate(Normalization.from_points(p).forward(p), params, area)
 
 
-def _estimate(q: NDArray[np.float64], params: BandParams) -> int:
-    """:func:`estimate_band_tets` of samples ``q`` in the unit-diagonal frame."""
-    return int(TETS_PER_VOXEL * (2.0 * params.band + BALL_THICKNESS) * occupied_voxels(q, params.resolution))
+def _estimate(q: NDArray[np.float64], params: BandParams, area: float | None = None) -> float:
+    """:func:`estimate_band_tets` of samples ``q`` in the unit-diagonal frame: the larger
+    of the number of occupied voxels of edge h × the band thickness in h (dense samples)
+    and the surface's normalised area ÷ h² (core.budget; samples sparser than h leave
+    voxels empty that the band and its closure still fill).  ``area`` defaults to the
+    samples' own estimate (core.sampling.sample_areas)."""
+    from .budget import band_tets_from_area
+    from .sampling import sample_areas
+
+    h = float(params.resolution)
+    if area is None:
+        area = len(q) * sample_areas(q)
+    estimate = band_tets_from_area(area, h)
+    if h >= 1e-6:  # voxel keys stay well inside int64
+        estimate = max(estimate, TETS_PER_VOXEL * (2.0 * params.band + BALL_THICKNESS) * occupied_voxels(q, h))
+    return float(estimate)
 
 
 class _VoxelField:
@@ -524,20 +480,28 @@ class _NearestSamples:
         return self.representatives[np.asarray(self.coarse.query(x, workers=-1)[1], dtype=np.int64)]
 
 
-def _budget_error(estimate: int, max_tets: int) -> BuildError:
-    if estimate >= 1_000_000:
-        est = f"{estimate / 1e6:.1f}M"
-    elif estimate >= 10_000:
-        est = f"{estimate / 1e3:.0f}k"
-    else:
-        est = str(estimate)
-    return BuildError(
-        f"the band tetrahedralization would need about {est} tets, more than the budget of {max_tets:,}; raise the resolution value or the budget"
-    )
+#: Most voxels along an axis of the closure grid (its memory is counted in the budget).
+MAX_GRID_CELLS = 256
+#: Voxels along an axis of the coarse grid that bounds a large closure from below.
+COARSE_GRID_CELLS = 64
+
+
+def _grid_voxel(q: NDArray[np.float64], R: float, h: float) -> float:
+    """Voxel edge of the closure grid: h/2, coarser where the grid (box + 2·(R + 3 voxels)
+    of padding) would exceed MAX_GRID_CELLS along an axis."""
+    extent = float((q.max(axis=0) - q.min(axis=0)).max()) + 2.0 * R
+    return max(h / 2.0, (R + 1.0) / 256.0, extent / (MAX_GRID_CELLS - 8))
+
+
+def _grid_voxels(q: NDArray[np.float64], R: float, voxel: float) -> float:
+    pad = R + 3 * voxel
+    dims = np.ceil((q.max(axis=0) - q.min(axis=0) + 2 * pad) / voxel) + 1
+    return float(np.prod(dims))
 
 
 def band_tets(
-    samples: Samples, params: BandParams, progress: Progress | None = None, info: dict | None = None
+    samples: Samples, params: BandParams, progress: Progress | None = None, info: dict | None = None,
+    area: float | None = None, budget=None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Tets of a band around the samples (any units) whose interiors the surface
     crosses: :func:`unit_band_tets` of the samples normalised to a unit diagonal
@@ -545,12 +509,13 @@ def band_tets(
     if len(samples.points) < 4:
         raise BuildError(f"need at least 4 samples to build a band, got {len(samples.points)}")
     norm = Normalization.from_points(samples.points)
-    v, t = unit_band_tets(norm.forward(samples.points), params, progress, info)
+    v, t = unit_band_tets(norm.forward(samples.points), params, progress, info, area, budget)
     return norm.inverse(v), t  # a similarity keeps the orientation
 
 
 def unit_band_tets(
-    q: NDArray[np.float64], params: BandParams, progress: Progress | None = None, info: dict | None = None
+    q: NDArray[np.float64], params: BandParams, progress: Progress | None = None, info: dict | None = None,
+    area: float | None = None, budget=None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Tets of a band around samples ``q`` (S ≥ 4, 3) given in the unit-diagonal frame
     (validated, :class:`core.sampling.Samples`), whose interiors the surface crosses.
@@ -558,7 +523,10 @@ def unit_band_tets(
     Keeps tets whose bounding ball comes within ``params.band`` × ``params.resolution``
     of a sample, and spans holes up to ``params.close`` (module doc).  BuildError
     (naming the budget and the estimate) when the band would hold more than
-    ``params.max_tets`` tets — checked before meshing, and again on the way.
+    ``params.max_tets`` tets, or the build more memory than ``params.max_memory`` —
+    checked against the estimates before each large allocation (``budget``, a
+    core.budget.Budget, overrides the memory part).  ``area`` is the surface's area ÷
+    diagonal² when known (a mesh's), else estimated from the samples.
     progress(stage, fraction) is called per stage.  ``info``, if given, is filled with
     timings and counts.
 
@@ -568,19 +536,48 @@ def unit_band_tets(
     params.validate()
     t_start = time.perf_counter()
     h, band, max_tets = float(params.resolution), float(params.band), int(params.max_tets)
+    from .budget import BYTES_PER_CHILD, Budget, build_bytes, closure_tets, shell_volume
+    from .sampling import sample_areas
+
     report = progress or (lambda stage, fraction=0.0: None)
     r = band * h
+    if budget is None:
+        budget = Budget.of(max_tets, float(params.max_memory))
+    samples = len(q)
+    if area is None:
+        area = samples * sample_areas(q)
 
-    estimate = _estimate(q, params)
-    if estimate > max_tets:
-        raise _budget_error(estimate, max_tets)
+    estimate = _estimate(q, params, area)
+    budget.check(samples, estimate)
 
     # closure radius: a hole of radius a stays spanned when a² < 2Rr − r²
     a = float(params.close)
     R = max(1.05 * r, 1.1 * (a * a + r * r) / (2.0 * r))
-    voxel = max(h / 2.0, (R + 1.0) / 256.0)
+    voxel = _grid_voxel(q, R, h)
+    voxels = _grid_voxels(q, R, voxel)
+    budget.check(samples, estimate, voxels)
     report("band: distance field", 0.0)
+    if voxels > 8 * COARSE_GRID_CELLS**3:
+        # a closure that fills a volume (fine resolutions widen it) can need far more tets
+        # than the shell: a lower bound of it from a coarse grid refuses those in a
+        # fraction of the fine grid's time
+        coarse_voxel = max(voxel, float((q.max(axis=0) - q.min(axis=0)).max() + 2.0 * R) / (COARSE_GRID_CELLS - 8))
+        coarse = _VoxelField(q, r, R, coarse_voxel)
+        if coarse.closes:
+            from scipy import ndimage
+
+            inner = float(np.count_nonzero(ndimage.binary_erosion(coarse.keep))) * coarse_voxel**3
+            lower = estimate + closure_tets(max(inner - shell_volume(area, h), 0.0), h)
+            budget.check(samples, lower, voxels, what="the band and its closure")
+        del coarse
     field = _VoxelField(q, r, R, voxel)
+    if field.closes:
+        # tets fill the closure beyond the band's own shell (the volume of the tets the
+        # area estimate counts) too
+        extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
+        estimate += closure_tets(max(extra, 0.0), h)
+        budget.check(samples, estimate, voxels, what="the band and its closure")
+
 
     # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L
     levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
@@ -611,10 +608,11 @@ def unit_band_tets(
             t = t[keep]
             if level == levels - 1:
                 # about half of the last subdivision's children survive the final cull
-                predicted = int(SURVIVING_CHILDREN * 8 * len(t))
-                if predicted > max_tets:
-                    raise _budget_error(predicted, max_tets)
+                predicted = SURVIVING_CHILDREN * 8 * len(t)
+                budget.check(samples, predicted, voxels)
+            budget.check_memory(build_bytes(samples, 0, voxels) + BYTES_PER_CHILD * 8 * len(t), "refining the band")
             v, t, _ = red_refine(v, t)
+
             report("band: refining", 0.2 + 0.7 * (level + 1) / (levels + 1))
         else:
             # the tet's bounding ball comes within r of a sample: decided on the voxel
@@ -627,8 +625,7 @@ def unit_band_tets(
             keep = in_band.copy()
             keep |= field.contains(c)
             t = t[keep]
-    if len(t) > max_tets:
-        raise _budget_error(len(t), max_tets)
+    budget.check_tets(len(t))
     if len(t) == 0:
         raise BuildError("the band is empty: no tets near the samples")
     used, inverse = np.unique(t, return_inverse=True)
@@ -649,27 +646,3 @@ def unit_band_tets(
             closure_radius=R,
         )
     return v, t
-
-
-# ---------------------------------------------------------------------------------------
-# test helper
-
-
-def locate_samples(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """For each point: a tet containing it (−1 if none) and its smallest barycentric
-    coordinate there (NaN if none).  Points strictly inside a tet have min λ > 0; points
-    on a tet face have min λ = 0."""
-    from .tetraquad import TetraQuad
-
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(tets, dtype=np.int64)
-    tq = TetraQuad(v, t, np.zeros((len(v), 4, 4)))
-    p = np.asarray(points, dtype=np.float64)
-    ids = tq.locate(p)
-    lam = np.full(len(p), np.nan)
-    ok = ids >= 0
-    if ok.any():
-        lam[ok] = tq.barycentric(p[ok], ids[ok]).min(axis=1)
-    return ids, lam
