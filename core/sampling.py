@@ -222,16 +222,27 @@ MAX_NORMAL_NEIGHBOURS = 128
 OUTLIER_RATIO = 4.0
 #: Neighbours of the outlier density test.
 OUTLIER_NEIGHBOURS = 8
+#: A point is an outlier when its k-th neighbour is this many times farther than the
+#: scan's median k-th-neighbour distance: the scan is 64× sparser there than it is
+#: typically, which no sampled surface is (stray points vouching for each other are
+#: dense among themselves only in the local test).
+SPARSE_RATIO = 8.0
 #: A point is an outlier when it is this many RMS distances of its neighbours from
 #: their plane.
 PLANE_SIGMAS = 4.0
 
 
 def outliers(points: ArrayLike, k: int = OUTLIER_NEIGHBOURS, ratio: float = OUTLIER_RATIO,
-             plane_neighbours: int = 16, plane_sigmas: float = PLANE_SIGMAS) -> NDArray[np.bool_]:
-    """(S,) True for the points of a scan that lie off every surface, by two tests.
+             plane_neighbours: int = 16, plane_sigmas: float = PLANE_SIGMAS,
+             sparse_ratio: float = SPARSE_RATIO) -> NDArray[np.bool_]:
+    """(S,) True for the points of a scan that lie off every surface, by three tests.
 
-    1. Density: r_k(p), the distance to the k-th nearest neighbour, exceeds ``ratio`` ×
+    0. Sparsity: r_k(p), the distance to the k-th nearest neighbour, exceeds
+       ``sparse_ratio`` × the median r_k of the whole scan.  Stray points scattered
+       through the volume have stray points as their neighbours, so a group of them
+       passes the local test below; against the scan's typical spacing they stand out
+       (their r_k is that of a volume density, tens of times the surface's).
+    1. Density: r_k(p) exceeds ``ratio`` ×
        the median of r_k over p's own k neighbours (a local density ratio in the spirit
        of the local outlier factor of Breunig et al. 2000): isolated points far from the
        surface have neighbours on it whose r_k is small, while the points of a sparsely
@@ -246,6 +257,9 @@ def outliers(points: ArrayLike, k: int = OUTLIER_NEIGHBOURS, ratio: float = OUTL
 
     p = _as_points(points)
     bad = np.zeros(len(p), dtype=bool)
+    if len(p) > k + 1:
+        rk = cKDTree(p).query(p, k=k + 1, workers=-1)[0][:, -1]
+        bad = rk > sparse_ratio * float(np.median(rk))
     for _ in range(2):
         idx = np.flatnonzero(~bad)
         if len(idx) <= k + 1:

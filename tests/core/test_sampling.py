@@ -185,6 +185,18 @@ def test_outliers_of_a_noisy_scan_are_found_and_its_points_kept(rng):
     assert outliers(sparse).mean() < 0.01
 
 
+def test_outliers_that_vouch_for_each_other_are_found(rng):
+    # 1 % stray points through the box: many have other stray points as their nearest
+    # neighbours, so the local density ratio alone keeps them
+    p, _, truth = _noisy_scan(rng, 0.005, n=50_000, outlier_count=500)
+    torus_distance = np.abs(np.hypot(np.hypot(p[:, 0], p[:, 1]) - 1.0, p[:, 2]) - 0.35)
+    far = truth & (torus_distance > 0.05)
+    assert outliers(p, sparse_ratio=np.inf)[far].mean() < 0.9  # the local tests alone
+    bad = outliers(p)
+    assert bad[far].mean() > 0.97
+    assert bad[~truth].mean() < 0.01
+
+
 def test_noise_level_and_normals_of_a_noisy_scan(rng):
     clean, _, _ = _noisy_scan(rng, 0.0, n=10_000, outlier_count=0)
     assert noise_level(clean) < 0.003
