@@ -721,30 +721,8 @@ def _interruptible():
             signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
-def _start_libraries_with_signals_held() -> None:
-    """Import numpy and scipy (which start their worker threads) with SIGINT/SIGTERM held
-    back, so those threads inherit the block and never take the signals: they reach the
-    main thread, also while pytetwild runs with SIGINT's action reset to the default
-    (core.tetrahedralize holds them back in the main thread meanwhile)."""
-    import signal
-    import threading
-
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
-        return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
-        import numpy  # noqa: F401
-        import scipy.sparse  # noqa: F401
-        import scipy.spatial  # noqa: F401
-    except ImportError:  # reported where the command needs them
-        pass
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
-    _start_libraries_with_signals_held()
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
     load_package()

@@ -1,4 +1,4 @@
-"""TetraQuad ⇄ Blender mesh object (brief §4).
+"""TetraQuad ⇄ Blender mesh object.
 
 A TetraQuad lives in an ordinary mesh datablock, in the object's local space:
 
@@ -101,14 +101,8 @@ def set_samples(obj: Any, samples: Any) -> None:
 def get_samples(obj: Any) -> NDArray[np.float64] | None:
     """The samples stored by :func:`set_samples` as (S, 3) float64, or None."""
     mesh = _mesh_of(obj)
-    raw = None if mesh is None else mesh.get(SAMPLES_KEY)
-    if raw is None:
-        return None
-    try:
-        a = np.asarray(raw, dtype=np.float64).ravel()
-    except (TypeError, ValueError):
-        return None
-    return a.reshape(-1, 3) if a.size and a.size % 3 == 0 else None
+    a = None if mesh is None else _float_channel(mesh, SAMPLES_KEY)
+    return a.reshape(-1, 3) if a is not None and a.size and a.size % 3 == 0 else None
 
 
 def source_object_name(obj: Any) -> str | None:
@@ -224,8 +218,8 @@ def object_to_tetraquad(obj: Any) -> TetraQuad:
 
 def _corner_vertices(mesh: bpy.types.Mesh) -> NDArray[np.int32]:
     """The vertex of every face corner, in corner order: Blender's ``.corner_vert``
-    attribute read as one block (about 100× faster than the loops' ``vertex_index``,
-    which it falls back to where the attribute is absent)."""
+    attribute read as one block (far faster than the loops' ``vertex_index``, which it
+    falls back to where the attribute is absent)."""
     out = np.empty(len(mesh.loops), dtype=np.int32)
     attr = mesh.attributes.get(".corner_vert")
     if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
@@ -255,9 +249,8 @@ def _mesh_arrays(mesh: bpy.types.Mesh) -> tuple[NDArray[np.int32], NDArray[np.in
 def geometry_fingerprint(obj: Any) -> bytes:
     """A 16-byte digest (BLAKE2b) of everything a TetraQuad is read from (faces, corners,
     positions, quadrics, the float64 side channels): equal digests, equal TetraQuads.
-    About 0.1 s per million tets, against seconds to read and upload them again; lets
-    the viewport keep its upload when an update touched something else (a display
-    setting, an undo step)."""
+    A fraction of the cost of reading and uploading them again, so the viewport keeps
+    its upload when an update touched something else (a display setting, an undo step)."""
     import hashlib
 
     mesh = _mesh_of(obj)
@@ -316,13 +309,18 @@ def _symmetric(q: NDArray[np.float64]) -> bool:
     return bool(np.array_equal(q, np.swapaxes(q, 1, 2)))
 
 
-def _exact_channel(mesh: bpy.types.Mesh, key: str, size: int) -> NDArray[np.float64] | None:
-    """The float64 side channel ``key`` if present and of the expected length."""
+def _float_channel(mesh: bpy.types.Mesh, key: str) -> NDArray[np.float64] | None:
+    """The custom property ``key`` as a flat float64 array (None if absent or not numbers)."""
     raw = mesh.get(key)
     if raw is None:
         return None
     try:
-        a = np.asarray(raw, dtype=np.float64).ravel()
+        return np.asarray(raw, dtype=np.float64).ravel()
     except (TypeError, ValueError):
         return None
-    return a if a.shape == (size,) else None
+
+
+def _exact_channel(mesh: bpy.types.Mesh, key: str, size: int) -> NDArray[np.float64] | None:
+    """The float64 side channel ``key`` if present and of the expected length."""
+    a = _float_channel(mesh, key)
+    return a if a is not None and a.shape == (size,) else None

@@ -7,8 +7,8 @@ inside inherits that, so its worker threads never take them), and Python's handl
 swapped for ones that only record the signal (another thread of the process that does
 not block them may still take one, and Python would then run the handler in the main
 thread, in the middle of the block).  Leaving the block restores the handlers — which
-also reinstalls their C-level entry, where a library reset it (pytetwild sets SIGINT's
-action to the default while it runs) — and raises the recorded signals again.
+also reinstalls their C-level entry, should C code in the block have reset it — and
+raises the recorded signals again.
 
 Outside the main thread, and where the platform lacks signal masks, the block runs as
 it is (there Python runs no handler in the block but the main thread's anyway).

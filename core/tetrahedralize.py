@@ -1,5 +1,5 @@
-"""The band tetrahedral mesh around a sampled surface (brief §5, issue "Build TetraQuads",
-item 2), and conforming refinement of tetrahedra.
+"""The band tetrahedral mesh around a sampled surface, and conforming refinement of
+tetrahedra.
 
 The TetraQuad surface must cross tetrahedron *interiors*, so the input surface is never
 given to the mesher.  :func:`band_tets` instead
@@ -8,8 +8,11 @@ given to the mesher.  :func:`band_tets` instead
 2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* edge length
    H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
    quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
-   a few thousand tets (~1 s).  Its mean edge strays from the requested length, so the
-   mesh of a slightly larger box is scaled to a mean edge of exactly H₀;
+   a few thousand tets.  Its mean edge strays from the requested length, so the
+   mesh of a slightly larger box is scaled to a mean edge of exactly H₀.  fTetWild runs
+   in a child process whose working directory is a scratch folder (it writes a scratch
+   file there; this process's directory is never changed), while this process computes
+   the distance field of step 4;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
    by construction and halves the mean edge — culling, before each subdivision, the
@@ -26,11 +29,6 @@ given to the mesher.  :func:`band_tets` instead
 
 fTetWild is not deterministic (not even with one thread), so two calls on the same
 samples give different (equally good) bands; everything after it is deterministic.
-
-Measured on the bunny, 100k samples, this machine (2 shared cores): resolution 0.03 →
-40k tets / 8.6k vertices in ~1.7 s (fTetWild ~1 s); 0.02 → 90k / 19k in ~2.8 s;
-0.015 → 165k / 35k in ~4 s.  Asking fTetWild for the fine mesh directly takes 6 s at
-0.03 for the whole box before any culling.
 
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
@@ -52,7 +50,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
-from .signals import held
 from .params import BandParams
 from .sampling import Normalization, Samples, _as_points
 from .tetraquad import TET_EDGES, orient_tets
@@ -116,68 +113,6 @@ def unique_edges(tets: ArrayLike) -> NDArray[np.int64]:
     keys = np.unique(edge_keys(np.asarray(tets, dtype=np.int64)).ravel())
     lo, hi = _key_ends(keys)
     return np.stack([lo, hi], axis=1)
-
-
-# ---------------------------------------------------------------------------------------
-# conformity checks (tests and asserts)
-
-
-def boundary_faces(tets: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """(faces (F,3) sorted, counts (F,)) of the triangular faces of the tets: interior
-    faces of a conforming mesh are shared by exactly two tets, boundary faces by one."""
-    t = np.asarray(tets, dtype=np.int64)
-    faces = np.sort(t[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    return uniq, counts
-
-
-def hanging_vertices(vertices: ArrayLike, tets: ArrayLike, tolerance: float = 1e-9) -> int:
-    """Number of (vertex, boundary face) pairs where a used vertex lies inside a face that
-    only one tet has — a hanging node, which a conforming mesh never has in its interior.
-
-    Faces that are on the outer boundary of the region are excluded by requiring the
-    vertex to be surrounded (it must also be a corner of some tet on the other side)."""
-    from scipy.spatial import cKDTree
-
-    v = np.asarray(vertices, dtype=np.float64)
-    faces, counts = boundary_faces(tets)
-    single = faces[counts == 1]
-    if len(single) == 0:
-        return 0
-    used = np.unique(np.asarray(tets).ravel())
-    tri = v[single]
-    centre = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
-    tree = cKDTree(v[used])
-    found = 0
-    cand = tree.query_ball_point(centre, radius * (1 + 1e-9))
-    for fi, ids in enumerate(cand):
-        if not ids:
-            continue
-        ids = used[np.asarray(ids)]
-        ids = ids[~np.isin(ids, single[fi])]
-        if len(ids) == 0:
-            continue
-        a, b, c = tri[fi]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n)
-        p = v[ids]
-        off = np.abs((p - a) @ n) / nn
-        close = off <= tolerance * max(radius[fi], 1e-300)
-        if not close.any():
-            continue
-        p = p[close]
-        # barycentric inside test in the face plane
-        e0, e1 = b - a, c - a
-        d00, d01, d11 = e0 @ e0, e0 @ e1, e1 @ e1
-        w = p - a
-        d20, d21 = w @ e0, w @ e1
-        den = d00 * d11 - d01 * d01
-        l1 = (d11 * d20 - d01 * d21) / den
-        l2 = (d00 * d21 - d01 * d20) / den
-        inside = (l1 > -tolerance) & (l2 > -tolerance) & (l1 + l2 < 1 + tolerance)
-        found += int(inside.sum())
-    return found
 
 
 # ---------------------------------------------------------------------------------------
@@ -336,34 +271,59 @@ def _box_mesh(lower: NDArray[np.float64], upper: NDArray[np.float64]):
     return corners, faces
 
 
-def tetrahedralize_box(
-    lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """fTetWild (pytetwild 0.2.3) tet mesh of the box [lower, upper] at an ideal edge length."""
-    import pytetwild
+#: The child process that runs fTetWild: it writes a scratch file
+#: (``__tracked_surface.stl``) into its working directory, so it runs in a temporary
+#: folder of its own while this process's directory (Blender's, in a background build)
+#: stays as it is.
+_TETWILD_CHILD = """\
+import numpy as np, pytetwild
+box = np.load("box.npz")
+v, t = pytetwild.tetrahedralize(box["corners"], box["faces"], edge_length_abs=float(box["edge_length"]),
+                                optimize=True, num_threads=int(box["num_threads"]), quiet=True)
+np.savez("tets.npz", vertices=v, tets=t)
+"""
 
-    corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory:
-    # run it from a temporary one so the user's folder (or Blender's) stays clean.
-    # pytetwild sets SIGINT's action to the default while it runs and leaves it there:
-    # held back meanwhile, Ctrl-C is delivered after it to Python's handler, reinstalled
-    # (core.signals), and unwinds (removing partial outputs) instead of killing the process
-    with tempfile.TemporaryDirectory(prefix="tetraquads_") as scratch, held():
-        previous = os.getcwd()
-        os.chdir(scratch)
+
+class _BoxTets:
+    """One fTetWild mesh of the box [lower, upper] at an ideal edge length, made by a
+    child process (``_TETWILD_CHILD``) that runs while this process goes on;
+    :meth:`result` waits for it, :meth:`cancel` stops it."""
+
+    def __init__(self, lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None) -> None:
+        import subprocess
+        import sys
+
+        corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
+        self._scratch = tempfile.TemporaryDirectory(prefix="tetraquads_")
+        folder = self._scratch.name
+        np.savez(os.path.join(folder, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
+                 num_threads=NUM_THREADS if num_threads is None else int(num_threads))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
+        self._child = subprocess.Popen([sys.executable, "-c", _TETWILD_CHILD], cwd=folder, env=env,
+                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                       text=True)
+
+    def result(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """(vertices, tets positively oriented); BuildError (one line) when fTetWild fails."""
         try:
-            v, t = pytetwild.tetrahedralize(
-                corners,
-                faces,
-                edge_length_abs=float(edge_length),
-                optimize=True,
-                num_threads=NUM_THREADS if num_threads is None else int(num_threads),
-                quiet=True,
-            )
+            _, errors = self._child.communicate()
+            if self._child.returncode != 0:
+                lines = [ln for ln in errors.strip().splitlines() if ln.strip()]
+                reason = lines[-1] if lines else f"exit status {self._child.returncode}"
+                raise BuildError(f"pytetwild failed to mesh the enclosing box: {reason}")
+            with np.load(os.path.join(self._scratch.name, "tets.npz")) as out:
+                v = np.asarray(out["vertices"], dtype=np.float64)
+                t = np.asarray(out["tets"], dtype=np.int64)
         finally:
-            os.chdir(previous)
-    v = np.asarray(v, dtype=np.float64)
-    return v, orient_tets(v, np.asarray(t, dtype=np.int64))
+            self.cancel()
+        return v, orient_tets(v, t)
+
+    def cancel(self) -> None:
+        """Stop the child (if it still runs) and remove its folder."""
+        if self._child.poll() is None:
+            self._child.kill()
+            self._child.wait()
+        self._scratch.cleanup()
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
@@ -372,22 +332,38 @@ def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> 
     return float(np.linalg.norm(vertices[e[:, 1]] - vertices[e[:, 0]], axis=1).mean())
 
 
+def _padded_box(lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float):
+    """(centre, half-size) of the box :func:`coarse_box_tets` asks fTetWild for."""
+    centre = 0.5 * (lower + upper)
+    return centre, 0.5 * (upper - lower) * pad + edge_length
+
+
+def start_coarse_box(lower: ArrayLike, upper: ArrayLike, edge_length: float, pad: float = 1.25) -> _BoxTets:
+    """The first fTetWild request of :func:`coarse_box_tets`, started now (its child
+    process runs while the caller does other work; pass it as ``first``)."""
+    centre, half = _padded_box(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64),
+                               float(edge_length), pad)
+    return _BoxTets(centre - half, centre + half, float(edge_length))
+
+
 def coarse_box_tets(
-    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25
+    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25,
+    first: _BoxTets | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """fTetWild tets covering [lower, upper] whose mean edge length is ``edge_length``.
 
     fTetWild's mean edge strays from the requested ideal length (0.5–1.1× of it on
     boxes), so a box ``pad`` times larger about the centre is meshed and the result
     scaled by k = edge_length / (its mean edge); if the scaled mesh no longer covers
-    [lower, upper], the request is corrected by k and repeated."""
+    [lower, upper], the request is corrected by k and repeated.  ``first``: the first
+    request, already started (:func:`start_coarse_box` with the same arguments)."""
     lower = np.asarray(lower, dtype=np.float64)
     upper = np.asarray(upper, dtype=np.float64)
-    centre = 0.5 * (lower + upper)
-    half = 0.5 * (upper - lower) * pad + edge_length
+    centre, half = _padded_box(lower, upper, float(edge_length), pad)
     ideal = float(edge_length)
-    for _ in range(4):
-        v, t = tetrahedralize_box(centre - half, centre + half, ideal)
+    for attempt in range(4):
+        job = first if attempt == 0 and first is not None else _BoxTets(centre - half, centre + half, ideal)
+        v, t = job.result()
         # the mean edge where the band will be (fTetWild grades towards the box faces)
         c = v[t].mean(axis=1)
         inner = ((c >= lower) & (c <= upper)).all(axis=1)
@@ -630,23 +606,27 @@ def unit_band_tets(
             lower = estimate + closure_tets(max(inner - shell_volume(area, h), 0.0), h)
             budget.check(samples, lower, voxels, what="the band and its closure")
         del coarse
-    field = _VoxelField(q, r, R, voxel)
-    if field.closes:
-        # tets fill the closure beyond the band's own shell (the volume of the tets the
-        # area estimate counts) too
-        extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
-        estimate += closure_tets(max(extra, 0.0), h)
-        budget.check(samples, estimate, voxels, what="the band and its closure")
 
-
-    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L
+    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L; its
+    # child process meshes the box while this one computes the distance field
     levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
     coarse = h * 2.0**levels
     lo = q.min(axis=0) - (r + h)
     hi = q.max(axis=0) + (r + h)
-    report("band: tetrahedralizing the box (pytetwild)", 0.1)
     t0 = time.perf_counter()
-    v, t = coarse_box_tets(lo, hi, coarse)
+    first = start_coarse_box(lo, hi, coarse)
+    try:
+        field = _VoxelField(q, r, R, voxel)
+        if field.closes:
+            # tets fill the closure beyond the band's own shell (the volume of the tets the
+            # area estimate counts) too
+            extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
+            estimate += closure_tets(max(extra, 0.0), h)
+            budget.check(samples, estimate, voxels, what="the band and its closure")
+        report("band: tetrahedralizing the box (pytetwild)", 0.1)
+        v, t = coarse_box_tets(lo, hi, coarse, first=first)
+    finally:
+        first.cancel()
     t_tetwild = time.perf_counter() - t0
 
     nearest = _NearestSamples(q, h)
@@ -708,27 +688,3 @@ def unit_band_tets(
             closure_radius=R,
         )
     return v, t
-
-
-# ---------------------------------------------------------------------------------------
-# test helper
-
-
-def locate_samples(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """For each point: a tet containing it (−1 if none) and its smallest barycentric
-    coordinate there (NaN if none).  Points strictly inside a tet have min λ > 0; points
-    on a tet face have min λ = 0."""
-    from .tetraquad import TetraQuad
-
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(tets, dtype=np.int64)
-    tq = TetraQuad(v, t, np.zeros((len(v), 4, 4)))
-    p = np.asarray(points, dtype=np.float64)
-    ids = tq.locate(p)
-    lam = np.full(len(p), np.nan)
-    ok = ids >= 0
-    if ok.any():
-        lam[ok] = tq.barycentric(p[ok], ids[ok]).min(axis=1)
-    return ids, lam

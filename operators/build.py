@@ -1,5 +1,5 @@
 """``bpy.ops.tetraquad.build`` and ``bpy.ops.tetraquad.rebuild``: TetraQuads from a mesh
-or point-cloud object (the reconstruction of brief §5, driven from Blender).
+or point-cloud object (the reconstruction of core.build, driven from Blender).
 
 The input is the source object's *evaluated* mesh (modifiers applied) in object space;
 the new TetraQuad object gets the source's world matrix, so it sits where the source
@@ -18,13 +18,11 @@ synchronously in ``execute()``.  Both operators register an undo step.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +33,7 @@ from numpy.typing import NDArray
 
 from .. import storage
 from ..core.errors import TetraQuadError
+from .reports import report_failure
 
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
 ADDON_PACKAGE = __package__.rpartition(".")[0]
@@ -45,15 +44,6 @@ PACKAGE_ROOT = Path(__file__).parents[1]
 CHILD_MODULE = "tetraquads.core.job"
 NORMAL_ATTRIBUTE = "tq_normal"
 TIMER_SECONDS = 0.1
-
-#: the child process: load the package by path under a private name, run the core's job
-CHILD_SCRIPT = (
-    "import importlib, importlib.util, sys\n"
-    "root, name = sys.argv[1], '_tetraquads_build_job'\n"
-    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py', submodule_search_locations=[root])\n"
-    "pkg = importlib.util.module_from_spec(spec); sys.modules[name] = pkg; spec.loader.exec_module(pkg)\n"
-    "sys.exit(importlib.import_module(name + '.core.build').main(sys.argv[2:]))\n"
-)
 
 
 # ---------------------------------------------------------------------------------------
@@ -338,10 +328,27 @@ def _jobs_folder() -> str | None:
 class _BuildBase:
     """Shared synchronous / modal machinery of build and rebuild."""
 
+    bl_options = {"REGISTER", "UNDO"}
     _job: BuildJob | None = None
     _timer: Any = None
 
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return _poll(cls, cls._problem(context))
+
+    def _checked(self, context: bpy.types.Context) -> bpy.types.Object:
+        """The active object, once it is known that the operator can run on it."""
+        problem = self._problem(context)
+        if problem:
+            raise TetraQuadError(problem)
+        return context.active_object
+
     # -- what differs between build and rebuild ---------------------------------------
+    @staticmethod
+    def _problem(context: bpy.types.Context) -> str | None:
+        """Why the operator cannot run now (None when it can)."""
+        raise NotImplementedError
+
     def _source_and_settings(self, context):  # -> (source object, settings dict)
         raise NotImplementedError
 
@@ -366,15 +373,8 @@ class _BuildBase:
             else:
                 result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
             message = self._store(context, source, result, settings)
-        except TetraQuadError as exc:
-            self.report({"ERROR"}, " ".join(str(exc).split()))
-            return {"CANCELLED"}
-        except Exception as exc:  # a bug or a library failure: one line here, details on the console
-            import traceback
-
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Build failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_failure(self, "Build", exc)
         finally:
             clear_progress(context)
         self._report_result(message, result)
@@ -442,29 +442,29 @@ class _BuildBase:
         clear_progress(context)
 
 
+BUILD_RUNNING = "A TetraQuad build is already running"
+
+
+def _poll(cls, problem: str | None) -> bool:
+    """``poll`` of an operator: False with ``problem`` as the greyed-out button's tooltip."""
+    if problem:
+        cls.poll_message_set(problem)
+        return False
+    return True
+
+
 class TETRAQUAD_OT_build(_BuildBase, bpy.types.Operator):
     """Fit TetraQuads to the active mesh or point cloud (modifiers applied); Esc cancels"""
 
     bl_idname = "tetraquad.build"
     bl_label = "Build TetraQuads"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context: bpy.types.Context) -> bool:
-        if build_running(context):
-            cls.poll_message_set("A TetraQuad build is already running")
-            return False
-        problem = source_problem(context.active_object)
-        if problem:
-            cls.poll_message_set(problem)
-            return False
-        return True
+    @staticmethod
+    def _problem(context: bpy.types.Context) -> str | None:
+        return BUILD_RUNNING if build_running(context) else source_problem(context.active_object)
 
     def _source_and_settings(self, context):
-        source = context.active_object
-        problem = source_problem(source)
-        if problem:
-            raise TetraQuadError(problem)
+        source = self._checked(context)
         return source, build_settings(source)
 
     def _store(self, context, source, result, settings) -> str:
@@ -482,20 +482,11 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
 
     bl_idname = "tetraquad.rebuild"
     bl_label = "Rebuild TetraQuads"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context: bpy.types.Context) -> bool:
-        problem = cls._problem(context)
-        if problem:
-            cls.poll_message_set(problem)
-            return False
-        return True
 
     @staticmethod
     def _problem(context: bpy.types.Context) -> str | None:
         if build_running(context):
-            return "A TetraQuad build is already running"
+            return BUILD_RUNNING
         obj = context.active_object
         if obj is None or not storage.is_tetraquad(obj):
             return "The active object is not a TetraQuad"
@@ -508,10 +499,7 @@ class TETRAQUAD_OT_rebuild(_BuildBase, bpy.types.Operator):
         return source_problem(source)
 
     def _source_and_settings(self, context):
-        problem = self._problem(context)
-        if problem:
-            raise TetraQuadError(problem)
-        target = context.active_object
+        target = self._checked(context)
         self._target_name = target.name
         return bpy.data.objects[storage.source_object_name(target)], build_settings(target)
 

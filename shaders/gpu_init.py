@@ -1,4 +1,4 @@
-"""Make Blender's ``gpu`` module usable in background mode (brief §3).
+"""Make Blender's ``gpu`` module usable in background mode.
 
 In ``blender -b`` and with the ``bpy`` wheel every ``gpu`` call raises until Blender has
 created its GPU context.  Rendering one tiny Workbench frame from a temporary scene (with
@@ -11,14 +11,6 @@ from __future__ import annotations
 import bpy
 
 _ready = False
-
-
-def gpu_available() -> bool:
-    """True when ``gpu`` drawing calls can be made now (interactive session, or
-    background mode after :func:`ensure_gpu`)."""
-    if not bpy.app.background:
-        return True
-    return _ready
 
 
 def ensure_gpu() -> None:

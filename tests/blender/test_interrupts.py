@@ -1,6 +1,6 @@
 """Interrupted runs leave nothing beside their outputs: ``batch.py build`` with four
-outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (pytetwild, which
-resets the process's SIGINT action) through fitting to the middle of the output phase.
+outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (fTetWild's child
+process running) through fitting to the middle of the output phase.
 Each run ends with status 130 (SIGINT) or 143 (SIGTERM) and one line, or — when the
 signal came after the outputs were moved into place — with all of them; never with a
 partial or temporary file.  A run killed by SIGKILL cannot clean up: the next run
@@ -63,8 +63,8 @@ def finish(proc: subprocess.Popen, seen: list[str]) -> tuple[int, list[str]]:
 @pytest.mark.parametrize(
     "signum, marker, delay",
     [
-        (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # inside pytetwild
-        (signal.SIGINT, "%  fit", 0.0),  # after pytetwild has run
+        (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # while fTetWild meshes
+        (signal.SIGINT, "%  fit", 0.0),  # after fTetWild has run
         (signal.SIGTERM, "%  fit", 0.0),
         (signal.SIGINT, "writing outputs", 0.0),
         (signal.SIGTERM, "writing outputs", 0.15),  # importing bpy
