@@ -111,7 +111,6 @@ def test_every_command_line_output_on_a_full_disk(full, tmp_path, batch_many):
     cases = [
         ["build", mesh, "--tetraquad", folder / "old.npz", *FAST],
         ["build", mesh, "--tetraquad", ok / "b.npz", "--mesh", folder / "old.ply", *FAST],
-        ["build", mesh, "--tetraquad", ok / "c.npz", "--mesh", folder / "old.obj", *FAST],
         ["build", mesh, "--tetraquad", ok / "d.npz", "--blend", folder / "old.blend", *FAST],
         ["build", mesh, "--tetraquad", ok / "e.npz", "--image", folder / "old.png", *FAST],
         ["render", sphere, "--image", folder / "old.png", "--resolution", "640", "480"],

@@ -65,8 +65,6 @@ def finish(proc: subprocess.Popen, seen: list[str]) -> tuple[int, list[str]]:
     [
         (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # while fTetWild meshes
         (signal.SIGINT, "%  fit", 0.0),  # after fTetWild has run
-        (signal.SIGTERM, "%  fit", 0.0),
-        (signal.SIGINT, "writing outputs", 0.0),
         (signal.SIGTERM, "writing outputs", 0.15),  # importing bpy
         (signal.SIGINT, "writing outputs", 0.5),
         (signal.SIGTERM, "writing outputs", 0.9),

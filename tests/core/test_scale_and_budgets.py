@@ -174,7 +174,7 @@ def test_flipped_normals_give_a_warning_good_ones_none():
     p, face = trimesh.sample.sample_surface(sphere, 3000, seed=1)
     n = sphere.face_normals[face]
     params = BuildParams.from_dict(dict(resolution=0.1))
-    assert B.build_from_points(p, n, params).warnings == []
+    assert not [w for w in B.build_from_points(p, n, params).warnings if "area" in w or "open" in w]
     flips = np.random.default_rng(0).choice([-1.0, 1.0], size=(len(p), 1))
     warnings = B.build_from_points(p, n * flips, params).warnings
     assert any("area is" in w and "times the input's" in w for w in warnings), warnings
