@@ -3,7 +3,8 @@ the operators.
 
 Command line (``batch.py``, many command lines per subprocess through batch_driver.py,
 a few as processes of their own): garbage in every supported extension, empty files,
-truncated archives, wrong dtypes, missing keys, pickles that would run code, JSON nested
+truncated archives, wrong dtypes, missing keys, pickles and .blend scripts that would run
+code, JSON nested
 past the parser's stack, ``.npy`` headers claiming 10¹² rows, archives claiming
 terabytes, NaN / infinite / 1e308 coordinates, flat and degenerate meshes, face indices
 out of range, PLY files whose data disagrees with their header, point clouds of four
@@ -270,6 +271,8 @@ def command_cases(inp: dict[str, Path], out: Path) -> list[list]:
     for name in ("cut10.npz", "cut50.npz", "cut90.npz", "cut-1.npz"):
         render(inp[name])
     cases.append(["render", inp["cut50.blend"] if "cut50.blend" in inp else inp["junk.blend"], "--image", "{out}/x.png"])
+    if "script.blend" in inp:  # scripts in a .blend never run
+        cases.append(["render", inp["script.blend"], "--image", "{out}/x.png"])
     for name in (
         "str_vertices.npz", "complex_vertices.npz", "float_tets.npz", "bool_tets.npz", "str_quadrics.npz",
         "int_metadata.npz", "str_samples.npz", "no_vertices.npz", "no_tets.npz", "no_quadrics.npz",
@@ -355,6 +358,14 @@ def corpus(tmp_path_factory):
     whole.unlink()
     (inputs / "cut50.blend").write_bytes(data[: len(data) // 2])
     files["cut50.blend"] = inputs / "cut50.blend"
+    # a .blend whose text block would run on opening if scripts were trusted
+    bpy.ops.wm.read_homefile(use_empty=True)
+    text = bpy.data.texts.new("autorun.py")
+    text.write(f"open({str(marker)!r}, 'w').close()\n")
+    text.use_module = True
+    files["script.blend"] = inputs / "script.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(files["script.blend"]), copy=True)
+    bpy.ops.wm.read_homefile(use_empty=True)
     return folder, inputs, files, marker
 
 
@@ -397,7 +408,7 @@ def test_every_hostile_input_on_the_command_line(corpus, batch_many, capsys):
     assert not any(problems.values()), json.dumps(problems, indent=1, default=str)[:8000]
     assert not altered, altered
     assert not stray, stray
-    assert not marker.exists(), "a pickle in a hostile file was executed"
+    assert not marker.exists(), "a pickle or a script in a hostile file was executed"
 
 
 @pytest.mark.parametrize(
@@ -474,7 +485,7 @@ def test_every_hostile_file_through_import(corpus, capfd):
         message = expect_cancelled(lambda: bpy.ops.tetraquad.import_file(filepath=str(files[name])), name, capfd)
         assert name in message or Path(name).stem in message, (name, message)
     assert digest(inputs) == before
-    assert not marker.exists(), "a pickle in a hostile file was executed"
+    assert not marker.exists(), "a pickle or a script in a hostile file was executed"
     assert not [m for m in bpy.data.meshes if m.users == 0]
     assert len(IMPORT_FILES) >= 60
 
