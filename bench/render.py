@@ -73,7 +73,8 @@ def triangle_batch(tq, keep):
 
     from tetraquads.core.extract import extract_zero_set
 
-    verts, faces = extract_zero_set(tq, subdivisions=1, tets=keep)
+    # uniform marching tetrahedra, one level (no adaptive refinement): the baseline mesh
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=keep, tolerance=0.0)
     shader = gpu.shader.from_builtin("SMOOTH_COLOR")
     vn = np.zeros_like(verts)
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
