@@ -111,7 +111,7 @@ def stand_in_options(root: tuple[str, str] | None = None, resolve: tuple[str, st
 
     return DrawOptions(
         root_shader=program.make_root_shader(stand_in(*root)) if root else None,
-        resolve_shader=program.make_resolve_shader(stand_in(*resolve), "PHONG", True) if resolve else None,
+        resolve_shader=program.make_resolve_shader(stand_in(*resolve), "PHONG", "GRADIENT") if resolve else None,
     )
 
 

@@ -164,14 +164,27 @@ def gradient_hull(
     return out
 
 
-def gradient_hull_of(packed: ArrayLike, inverse: ArrayLike) -> NDArray[np.float32]:
-    """:func:`gradient_hull` from the tets' packed coefficients (M, 20)
+#: The 10 index pairs (j ≤ k) of :func:`gradient_control_vectors`, in their order.
+GRADIENT_PAIRS = tuple(zip(*(a.tolist() for a in np.triu_indices(4))))
+
+
+def gradient_control_vectors(packed: ArrayLike, inverse: ArrayLike) -> NDArray[np.float64]:
+    """(M, 10, 3) the vectors b_jk = 3 Σ_i S_ijk ∇λ_i (j ≤ k, :data:`GRADIENT_PAIRS`) of
+    each tet, with ∇C(λ) = Σ_jk λ_j λ_k b_jk (all ordered pairs, b_kj = b_jk): the
+    quadratic ∇C in Bernstein form, from the packed coefficients (M, 20)
     (:func:`packed_bernstein`) and inverse edge matrices (M, 3, 3), rows ∇λ_1..3
-    (core.tetraquad.inverse_edges)."""
+    (core.tetraquad.inverse_edges).  At corner k, ∇C = b_kk."""
     j, k = np.triu_indices(4)
     S = np.asarray(packed, dtype=np.float64)[:, _PACKED_OF[:, j, k]]  # (m, 4, 10): S_i,jk
     G = np.asarray(inverse, dtype=np.float64)
     g = np.concatenate([-G.sum(axis=1, keepdims=True), G], axis=1)  # (m, 4, 3)
-    b = 3.0 * np.matmul(np.swapaxes(S, 1, 2), g)  # (m, 10, 3)
+    return 3.0 * np.matmul(np.swapaxes(S, 1, 2), g)  # (m, 10, 3)
+
+
+def gradient_hull_of(packed: ArrayLike, inverse: ArrayLike) -> NDArray[np.float32]:
+    """:func:`gradient_hull` from the tets' packed coefficients (M, 20)
+    (:func:`packed_bernstein`) and inverse edge matrices (M, 3, 3), rows ∇λ_1..3
+    (core.tetraquad.inverse_edges)."""
+    b = gradient_control_vectors(packed, inverse)
     n = np.linalg.norm(b, axis=2, keepdims=True)
     return np.where(n > 0, b / np.where(n > 0, n, 1.0), 0.0).astype(np.float32)

@@ -46,6 +46,7 @@ from . import quadric as _q
 from .quadric import TANGENT_TOLERANCE, critical_points, nearest_root  # noqa: F401  (the oracle's root rule)
 from .camera import pixel_rays, window_depth
 from .errors import TetraQuadError
+from .normals import shading_normals
 from .tetraquad import TET_EDGES, TetraQuad
 
 #: Pixel × tetrahedron pairs processed per vectorised chunk (memory ~ 1 kB per pair).
@@ -59,9 +60,10 @@ class RaycastResult:
     """Per-pixel result, images of shape (H, W) with row 0 at the top.
 
     ``hit`` bool; ``depth`` window depth (0.5·ndc_z + 0.5, 1.0 where no hit); ``points``
-    world hit points (H, W, 3); ``normal_exact`` / ``normal_blended`` unit world-space
-    normals (H, W, 3) along ∇C (pointing to C > 0, i.e. outwards), from the exact gradient
-    and from the thesis's blended-quadric gradient 2 Q(p)[0:3, :] p̂; ``tet`` index of the hit
+    world hit points (H, W, 3); ``normal_exact`` / ``normal_blended`` / ``normal_smooth``
+    unit world-space normals (H, W, 3) along ∇C (pointing to C > 0, i.e. outwards), from
+    the exact gradient, from the thesis's blended-quadric gradient 2 Q(p)[0:3, :] p̂ and
+    from the smooth gradient (core.normals.SmoothGradient); ``tet`` index of the hit
     tetrahedron (−1 where none); ``t`` chord parameter of the hit in that tet (t = 1 at its
     entry point p_in).  Points, normals and ``t`` are NaN where there is no hit.
     """
@@ -73,6 +75,11 @@ class RaycastResult:
     normal_blended: NDArray[np.float64]
     tet: NDArray[np.int64]
     t: NDArray[np.float64] | None = None
+    normal_smooth: NDArray[np.float64] | None = None
+
+    def normal(self, mode: str) -> NDArray[np.float64]:
+        """The normals of a core.normals mode ("smooth", "exact" or "blended")."""
+        return {"smooth": self.normal_smooth, "exact": self.normal_exact, "blended": self.normal_blended}[mode]
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,6 +279,7 @@ def raycast(
     points = np.full((n_pix, 3), np.nan)
     n_exact = np.full((n_pix, 3), np.nan)
     n_blend = np.full((n_pix, 3), np.nan)
+    n_smooth = np.full((n_pix, 3), np.nan)
     depth = np.ones(n_pix)
     if hit.any():
         ph = p_near[hit] + best_s[hit, None] * ray[hit]
@@ -279,6 +287,7 @@ def raycast(
         depth[hit] = window_depth(ph, V, P)
         n_exact[hit] = _unit(tw.gradient(ph, best_tet[hit], mode="exact"))
         n_blend[hit] = _unit(tw.gradient(ph, best_tet[hit], mode="blended"))
+        n_smooth[hit] = shading_normals(tw, ph, best_tet[hit], "smooth")
     shape = (height, width)
     return RaycastResult(
         hit=hit.reshape(shape),
@@ -288,6 +297,7 @@ def raycast(
         normal_blended=n_blend.reshape(shape + (3,)),
         tet=best_tet.reshape(shape),
         t=best_t.reshape(shape),
+        normal_smooth=n_smooth.reshape(shape + (3,)),
     )
 
 

@@ -1,6 +1,7 @@
 """The boundary of a tet mesh and the sign of C on it.
 
 :func:`faces_met_once` finds the faces met by one tetrahedron only (the boundary),
+:func:`shared_faces` the faces two tetrahedra share,
 :data:`TET_FACES_OUTWARD` winds them outward, :func:`boundary_face_signs` gives the sign
 of C on each (from the Bernstein coefficients on the face), and
 :func:`first_entries_positive` reads the nesting of the boundary's closed components to
@@ -20,12 +21,11 @@ from .bernstein import bernstein_coefficients
 _FACE_CORNERS = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
 
 
-def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """(m, f): the faces met by one tetrahedron only, as tet index m and the index f of
-    the vertex opposite (face f of tet m leaves vertex f out).  Faces are grouped by
-    sorting their vertex triples (ascending within the triple), packed into one int64
-    when n³ < 2⁶³ (``int64_keys`` forces either way)."""
-    t = np.asarray(tets, dtype=np.int64)
+def _grouped_faces(t: NDArray[np.int64], int64_keys: bool | None) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """(order, same): the 4M faces (face 4 m + f of tet m leaves vertex f out) sorted by
+    their vertex triples (ascending within the triple, packed into one int64 when
+    n³ < 2⁶³; ``int64_keys`` forces either way), and whether each face in that order
+    has the same triple as the next one."""
     n = int(t.max()) + 1 if t.size else 1
     # few and small temporaries (4M faces per million tets; fresh arrays cost page faults)
     faces = t.astype(np.int32 if n < 2**29 else np.int64)[:, _FACE_CORNERS].reshape(-1, 3)  # (4M, 3)
@@ -46,13 +46,22 @@ def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDA
         del lo, mid, hi
         order = np.argsort(code, kind="stable")  # fastest on a mesh's runs of near keys
         ranked = code[order]
-        same = ranked[1:] == ranked[:-1]  # a face met twice is interior
+        same = ranked[1:] == ranked[:-1]
     else:
         order = np.lexsort((hi, mid, lo))
         same = np.ones(max(len(order) - 1, 0), dtype=bool)
         for column in (lo, mid, hi):
             ranked = column[order]
             same &= ranked[1:] == ranked[:-1]
+    return order, same
+
+
+def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(m, f): the faces met by one tetrahedron only, as tet index m and the index f of
+    the vertex opposite (face f of tet m leaves vertex f out).  Faces are grouped by
+    sorting their vertex triples (``int64_keys``: :func:`_grouped_faces`)."""
+    t = np.asarray(tets, dtype=np.int64)
+    order, same = _grouped_faces(t, int64_keys)  # a face met twice is interior
     n_faces = len(order)
     shared = np.zeros(n_faces, dtype=bool)
     shared[1:] |= same
@@ -61,6 +70,19 @@ def faces_met_once(tets: ArrayLike, int64_keys: bool | None = None) -> tuple[NDA
     once[order] = ~shared
     m, f = np.nonzero(once.reshape(len(t), 4))
     return m, f
+
+
+def shared_faces(
+    tets: ArrayLike, int64_keys: bool | None = None
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """(m_a, f_a, m_b, f_b): the faces met by two tetrahedra (a conforming mesh meets no
+    face three times), as face f_a of tet m_a and face f_b of tet m_b (face f leaves
+    vertex f out), m_a < m_b."""
+    t = np.asarray(tets, dtype=np.int64)
+    order, same = _grouped_faces(t, int64_keys)
+    k = np.flatnonzero(same)
+    a, b = order[k], order[k + 1]  # the stable sort keeps a < b
+    return a // 4, a % 4, b // 4, b % 4
 
 
 #: The faces of a positively oriented tetrahedron, by the corner each leaves out (face f

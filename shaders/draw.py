@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.camera import eye_point, inverse, is_perspective, object_eye
 from . import batches, program
 from .gpu_data import GPUTetraQuad
-from .layout import PARAMS_FLOATS, pack_params, shading_of
+from .layout import PARAMS_FLOATS, normal_of, pack_params, shading_of
 from .settings import DisplaySettings
 from .views import TetView, ViewState
 
@@ -321,7 +321,6 @@ def _draw_item(data: GPUTetraQuad, tv: TetView, MV: NDArray, MVP: NDArray, setti
     target = HitTarget.get(w, h)
     near = crosses_near_plane(data.bounds, MVP)
     shading = shading_of(settings)
-    exact = settings.normal_mode != "BLENDED" or shading == "FIELD"
     tv.sort(inverse(MV)[:3, :3] @ np.array([0.0, 0.0, -1.0]))  # MV is affine
     n_root = tv.cull(object_eye(MV, perspective) if _culls(data, MVP, near, options) else None)
     params = pack_params(MV, MVP, settings, (0.0, 0.0, w, h), False, perspective)
@@ -353,9 +352,11 @@ def _draw_item(data: GPUTetraQuad, tv: TetView, MV: NDArray, MVP: NDArray, setti
         gpu.state.viewport_set(0, 0, w, h)
         gpu.state.depth_test_set("GREATER")
         gpu.state.depth_mask_set(False)
-        shader = options.resolve_shader or program.resolve_shader(shading, exact)
+        shader = options.resolve_shader or program.resolve_shader(shading, normal_of(settings))
         _bind_tet_shader(shader, data, tv.order, MVP, ubo)
         shader.uniform_sampler("ids", target.ids)
+        shader.uniform_sampler("gradient_nodes", data.gradient_nodes)
+        shader.uniform_sampler("tet_edges", data.tet_edges)
         _draw_cover(shader, cover, near)
     step("composite")
     gpu.state.viewport_set(*(int(x) for x in viewport))

@@ -2,8 +2,10 @@
 
 :class:`GPUTetraQuad` uploads a :class:`shaders.prepare.PreparedTetraQuad` once —
 RGBA32F textures ``positions`` (16 bytes per vertex), ``quadrics`` (48 bytes per
-vertex), ``tets`` (16 bytes per drawn tet), ``bernstein`` (80 bytes per drawn tet) and
-``lambda_map`` (48 bytes per drawn tet), laid out as shaders/layout.py says, and the
+vertex), ``tets`` (16 bytes per drawn tet), ``bernstein`` (80 bytes per drawn tet),
+``lambda_map`` (48 bytes per drawn tet), ``tet_edges`` (32 bytes per drawn tet) and
+``gradient_nodes`` (16 bytes per drawn vertex and per drawn edge), laid out as
+shaders/layout.py says, and the
 cover batch of the full-screen passes (a few hundred triangles) — and holds nothing that
 depends on a view: the draw order, the culling of an eye and the near-plane list are
 per view (shaders/views.py), so every viewport, linked duplicate and screenshot draws
@@ -52,6 +54,7 @@ class GPUTetraQuad:
 
         self.prepared = prepared
         self.positions = self.quadrics = self.tets = self.bernstein = self.lambda_map = self.cover = None
+        self.gradient_nodes = self.tet_edges = None
         self._edges = None
         self.nbytes = 0
         if prepared.n_drawn == 0:
@@ -61,9 +64,11 @@ class GPUTetraQuad:
         self.tets, b2 = data_texture(prepared.tet_texels)
         self.bernstein, b3 = data_texture(prepared.bernstein)
         self.lambda_map, b4 = data_texture(prepared.lambda_map)
+        self.gradient_nodes, b5 = data_texture(prepared.gradient_nodes)
+        self.tet_edges, b6 = data_texture(prepared.tet_edges)
         cover_v, cover_f = prepared.cover
         self.cover = cover_batch(cover_v, cover_f)
-        self.nbytes = b0 + b1 + b2 + b3 + b4 + 16 * len(cover_v) + 12 * len(cover_f)
+        self.nbytes = b0 + b1 + b2 + b3 + b4 + b5 + b6 + 16 * len(cover_v) + 12 * len(cover_f)
 
     n_tets = property(lambda self: self.prepared.n_tets)
     n_drawn = property(lambda self: self.prepared.n_drawn if self.positions is not None else 0)
@@ -97,6 +102,7 @@ class GPUTetraQuad:
     def free(self) -> None:
         """Drop the GPU resources (Blender frees them with the Python objects)."""
         self.positions = self.quadrics = self.tets = self.bernstein = self.lambda_map = self.cover = None
+        self.gradient_nodes = self.tet_edges = None
         self._edges = None
         self.nbytes = 0
 

@@ -3,7 +3,8 @@
 Data textures are 2D, :data:`TEXTURE_WIDTH` texels wide (a power of two: the shaders
 find element i at texel (i mod width, i div width) with shifts and masks), holding
 positions, quadrics, tets, Bernstein forms, barycentric maps and draw orders
-(:data:`DATA_SAMPLERS`, shaders/prepare.py); the uniform buffer ``params`` is the std140
+(:data:`DATA_SAMPLERS`, shaders/prepare.py) and, for the resolve pass only, the smooth
+gradient's nodes and the tets' edges (:data:`RESOLVE_SAMPLERS`); the uniform buffer ``params`` is the std140
 struct :data:`PARAMS_STRUCT`, packed by :func:`pack_params`.  Nothing here needs ``gpu``.
 """
 
@@ -15,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.camera import eye_point, inverse, ray_direction_matrix
-from .settings import SHADINGS, DisplaySettings
+from .settings import NORMAL_MODE_NUMBERS, NORMAL_MODES, SHADINGS, DisplaySettings
 
 #: Width of the data textures: a power of two (llvmpipe's largest texture is 16384).
 TEXTURE_WIDTH_LOG2 = 10
@@ -44,8 +45,12 @@ PARAMS_FLOATS = 4 * 16 + 5 * 4
 
 #: Shading ids of params.mode.x (tetra_common.glsl).
 SHADING_IDS = {"PHONG": 0, "NORMAL": 1, "FIELD": 2}
-#: Normal ids of params.mode.y.
-NORMAL_IDS = {"GRADIENT": 0, "BLENDED": 1}
+#: Normal ids of params.mode.y and of the resolve pass's NORMAL_MODE (tetra_frag.glsl):
+#: the numbers the .blend stores.
+NORMAL_IDS = dict(NORMAL_MODE_NUMBERS)
+#: The resolve pass's own samplers, after DATA_SAMPLERS: the root pass's ids, the nodes
+#: of the smooth gradient and each tet's edge nodes (shaders/prepare.py).
+RESOLVE_SAMPLERS = ("ids", "gradient_nodes", "tet_edges")
 
 
 def texture_layout(n: int, width: int = TEXTURE_WIDTH) -> tuple[int, int]:
@@ -59,6 +64,14 @@ def shading_of(settings: DisplaySettings) -> str:
     return settings.shading if settings.shading in SHADINGS else "PHONG"
 
 
+def normal_of(settings: DisplaySettings) -> str:
+    """The normal the resolve pass computes: the exact ∇C for the FIELD shading (|∇C|
+    is what it shows), else the settings' normal mode (the default for an unknown one)."""
+    if shading_of(settings) == "FIELD":
+        return "GRADIENT"
+    return settings.normal_mode if settings.normal_mode in NORMAL_MODES else DisplaySettings.normal_mode
+
+
 def pack_params(
     model_view: NDArray, mvp: NDArray, settings: DisplaySettings, viewport: Sequence[float], to_fb: bool,
     perspective: bool,
@@ -68,7 +81,7 @@ def pack_params(
     normal = np.eye(4)
     normal[:3, :3] = inverse(model_view)[:3, :3].T  # model_view is affine
     mode = np.array(
-        [SHADING_IDS[shading_of(settings)], NORMAL_IDS.get(settings.normal_mode, 0),
+        [SHADING_IDS[shading_of(settings)], NORMAL_IDS[normal_of(settings)],
          max(int(settings.bisection_iterations), 0), max(int(settings.newton_iterations), 0)],
         dtype=np.int32,
     )

@@ -11,8 +11,11 @@ CPU once per upload, as plain numpy arrays (no ``gpu``: testable without a GPU).
 - the texels of the data textures (shaders/layout.py): ``positions`` (x, y, z, 0) per
   vertex, ``quadrics`` (the packed a..j, 0, 0 in three texels) per vertex, ``tets`` (4
   vertex indices as floats, exact below 2²⁴ vertices), ``bernstein`` (the 20 entries of
-  C's Bernstein form, five texels) and ``lambda_map`` (the barycentric map, three
-  texels) per drawn tetrahedron;
+  C's Bernstein form, five texels), ``lambda_map`` (the barycentric map, three
+  texels) and ``tet_edges`` (the indices of its six edge nodes in ``gradient_nodes``
+  as floats, two texels) per drawn tetrahedron, ``gradient_nodes`` (x, y, z, 0) the
+  nodes of the smooth gradient (core.normals.SmoothGradient: the drawn vertices', then
+  the drawn tets' edges');
 - the back-facing culling of the drawn tets (shaders/culling.py), the cover of the
   full-screen passes (core.hull.covering_hull), front-to-back orders and the tets that
   may cross a near plane, and the wireframe's edges.
@@ -28,6 +31,7 @@ from numpy.typing import NDArray
 from ..core.bernstein import bernstein_range, gradient_hull_of, packed_bernstein
 from ..core.errors import TetraQuadError
 from ..core.hull import covering_hull
+from ..core.normals import SmoothGradient
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
 from ..core.tetraquad import TET_EDGES, inverse_edges
@@ -75,6 +79,8 @@ class PreparedTetraQuad:
     tet_texels: NDArray[np.float32] | None = None
     bernstein: NDArray[np.float32] | None = None
     lambda_map: NDArray[np.float32] | None = None
+    gradient_nodes: NDArray[np.float32] | None = None
+    tet_edges: NDArray[np.float32] | None = None
     cover: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
     culling: BackfaceCulling | None = None
     n_drawn: int = field(init=False)
@@ -118,6 +124,22 @@ class PreparedTetraQuad:
         return self.vertices.astype(np.float32), pairs.astype(np.int32)
 
 
+def smooth_gradient_texels(smooth: SmoothGradient) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The ``gradient_nodes`` texels (x, y, z, 0: the vertices' nodes, then the edges')
+    and the ``tet_edges`` texels (two per tet: its six edge nodes' indices in
+    ``gradient_nodes`` as floats, then two zeros) of a smooth gradient (the shaders'
+    ``smooth_gradient``, tetra_frag.glsl)."""
+    n_v, n_e = len(smooth.vertex_values), len(smooth.edge_values)
+    if n_v + n_e >= MAX_VERTICES:
+        raise TetraQuadError(f"too many vertices and edges for the GPU ray caster: {n_v + n_e} (at most {MAX_VERTICES - 1})")
+    nodes = np.zeros((n_v + n_e, 4), dtype=np.float32)
+    nodes[:n_v, :3] = smooth.vertex_values
+    nodes[n_v:, :3] = smooth.edge_values
+    edges = np.zeros((len(smooth.tet_edges), 8), dtype=np.float32)
+    edges[:, :6] = n_v + smooth.tet_edges
+    return nodes, edges.reshape(-1, 4)
+
+
 def prepare(tq, cull: bool = True) -> PreparedTetraQuad:
     """Prepare a TetraQuad for upload (module doc); ``cull=False`` keeps every tet."""
     if tq.n_vertices >= MAX_VERTICES:
@@ -149,6 +171,8 @@ def prepare(tq, cull: bool = True) -> PreparedTetraQuad:
     prepared.tet_texels = local.astype(np.float32)
     prepared.bernstein = packed.reshape(-1, 4).astype(np.float32)
     prepared.lambda_map = lambda_map(vertices, tets, inverse).reshape(-1, 4)
+    prepared.gradient_nodes, prepared.tet_edges = smooth_gradient_texels(
+        SmoothGradient.from_bernstein(local, len(used), packed, inverse, (low <= 0.0)[keep] & (high >= 0.0)[keep]))
     lo, hi = bounds
     prepared.cover = covering_hull(drawn_vertices, COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
     sound = first_entries_positive(vertices, tq.tets, quadrics)

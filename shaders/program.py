@@ -8,7 +8,8 @@ portable to Blender's Vulkan and Metal back ends:
 - uniform buffer ``params`` (struct ``TetraParams``, std140, shaders/layout.py);
 - samplers ``positions``, ``quadrics``, ``tets``, ``order``, ``bernstein``,
   ``lambda_map`` (shaders/layout.DATA_SAMPLERS: RGBA32F / R32F, 2D layout,
-  ``texelFetch``);
+  ``texelFetch``), and in the resolve pass ``ids``, ``gradient_nodes``, ``tet_edges``
+  (shaders/layout.RESOLVE_SAMPLERS);
 - vertex attribute ``corner_id`` = 4 m + corner for the root pass's faces
   (shaders/batches.face_batch), ``pos`` for the covers of the full-screen passes.
 
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .layout import DATA_SAMPLERS, PARAMS_STRUCT, SHADING_IDS, TEXTURE_WIDTH_LOG2
+from .layout import DATA_SAMPLERS, NORMAL_IDS, PARAMS_STRUCT, RESOLVE_SAMPLERS, SHADING_IDS, TEXTURE_WIDTH_LOG2
 
 _HERE = Path(__file__).resolve().parent
 
@@ -129,28 +130,29 @@ def make_root_shader(fragment_source: str, near_faces: bool = False):
     return gpu.shader.create_from_info(info)
 
 
-def resolve_shader(shading: str = "PHONG", exact_normal: bool = True):
+def resolve_shader(shading: str = "PHONG", normal: str = "SMOOTH"):
     """The cached program of the resolve pass (:func:`make_resolve_shader` with the
     product's fragment stage)."""
-    return _cached(("resolve", shading, bool(exact_normal)),
-                   lambda: make_resolve_shader(sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"), shading, exact_normal))
+    return _cached(("resolve", shading, normal),
+                   lambda: make_resolve_shader(sources(*FRAGMENT_LIBRARY, "tetra_frag.glsl"), shading, normal))
 
 
-def make_resolve_shader(fragment_source: str, shading: str = "PHONG", exact_normal: bool = True):
+def make_resolve_shader(fragment_source: str, shading: str = "PHONG", normal: str = "SMOOTH"):
     """The resolve pass, drawn over the object's cover (shaders/batches.py) with
     ``fragment_source``: for each pixel, the tetrahedron id left by the root pass
     (sampler ``ids``), its chord by ray/tet clipping, the root and the shading
-    (``shading`` one of layout.SHADING_IDS; ``exact_normal`` the exact ∇C rather than
-    the blended-quadric normal), written as (rgb, hit depth) to the colour target.
-    Variants are compile-time (a software rasteriser pays for every instruction of a
-    shader, taken branch or not)."""
+    (``shading`` one of layout.SHADING_IDS; ``normal`` one of layout.NORMAL_IDS: the
+    smooth gradient, the exact ∇C or the blended-quadric normal, core/normals.py),
+    written as (rgb, hit depth) to the colour target.  Variants are compile-time (a
+    software rasteriser pays for every instruction of a shader, taken branch or not)."""
     import gpu
 
     info = gpu.types.GPUShaderCreateInfo()
     _declare_data(info)
-    info.sampler(len(DATA_SAMPLERS), "FLOAT_2D", "ids")
+    for slot, name in enumerate(RESOLVE_SAMPLERS, start=len(DATA_SAMPLERS)):
+        info.sampler(slot, "FLOAT_2D", name)
     info.define("SHADING", str(SHADING_IDS[shading]))
-    info.define("EXACT_NORMAL", "1" if exact_normal else "0")
+    info.define("NORMAL_MODE", str(NORMAL_IDS[normal]))
     info.define("CLIP_EPS", repr(float(RESOLVE_CLIP_EPS)))
     info.define("T_EPS", repr(float(RESOLVE_T_EPS)))
     info.define("T_ABS", repr(float(RESOLVE_T_ABS)))

@@ -13,8 +13,15 @@ from typing import Any
 
 #: ``shading``: Phong with a headlight, the normal as colour, |∇C| as a heat map.
 SHADINGS = ("PHONG", "NORMAL", "FIELD")
-#: ``normal_mode``: the exact ∇C, or the thesis's blended-quadric normal 2·Q(p)[0:3,:]·p̂.
-NORMAL_MODES = ("GRADIENT", "BLENDED")
+#: ``normal_mode`` (core/normals.py): ∇C recovered continuously across tet faces, the
+#: exact ∇C (which jumps across them), or the thesis's blended-quadric normal
+#: 2·Q(p)[0:3,:]·p̂.  The sidebar's order; the default first.
+NORMAL_MODES = ("SMOOTH", "GRADIENT", "BLENDED")
+#: The core.normals mode of each ``normal_mode``.
+CORE_NORMAL_MODES = {"SMOOTH": "smooth", "GRADIENT": "exact", "BLENDED": "blended"}
+#: The number a .blend stores for each ``normal_mode`` (an enum is saved as its number:
+#: files saved before SMOOTH existed hold 0 or 1 and keep their mode).
+NORMAL_MODE_NUMBERS = {"GRADIENT": 0, "BLENDED": 1, "SMOOTH": 2}
 
 
 @dataclass
@@ -23,7 +30,7 @@ class DisplaySettings:
 
     color: tuple[float, float, float, float] = (0.8, 0.76, 0.7, 1.0)
     shading: str = "PHONG"
-    normal_mode: str = "GRADIENT"
+    normal_mode: str = "SMOOTH"
     show_wireframe: bool = False
     wire_color: tuple[float, float, float, float] = (0.1, 0.1, 0.1, 0.6)
     newton_iterations: int = 4

@@ -1,8 +1,11 @@
 /* Fragment stage of the resolve pass (shaders/draw.py), drawn over the object's cover:
  * the surface at this pixel, in the tetrahedron the root pass kept for it.
  *
- * Receives: sampler `ids` (the root pass's upload id per pixel, -1 for none), the data
- * textures of tetra_common.glsl and tetra_bernstein.glsl, `params` and `mvp`.
+ * Receives: sampler `ids` (the root pass's upload id per pixel, -1 for none), samplers
+ * `gradient_nodes` (RGBA32F: x, y, z, 0 per node of the smooth gradient) and
+ * `tet_edges` (RGBA32F, two texels per tet: the indices of its six edge nodes as
+ * floats, then two zeros; shaders/prepare.py), the data textures of tetra_common.glsl
+ * and tetra_bernstein.glsl, `params` and `mvp`.
  * The chord is the pixel's ray from the near plane (params.inv_mvp, params.ray_dir)
  * clipped against the tetrahedron's barycentric coordinates (at λ >= -CLIP_EPS, so
  * rounding cannot lose a pixel at the tet's rim) and widened at both ends by more than
@@ -11,12 +14,40 @@
  * Bernstein form (tetra_bernstein.glsl).  The root nearest the viewer (the largest t in
  * [0, 1]; t = 1 is the entry) is bracketed on the monotone pieces of F, bisected
  * (params.mode.z steps) and refined by Newton (params.mode.w), tetra_roots.glsl.
- * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD), EXACT_NORMAL (the
- * exact ∇C = Σ_i (∂C/∂λ_i) ∇λ_i, or the blended-quadric normal 2 Q(p)[0:3,:] p̂ of the
- * TetraQuads thesis).
+ * Compile-time variants (defines): SHADING (PHONG / NORMAL / FIELD), NORMAL_MODE (the
+ * normal, core/normals.py: NORMAL_SMOOTH the smooth gradient, continuous across tet
+ * faces, from `gradient_nodes` and `tet_edges`; NORMAL_GRADIENT the exact
+ * ∇C = Σ_i (∂C/∂λ_i) ∇λ_i; NORMAL_BLENDED the blended-quadric normal 2 Q(p)[0:3,:] p̂
+ * of the TetraQuads thesis).
  * Emits: frag_color = (shaded rgb, window depth of the hit) for the composite; (0, 0, 0,
  * 1) where the chord has no root ("no hit": the composite then needs no cleared target).
  */
+
+#define NORMAL_GRADIENT 0
+#define NORMAL_BLENDED 1
+#define NORMAL_SMOOTH 2
+
+vec3 gradient_node(int i)
+{
+  return texelFetch(gradient_nodes, texel_of(i), 0).xyz;
+}
+
+/* The smooth gradient (CPU twin: core/normals.SmoothGradient.at) at barycentric
+ * coordinates l of tet `id`: the quadratic Lagrange interpolation of its ten nodes,
+ * Σ_k l_k (2 l_k - 1) G_k over the corners (node = vertex index) plus
+ * Σ_{a<b} 4 l_a l_b G_ab over the edges 01 02 03 12 13 23 (nodes from `tet_edges`). */
+vec3 smooth_gradient(int id, vec4 l)
+{
+  ivec4 vid = fetch_tet(id);
+  ivec4 e0 = ivec4(texelFetch(tet_edges, texel_of(2 * id), 0) + 0.5);
+  ivec2 e1 = ivec2(texelFetch(tet_edges, texel_of(2 * id + 1), 0).xy + 0.5);
+  vec4 c = l * (2.0 * l - 1.0);
+  vec3 g = c.x * gradient_node(vid.x) + c.y * gradient_node(vid.y) + c.z * gradient_node(vid.z) +
+           c.w * gradient_node(vid.w);
+  vec3 e = l.x * l.y * gradient_node(e0.x) + l.x * l.z * gradient_node(e0.y) + l.x * l.w * gradient_node(e0.z) +
+           l.y * l.z * gradient_node(e0.w) + l.y * l.w * gradient_node(e1.x) + l.z * l.w * gradient_node(e1.y);
+  return g + 4.0 * e;
+}
 
 /* The packed quadrics (tetra_common.glsl fetch_quadric) of vertices `vid`. */
 void fetch_tet_quadrics(ivec4 vid, out vec4 K0[4], out vec4 K1[4], out vec2 K2[4])
@@ -48,8 +79,8 @@ vec3 heat(float x)
                1.0);
 }
 
-/* Colour of the hit p with normal ∇C (or the blended-quadric normal), by the shading
- * mode, with a headlight. */
+/* Colour of the hit p with normal `grad` (of NORMAL_MODE), by the shading mode, with a
+ * headlight. */
 vec4 shade(vec3 p, vec3 grad)
 {
   vec4 ph = vec4(p, 1.0);
@@ -176,10 +207,12 @@ void main()
     NO_HIT;
   }
   /* exact: ∇C = Σ_i (∂C/∂λ_i) ∇λ_i, ∇λ_1..3 = the rows of Einv, ∇λ_0 = -their sum;
-   * blended: 2 Q(p)[0:3,:] p̂ with Q(p) = Σ_i λ_i Q_i */
-#if EXACT_NORMAL
+   * smooth: smooth_gradient; blended: 2 Q(p)[0:3,:] p̂ with Q(p) = Σ_i λ_i Q_i */
+#if NORMAL_MODE == NORMAL_GRADIENT
   vec4 dC = bernstein_dlambda(S0, S1, S2, S3, S4, l_hit);
   vec3 grad = (dC.yzw - dC.x) * Einv;
+#elif NORMAL_MODE == NORMAL_SMOOTH
+  vec3 grad = smooth_gradient(m, l_hit);
 #else
   vec4 K0[4], K1[4];
   vec2 K2[4];

@@ -51,7 +51,14 @@ def test_display_properties():
     assert 0.6 < min(r, g, b) and max(r, g, b) < 0.95 and r >= b and a == 1.0  # warm light grey
     assert group.properties["wire_color"].array_length == 4
     assert {i.identifier for i in group.properties["shading"].enum_items} == {"PHONG", "NORMAL", "FIELD"}
-    assert {i.identifier for i in group.properties["normal_mode"].enum_items} == {"GRADIENT", "BLENDED"}
+    assert {i.identifier for i in group.properties["normal_mode"].enum_items} == {"SMOOTH", "GRADIENT", "BLENDED"}
+    assert group.properties["normal_mode"].default == "SMOOTH"  # continuous across tet faces
+    # the numbers a .blend stores: files saved before SMOOTH existed hold 0 or 1
+    assert {i.identifier: i.value for i in group.properties["normal_mode"].enum_items} == {
+        "GRADIENT": 0, "BLENDED": 1, "SMOOTH": 2}
+    tips = {i.identifier: i.description for i in group.properties["normal_mode"].enum_items}
+    assert "continuous across tet faces" in tips["SMOOTH"] and "seams" in tips["GRADIENT"]
+    assert "smooth across" not in tips["GRADIENT"].lower()
     newton = group.properties["newton_iterations"]
     assert (newton.default, newton.hard_min, newton.hard_max) == (4, 0, 16)
     bisect = group.properties["bisection_iterations"]
@@ -74,6 +81,26 @@ def test_display_properties_are_the_draws_settings():
         assert value == pytest.approx(expected) if isinstance(expected, tuple) else value == expected, name
     assert tuple(i.identifier for i in group.properties["shading"].enum_items) == SHADINGS
     assert tuple(i.identifier for i in group.properties["normal_mode"].enum_items) == NORMAL_MODES
+
+
+def test_normal_mode_of_saved_files_is_kept(tmp_path):
+    """A .blend stores an enum as its number: a file that stored GRADIENT (0) or BLENDED
+    (1) keeps it after a save and a reopen, and reads the same as the draw's settings; an
+    object that never set the mode gets the default, the smooth gradient."""
+    from tetraquads.shaders.settings import DisplaySettings
+
+    objs = {mode: sphere_object(f"Ball_{mode}") for mode in ("GRADIENT", "BLENDED", "UNSET")}
+    objs["GRADIENT"].tetraquad_display.normal_mode = "GRADIENT"
+    objs["BLENDED"].tetraquad_display["normal_mode"] = 1  # the raw number an older file holds
+    path = tmp_path / "modes.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    read = {mode: bpy.data.objects[f"Ball_{mode}"] for mode in objs}
+    assert read["GRADIENT"].tetraquad_display.normal_mode == "GRADIENT"
+    assert read["BLENDED"].tetraquad_display.normal_mode == "BLENDED"
+    assert read["UNSET"].tetraquad_display.normal_mode == "SMOOTH"
+    assert [DisplaySettings.from_object(read[m]).normal_mode for m in objs] == ["GRADIENT", "BLENDED", "SMOOTH"]
 
 
 def test_display_values_clamp_and_redraw_callback_runs():

@@ -14,6 +14,7 @@ from tetraquads.core.raycast import raycast
 from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid
 from tetraquads.shaders import offscreen
 from tetraquads.shaders.draw import DrawOptions
+from tetraquads.shaders.settings import CORE_NORMAL_MODES, NORMAL_MODES
 from tetraquads.shaders.views import TetView, ViewState
 
 pytestmark = pytest.mark.gpu
@@ -217,30 +218,63 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
     assert_matches(depth, ref.hit, ref.depth, "reconstruction")
 
 
-@pytest.mark.parametrize("mode", ["GRADIENT", "BLENDED"])
+def eye_normals(n_world, points, V):
+    """World normals as the NORMAL shading shows them: in eye space, facing the viewer."""
+    n_eye = n_world @ V[:3, :3].T
+    p_eye = points @ V[:3, :3].T + V[:3, 3]
+    return n_eye * np.where((n_eye * -p_eye).sum(-1) < 0, -1.0, 1.0)[..., None]
+
+
+def gpu_normals(rgba, depth):
+    """The NORMAL shading's image back to unit normals (NaN where no hit)."""
+    n = rgba[..., :3].astype(np.float64) * 2 - 1
+    return np.where((depth < 1)[..., None], n / np.linalg.norm(n, axis=-1, keepdims=True), np.nan)
+
+
+@pytest.mark.parametrize("mode", NORMAL_MODES)
 def test_normals_match_reference(draw_module, general_tq, mode):
     V, P = CAMERAS["front"]()
     s = draw_module.DisplaySettings(shading="NORMAL", normal_mode=mode)
     rgba, depth = offscreen.render_tetraquad(general_tq, V, P, SIZE, SIZE, settings=s)
     ref = raycast(general_tq, V, P, SIZE, SIZE)
-    n_ref = ref.normal_exact if mode == "GRADIENT" else ref.normal_blended
     both = (depth < 1) & ref.hit
-    n_eye = n_ref[both] @ V[:3, :3].T
-    p_eye = ref.points[both] @ V[:3, :3].T + V[:3, 3]
-    n_eye *= np.where((n_eye * -p_eye).sum(1) < 0, -1.0, 1.0)[:, None]  # facing the viewer
-    n_gpu = rgba[both, :3].astype(np.float64) * 2 - 1
-    cos = (n_gpu * n_eye).sum(1) / np.linalg.norm(n_gpu, axis=1)
+    n_eye = eye_normals(ref.normal(CORE_NORMAL_MODES[mode])[both], ref.points[both], V)
+    cos = (gpu_normals(rgba, depth)[both] * n_eye).sum(1)
     assert np.median(cos) > 0.99999
     assert np.percentile(cos, 5) > 0.999
 
 
-def test_exact_and_blended_normals_differ(draw_module, general_tq):
+def test_smooth_normal_image_has_no_seams(draw_module, general_tq):
+    """The GPU's normal images against the CPU reference's tets: the second differences
+    of the normal across tet boundaries (core.normals.image_seams) are those of the CPU
+    reference, and the smooth gradient's are far below the exact gradient's, whose
+    jumps across tet faces they show."""
+    from tetraquads.core.normals import image_seams
+
     V, P = CAMERAS["front"]()
-    a, _ = offscreen.render_tetraquad(general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL"))
-    b, _ = offscreen.render_tetraquad(
-        general_tq, V, P, 48, 48, settings=draw_module.DisplaySettings(shading="NORMAL", normal_mode="BLENDED")
-    )
-    assert np.abs(a - b).max() > 1e-3
+    size = 120
+    ref = raycast(general_tq, V, P, size, size)
+    across = {}
+    for mode in ("SMOOTH", "GRADIENT"):
+        s = draw_module.DisplaySettings(shading="NORMAL", normal_mode=mode)
+        rgba, depth = offscreen.render_tetraquad(general_tq, V, P, size, size, settings=s)
+        tet = np.where((depth < 1) & ref.hit, ref.tet, -1)
+        gpu_across, gpu_within = image_seams(gpu_normals(rgba, depth), tet, ref.points)
+        cpu_across, _ = image_seams(eye_normals(ref.normal(CORE_NORMAL_MODES[mode]), ref.points, V), tet, ref.points)
+        assert len(gpu_across) > 500 and len(gpu_within) > 500
+        assert np.median(gpu_across) == pytest.approx(np.median(cpu_across), rel=0.02, abs=1e-3)
+        across[mode] = float(np.median(gpu_across))
+    assert across["SMOOTH"] < 0.25 * across["GRADIENT"], across
+
+
+def test_normal_modes_differ(draw_module, general_tq):
+    V, P = CAMERAS["front"]()
+    images = [offscreen.render_tetraquad(general_tq, V, P, 48, 48,
+                                         settings=draw_module.DisplaySettings(shading="NORMAL", normal_mode=mode))[0]
+              for mode in NORMAL_MODES]
+    for i in range(len(images)):
+        for j in range(i):
+            assert np.abs(images[i] - images[j]).max() > 1e-3, (NORMAL_MODES[i], NORMAL_MODES[j])
 
 
 def test_phong_is_brighter_facing_the_light(draw_module):
@@ -386,13 +420,15 @@ def test_upload_bytes_per_tet(gpu_ready):
     tq = constant_tetraquad(q.sphere((0, 0, 0), 0.6), n=8)
     full = upload(tq, cull=False)
     culled = upload(tq)
-    # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map
-    # in the upload + 4 B of draw order in each view that draws it, per vertex 64 B
-    # (position + quadric), padded to the texture rows
-    assert full.nbytes + TetView(full).nbytes >= 148 * tq.n_tets + 64 * tq.n_vertices
+    # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map +
+    # 32 B of edge-node indices in the upload + 4 B of draw order in each view that
+    # draws it, per vertex 80 B (position + quadric + smooth-gradient node), per drawn
+    # edge 16 B (smooth-gradient node), padded to the texture rows
+    n_edges = len(full.prepared.gradient_nodes) - full.n_vertices
+    assert full.nbytes + TetView(full).nbytes >= 180 * tq.n_tets + 80 * tq.n_vertices + 16 * n_edges
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
-    assert culled.nbytes + TetView(culled).nbytes >= 148 * culled.n_drawn + 64 * culled.n_vertices
-    assert culled.bytes_per_tet <= 64
+    assert culled.nbytes + TetView(culled).nbytes >= 180 * culled.n_drawn + 80 * culled.n_vertices
+    assert culled.bytes_per_tet <= 72
     culled.free()
     assert culled.nbytes == 0
 
