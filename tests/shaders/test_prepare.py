@@ -58,3 +58,32 @@ def test_nothing_to_draw():
     p = prepare(neg)
     assert p.n_drawn == 0 and p.positions is None and p.culling is None
     assert prepare(neg, cull=False).n_drawn == neg.n_tets
+
+
+def test_smooth_gradient_texels_are_the_cpu_twins(rng):
+    """The gradient_nodes and tet_edges texels, read as the resolve pass reads them
+    (tetra_frag.glsl smooth_gradient), give core.normals.SmoothGradient of the whole
+    TetraQuad on every drawn tet, culled or not, far from the origin or not."""
+    from tetraquads.core.normals import SmoothGradient
+    from tetraquads.core.tetraquad import TET_EDGES, tet_grid
+
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 5, jitter=0.2, seed=3)
+    v = v + [30.0, -20.0, 5.0]
+    base = q.pack(q.ellipsoid((30.05, -20.0, 4.95), (0.75, 0.6, 0.65)))
+    k = base + 0.02 * rng.normal(0, 1, (len(v), 10))
+    tq = TetraQuad(v, t, q.unpack(k))
+    reference = SmoothGradient.of(tq)
+    for cull in (True, False):
+        p = prepare(tq, cull=cull)
+        nodes = p.gradient_nodes[:, :3].astype(np.float64)
+        edges = (p.tet_edges.reshape(p.n_drawn, 8)[:, :6] + 0.5).astype(np.int64)
+        assert len(p.gradient_nodes) == edges.max() + 1 and edges.min() == p.n_vertices  # vertices, then edges
+        lam = rng.dirichlet(np.ones(4), p.n_drawn)
+        basis = np.concatenate([lam * (2 * lam - 1), 4 * lam[:, TET_EDGES[:, 0]] * lam[:, TET_EDGES[:, 1]]], axis=1)
+        ten = np.concatenate([nodes[p.tets], nodes[edges]], axis=1)
+        gpu_side = np.einsum("pn,pnd->pd", basis, ten)
+        expected = reference.at(lam, p.uploaded_ids)
+        holds = may_contain_surface(tq.vertices, tq.tets, tq.quadrics)[p.uploaded_ids]
+        assert holds.sum() > 100
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(gpu_side[holds], expected[holds], atol=1e-5 * scale)
