@@ -194,7 +194,11 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),
                    metadata)
     check_precision(tq, fitted.vertices, fitted.quadrics, norm)
-    warnings.extend(check_zero_set(tq, surface, norm.scale))
+    # judged in the normalised frame, where the fitted values are exact (in the input's
+    # coordinates far from the origin, rounding flips the signs of values near zero)
+    unit_quadrics = np.asarray(fitted.quadrics, dtype=np.float64)
+    unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
+    warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
     tq.metadata["warnings"] = list(warnings)
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
@@ -280,11 +284,12 @@ def check_precision(tq: TetraQuad, vertices: NDArray, quadrics: NDArray, norm) -
         )
 
 
-def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list[str]:
+def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagonal: float | None = None) -> list[str]:
     """Refuse a TetraQuad without a zero set; warn (returned lines) when the zero set's
     area or openness contradicts the input's.  Measured on the zero set of the tets
     whose corner values change sign (marching tetrahedra without subdivision: cheap,
-    and within a few per cent of the area)."""
+    and within a few per cent of the area); ``scale`` turns ``tq``'s lengths into
+    diagonals of the input, ``diagonal`` is the input's (for the message)."""
     from .extract import extract_zero_set
     from .sampling import face_areas_normals
 
@@ -295,10 +300,11 @@ def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list
         verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
     if len(faces) == 0:
         lo, hi = tq.bounds()
+        diagonal = float(np.linalg.norm(hi - lo)) if diagonal is None else float(diagonal)
         raise BuildError(
             "the fitted field has no zero set (C = 0 nowhere in the band): the surface's parts are smaller than the "
             f"tetrahedra (resolution {tq.metadata.get('build_params', {}).get('resolution', '?')} of the diagonal "
-            f"{float(np.linalg.norm(hi - lo)):.3g}); lower the resolution value or build the parts separately"
+            f"{diagonal:.3g}); lower the resolution value or build the parts separately"
         )
     warnings = []
     if surface is not None and surface.area > 0:
