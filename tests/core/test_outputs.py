@@ -13,6 +13,7 @@ import signal
 import struct
 import subprocess
 import sys
+import time
 import zlib
 
 import numpy as np
@@ -132,6 +133,11 @@ def test_signals_held_are_delivered_after_the_block():
             os.kill(os.getpid(), signal.SIGTERM)
             np.zeros(10).sum()  # Python code runs; the handler must not
             assert got == []
+        # a process-directed signal may have gone to another thread, whose C-level
+        # handler runs asynchronously: wait for it (it must arrive, and only once)
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert got == ["term"]
     finally:
         signal.signal(signal.SIGTERM, previous)
