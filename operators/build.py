@@ -229,14 +229,20 @@ def replace_tetraquad(obj: bpy.types.Object, tq: Any, meta: dict[str, Any]) -> N
 
 
 def set_progress(context: bpy.types.Context, fraction: float, text: str) -> None:
+    """Show the build's progress in the sidebar and the status bar.  Only a change is
+    shown, and only the regions showing it are redrawn: a viewport redrawn on every
+    timer tick (a full frame on a software rasteriser) took the CPU the build needs."""
+    fraction = float(min(max(fraction, 0.0), 1.0))
     wm = context.window_manager
     if hasattr(wm, "tetraquad_progress"):
-        wm.tetraquad_progress = float(min(max(fraction, 0.0), 1.0))
+        if abs(wm.tetraquad_progress - fraction) < 1e-6 and wm.tetraquad_progress_text == text:
+            return
+        wm.tetraquad_progress = fraction
         wm.tetraquad_progress_text = text
     workspace = getattr(context, "workspace", None)
     if workspace is not None and not bpy.app.background:
         workspace.status_text_set(f"TetraQuads: {text} ({fraction * 100:.0f} %) - Esc to cancel")
-    _redraw(context)
+    _redraw_progress(context)
 
 
 def clear_progress(context: bpy.types.Context) -> None:
@@ -247,16 +253,19 @@ def clear_progress(context: bpy.types.Context) -> None:
     workspace = getattr(context, "workspace", None)
     if workspace is not None and not bpy.app.background:
         workspace.status_text_set(None)
-    _redraw(context)
+    _redraw_progress(context)
 
 
-def _redraw(context: bpy.types.Context) -> None:
+def _redraw_progress(context: bpy.types.Context) -> None:
+    """Tag the sidebars of the 3D views (where the panel's progress bar is)."""
     screen = getattr(context, "screen", None)
     if screen is None:
         return
     for area in screen.areas:
-        if area.type in {"VIEW_3D", "PROPERTIES"}:
-            area.tag_redraw()
+        if area.type == "VIEW_3D":
+            for region in area.regions:
+                if region.type == "UI":
+                    region.tag_redraw()
 
 
 def build_running(context: bpy.types.Context) -> bool:

@@ -70,7 +70,7 @@ def window_cell(folder: Path) -> str | None:
     agreement = ", ".join(f"{k} {v['agreement']:.3f}" for k, v in shots.items()) or "no screenshot judged"
     driver = report.get("driver", {})
     gui = [b["seconds"] for b in driver.get("builds", [])]
-    batch = [b["seconds"] for b in report.get("batch_builds", []) if b.get("exit") == 0]
+    batch = [b["seconds"] for b in driver.get("batch_builds", []) if b.get("exit") == 0]
     times = ""
     if gui and batch:
         times = f"; panel Build {sorted(gui)[len(gui) // 2]:.1f} s vs batch {sorted(batch)[len(batch) // 2]:.1f} s (medians)"

@@ -44,6 +44,7 @@ def arguments() -> argparse.Namespace:
     ap.add_argument("--npz", required=True, type=Path)
     ap.add_argument("--builds", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=240.0, help="seconds one build may take")
+    ap.add_argument("--batch", type=Path, help="JSON: cmd (with {out}) and env of the batch.py build to time")
     return ap.parse_args(argv)
 
 
@@ -55,6 +56,7 @@ RESULT: dict = {
     "steps": [],
     "shots": {},
     "builds": [],
+    "batch_builds": [],
     "errors": [],
 }
 DRAWS: list[float] = []  # perf_counter of every draw of the 3D view's main region
@@ -355,6 +357,21 @@ def build_once(source, forced_redraws: bool, button):
     return done
 
 
+def batch_build(k: int) -> None:
+    """The same build from the command line (``blender -b -P batch.py -- build``), timed
+    while this window waits (it draws nothing meanwhile)."""
+    spec = json.loads(ARGS.batch.read_text())
+    out = ARGS.out / f"batch-{k}.npz"
+    cmd = [c.replace("{out}", str(out)) for c in spec["cmd"]]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=spec["env"], capture_output=True, text=True, timeout=ARGS.timeout)
+    seconds = time.perf_counter() - t0
+    (ARGS.out / f"batch-build-{k}.log").write_text(proc.stdout + proc.stderr)
+    line = [ln for ln in proc.stdout.splitlines() if " built " in ln]
+    RESULT["batch_builds"].append({"exit": proc.returncode, "seconds": seconds, "line": line[-1] if line else ""})
+    note(f"batch build: exit {proc.returncode}, {seconds:.2f} s")
+
+
 def steps():
     note(f"Blender {bpy.app.version_string}, Python {RESULT['python']}")
     yield from wait_draws(2, limit=300.0)  # first paint compiles the shaders (llvmpipe)
@@ -387,6 +404,9 @@ def steps():
     yield from wait_build(result_name, t0, False)
     result = None
     for k in range(ARGS.builds):
+        if ARGS.batch:
+            batch_build(k)
+            yield 0.5
         for forced in (False, True):
             result = yield from build_once(sphere, forced, button)
     # the built surface, against the CPU reference

@@ -8,8 +8,9 @@ scripts/window_test.sh inside a Debian root).
    line, the package on disk), not only the exit status.
 2. Saves preferences without the splash screen and without viewport anti-aliasing.
 3. The command line inside this Blender: ``blender -b -P batch.py -- demo`` (GPU work)
-   must exit 0, ``-- info`` on a missing file must exit 2, and ``-- build`` of a UV
-   sphere is timed (the baseline of the panel's build).
+   must exit 0, ``-- info`` on a missing file must exit 2; ``-- build`` of a UV sphere
+   (the baseline of the panel's build) is handed to the driver, which times it between
+   its own builds.
 4. Starts Xvfb, runs Blender with tests/gui/window_driver.py in a real window (exit
    status 0 required), ends Xvfb on every way out.
 5. Writes DIR/window-run.json: the checks, the driver's results, the batch timings.
@@ -46,7 +47,7 @@ def arguments() -> argparse.Namespace:
 
 ARGS = arguments()
 ARGS.out.mkdir(parents=True, exist_ok=True)
-REPORT: dict = {"checks": {}, "batch_builds": []}
+REPORT: dict = {"checks": {}}
 PROCS: list[subprocess.Popen] = []
 
 
@@ -135,15 +136,14 @@ def main() -> int:
             f"bpy.ops.wm.obj_export(filepath={str(sphere)!r}, export_selected_objects=True, forward_axis='Y', up_axis='Z', "
             "export_materials=False, export_uv=False)")
     code, text, _ = run([blender, "-b", "--factory-startup", "--python-expr", make], batch_env, 300, "sphere")
-    if check("uv sphere exported", code == 0 and sphere.is_file(), f"exit {code}"):
-        for k in range(ARGS.builds):
-            out = work / f"sphere{k}.npz"
-            code, text, seconds = run([blender, "-b", "--python-use-system-env", "-P", batch, "--", "build", str(sphere), "--tetraquad", str(out)],
-                                      batch_env, 900, f"batch-build-{k}")
-            built = [ln for ln in text.splitlines() if ln.startswith("built ") or " built " in ln]
-            REPORT["batch_builds"].append({"exit": code, "seconds": seconds, "line": built[-1] if built else ""})
-            log(f"batch build {k}: exit {code}, {seconds:.2f} s")
-        check("batch builds", all(b["exit"] == 0 for b in REPORT["batch_builds"]), "")
+    check("uv sphere exported", code == 0 and sphere.is_file(), f"exit {code}")
+    # the baseline of the panel's build, run by the window driver between its builds so
+    # both see the same machine load
+    batch_spec = ARGS.out / "batch-build.json"
+    batch_spec.write_text(json.dumps({
+        "cmd": [blender, "-b", "--python-use-system-env", "-P", batch, "--", "build", str(sphere), "--tetraquad", "{out}"],
+        "env": batch_env,
+    }))
 
     # 4. the real window
     display = ARGS.display
@@ -159,7 +159,7 @@ def main() -> int:
         return finish(1)
     gui_env = blender_env(user, DISPLAY=display)
     cmd = [blender, "--python", str(HERE / "window_driver.py"), "--", "--out", str(ARGS.out),
-           "--npz", str(ARGS.npz), "--builds", str(ARGS.builds)]
+           "--npz", str(ARGS.npz), "--builds", str(ARGS.builds), "--batch", str(batch_spec)]
     t0 = time.perf_counter()
     with open(ARGS.out / "blender-window.log", "w") as fh:
         gui = subprocess.Popen(cmd, env=gui_env, stdout=fh, stderr=subprocess.STDOUT)
@@ -177,6 +177,7 @@ def main() -> int:
         d = REPORT["driver"]
         check("window steps", bool(d.get("ok")), "; ".join(d.get("errors", [])))
         check("extension enabled in the window", bool(d.get("addon_enabled")), str(d.get("addon_file")))
+        check("batch builds", bool(d.get("batch_builds")) and all(b["exit"] == 0 for b in d["batch_builds"]), "")
     else:
         check("window steps", False, "no driver.json")
     shutil.rmtree(work, ignore_errors=True)
