@@ -1,4 +1,4 @@
-"""Least-squares quadrics for a band tetrahedral mesh (brief §5, the seed's chapter 4).
+"""Least-squares quadrics for a band tetrahedral mesh (the fit of the TetraQuads thesis).
 
 The field of a TetraQuad, ``C(p) = Σ_k λ_k(p) p̂ Q_k p̂ᵀ``, is linear in all quadric
 coefficients, so fitting it to oriented surface samples (p_s, n_s) is linear least
@@ -35,8 +35,8 @@ are split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Any, Callable
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,75 +45,12 @@ from scipy.spatial import cKDTree
 
 from . import quadric as _q
 from .errors import BuildError
-from .tetraquad import TetraQuad, orient_tets
+from .params import FitParams
+from .sampling import Samples
+from .tetrahedralize import refine_tets
+from .tetraquad import TET_EDGES, TetraQuad
 
 Progress = Callable[[str, float], None]
-
-#: The 6 edges of a tetrahedron as pairs of local corner indices.
-TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
-
-
-@dataclass
-class FitParams:
-    """Weights and switches of the quadric fit (all weights are dimensionless).
-
-    method:             'local' (per-vertex fits) or 'global' (sparse fit of the blended field).
-    value_weight:       weight of the rows C(p_s)/h = 0.
-    gradient_weight:    weight of the rows ∇C(p_s) = n_s.
-    gradient_fraction:  share of the samples that get gradient rows in the global fit (every
-                        k-th sample, weighted up by k; fewer rows, faster products).
-    smoothness_weight:  weight of the per-edge rows making neighbouring quadrics agree
-                        (value, gradient, Hessian at the edge midpoint); global fit only.
-    distance_weight:    weight of the rows C(v_i) = signed distance to the nearest tangent
-                        planes, for vertices ≥ ``far_distance`` edge lengths from the data
-                        (ramped quadratically below that); 0 turns them off.
-    far_distance:       distance (in local edge lengths) from which a vertex counts as far.
-    ridge:              weight pulling each quadric towards its tangent-plane prior; keeps
-                        vertices with few samples determined.
-    distance_neighbours: nearest samples averaged for the distance estimate.
-    refinement_steps:   rounds of adaptive refinement (0 = none).
-    refine_fraction:    at most this share of the tets (the worst) is split per round.
-    refine_threshold:   tets whose residual (rms |C|/h + rms normal error) is below this are
-                        never split.
-    max_iterations:     conjugate-gradient iterations of the global fit.
-    tolerance:          relative residual at which conjugate gradients stop.
-    max_tets:           refinement stops before the mesh would exceed this many tets.
-    """
-
-    method: str = "global"
-    value_weight: float = 1.0
-    gradient_weight: float = 0.003
-    gradient_fraction: float = 1.0
-    smoothness_weight: float = 0.0
-    distance_weight: float = 0.1
-    far_distance: float = 1.5
-    ridge: float = 1e-3
-    distance_neighbours: int = 4
-    refinement_steps: int = 0
-    refine_fraction: float = 0.1
-    refine_threshold: float = 0.02
-    max_iterations: int = 60
-    tolerance: float = 1e-6
-    max_tets: int = 2_000_000
-
-    def validate(self) -> None:
-        if self.method not in ("local", "global"):
-            raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
-        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise BuildError(f"{name} must be a finite number ≥ 0, got {v!r}")
-        if self.value_weight + self.gradient_weight <= 0:
-            raise BuildError("value_weight and gradient_weight cannot both be 0")
-        if not 0 < self.gradient_fraction <= 1:
-            raise BuildError(f"gradient_fraction must be in (0, 1], got {self.gradient_fraction!r}")
-        if not 0 < self.refine_fraction <= 1:
-            raise BuildError(f"refine_fraction must be in (0, 1], got {self.refine_fraction!r}")
-        if self.refinement_steps < 0:
-            raise BuildError(f"refinement_steps must be ≥ 0, got {self.refinement_steps!r}")
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass
@@ -311,19 +248,15 @@ def _plane_prior(
     return c0, dist, r[:, 0]
 
 
-def _check_inputs(vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike):
+def _mesh_and_samples(vertices: ArrayLike, tets: ArrayLike, samples: Samples):
+    """The band as contiguous float64 / int64 arrays (tets positively oriented, as
+    core.tetrahedralize makes them) and the samples' arrays (validated by
+    :meth:`core.sampling.Samples.of`, with normals)."""
+    if samples.normals is None:
+        raise BuildError("the fit needs the samples' normals")
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     t = np.ascontiguousarray(tets, dtype=np.int64)
-    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    n = np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3)
-    if len(p) == 0:
-        raise BuildError("no surface samples to fit")
-    if len(n) != len(p):
-        raise BuildError(f"{len(n)} normals for {len(p)} samples")
-    if not (np.isfinite(p).all() and np.isfinite(n).all()):
-        raise BuildError("samples or normals contain NaN or infinite values")
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    return v, orient_tets(v, t), p, n
+    return v, t, samples.points, samples.normals
 
 
 # ---------------------------------------------------------------------------------------
@@ -395,11 +328,11 @@ def _local_system(
 
 
 def fit_local(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike, params: FitParams | None = None
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples, params: FitParams | None = None
 ) -> NDArray[np.float64]:
     """Quadrics (N,4,4) from independent per-vertex least-squares fits (see module doc)."""
     params = params or FitParams(method="local")
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     h = vertex_scales(v, tet_edges(t), len(v))
     s = _locate(v, t, p, nrm)
     c0, _, _ = _plane_prior(v, h, p, nrm, params.distance_neighbours)
@@ -408,22 +341,6 @@ def fit_local(
 
 # ---------------------------------------------------------------------------------------
 # global fit
-
-
-def _csr_rows(parts: list[tuple[NDArray, NDArray]], n_cols: int) -> sp.csr_matrix:
-    """Stack row groups (data (R,k), columns (R,k)), k entries per row, into one CSR matrix."""
-    total = sum(d.size for d, _ in parts)
-    data = np.empty(total)
-    cols = np.empty(total, dtype=np.int32)
-    counts = []
-    at = 0
-    for d, c in parts:
-        data[at : at + d.size] = d.reshape(-1)
-        cols[at : at + d.size] = c.reshape(-1)
-        at += d.size
-        counts.append(np.full(len(d), d.shape[1], dtype=np.int64))
-    indptr = np.concatenate([[0], np.cumsum(np.concatenate(counts))])
-    return sp.csr_matrix((data, cols, indptr), shape=(len(indptr) - 1, n_cols))
 
 
 def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams):
@@ -444,46 +361,6 @@ def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams):
         vg[:, 1:4, side] = sign * basis_gradient(u)
         hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
     return e, vg, hess
-
-
-def _global_system(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
-                   near: NDArray, params: FitParams):
-    """Weighted rows A (R × 10N) and right-hand side b of the global fit (module doc).
-
-    The fit itself never forms A: :func:`_normal_equations` assembles AᵀA and Aᵀb of these
-    rows directly; this is their explicit definition (and the reference it is tested on)."""
-    n = len(v)
-    P = len(s.points)
-    corners, value, grad = _sample_rows(v, t, h, s)
-    cols4 = (10 * corners[..., None] + np.arange(10)).reshape(P, 40)
-    wv, wg = np.sqrt(params.value_weight), np.sqrt(params.gradient_weight)
-    # gradient rows for every k-th sample only (``gradient_fraction``), weighted up by √k
-    k = max(1, int(round(1.0 / params.gradient_fraction)))
-    if k > 1:
-        grad, gnormals, gcols, gcorners = grad[::k], s.normals[::k], cols4[::k], corners[::k]
-        wg = wg * np.sqrt(k)
-    else:
-        gnormals, gcols, gcorners = s.normals, cols4, corners
-    Pg = len(grad)
-    parts = [((wv * value).reshape(P, 40), cols4),
-             ((wg * grad).reshape(Pg * 3, 40), np.repeat(gcols, 3, axis=0))]
-    rhs = [np.zeros(P), (wg * gnormals).ravel()]
-    # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
-    if params.smoothness_weight > 0:
-        e, vg, hess = _smoothness_rows(v, t, h, params)
-        E = len(e)
-        ecols = 10 * e[:, None, :, None] + np.arange(10)  # (E,1,2,10)
-        parts.append((vg.reshape(E * 4, 20), np.broadcast_to(ecols, (E, 4, 2, 10)).reshape(E * 4, 20)))
-        hcols = 10 * e[:, None, :] + np.arange(6)[None, :, None]  # (E,6,2): coefficient a..f
-        parts.append((hess.reshape(E * 6, 2), hcols.reshape(E * 6, 2)))
-        rhs.append(np.zeros(10 * E))
-    # distance rows at vertices far from the data: C(v_i)/h_i = c_i[j] = d_i / h_i
-    if params.distance_weight > 0:
-        ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
-        wd = np.sqrt(params.distance_weight) * ramp
-        parts.append((wd[:, None], (10 * np.arange(n) + 9)[:, None]))
-        rhs.append(wd * dist / h)
-    return _csr_rows(parts, 10 * n), np.concatenate(rhs)
 
 
 def _vertex_pairs(t: NDArray, tet_ids: NDArray, edges: NDArray, n: int) -> tuple[NDArray, NDArray, NDArray]:
@@ -527,7 +404,7 @@ def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, n_pairs: int,
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
                       near: NDArray, params: FitParams, rows: tuple | None = None
                       ) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
-    """N = AᵀA and r = Aᵀb of the rows of :func:`_global_system`, assembled without A.
+    """N = AᵀA and r = Aᵀb of the fit's weighted rows A (module doc), assembled without A.
 
     Each sample's rows R_s (its value row and, for every k-th sample, its 3 gradient rows,
     on the 40 unknowns of its tet's corners) add the blocks (a, b) of R_sᵀR_s to the pair
@@ -630,12 +507,12 @@ def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: Fi
 
 
 def fit_global(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike,
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples,
     params: FitParams | None = None, progress: Progress | None = None,
 ) -> NDArray[np.float64]:
     """Quadrics (N,4,4) from the sparse least-squares fit of the blended field (module doc)."""
     params = params or FitParams()
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     return _fit_once(v, t, p, nrm, params, "global", progress)[0]
 
 
@@ -719,14 +596,15 @@ def fit_residual(tq: TetraQuad, points: ArrayLike, normals: ArrayLike) -> dict[s
 
 
 def fit(
-    vertices: ArrayLike, tets: ArrayLike, points: ArrayLike, normals: ArrayLike,
-    params: FitParams | None = None, progress: Progress | None = None,
+    vertices: ArrayLike, tets: ArrayLike, samples: Samples,
+    params: FitParams | None = None, progress: Progress | None = None, max_tets: int | None = None,
 ) -> FitResult:
     """Fit quadrics with ``params.method``, then refine the worst tets and refit
-    ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``)."""
+    ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``); the
+    refinement stops before the mesh would exceed ``max_tets`` (the build's budget)."""
     params = params or FitParams()
     params.validate()
-    v, t, p, nrm = _check_inputs(vertices, tets, points, normals)
+    v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     history: list[dict[str, float]] = []
     timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
@@ -750,11 +628,9 @@ def fit(
         marked = np.zeros(len(t), dtype=bool)
         marked[bad] = True
         t0 = time.perf_counter()
-        from .tetrahedralize import refine_tets  # part of the band builder
-
         v2, t2, _parent = refine_tets(v, t, marked)
         timings["refine"] += time.perf_counter() - t0
-        if len(t2) > params.max_tets:
+        if max_tets is not None and len(t2) > max_tets:
             break
-        v, t = np.asarray(v2, dtype=np.float64), orient_tets(v2, t2)
+        v, t = v2, t2  # refine_tets keeps the tets positively oriented
     return FitResult(v, t, Q, history[-1], history, timings)

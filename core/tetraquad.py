@@ -1,4 +1,4 @@
-"""The TetraQuad value: a tetrahedral mesh with one quadric per vertex (brief §1).
+"""The TetraQuad value: a tetrahedral mesh with one quadric per vertex (the TetraQuads thesis).
 
 For a point p in tetrahedron T with barycentric coordinates λ_0..λ_3,
 
@@ -9,7 +9,7 @@ with C < 0 inside.  Its exact gradient is
 
     ∇C(p) = Σ_i λ_i(p) · 2 Q_i[0:3, :] p̂  +  Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i,
 
-where the first sum alone is the seed's "blended-quadric" normal.
+where the first sum alone is the thesis's "blended-quadric" normal.
 """
 
 from __future__ import annotations
@@ -23,8 +23,14 @@ from numpy.typing import ArrayLike, NDArray
 from . import quadric as _q
 from .errors import TetraQuadError
 
+#: The 6 edges of a tetrahedron as pairs of local corner indices.
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: Relative volume below which a tetrahedron counts as degenerate (× diagonal³).
 ZERO_VOLUME_TOLERANCE = 1e-12
+#: Largest coordinate magnitude accepted, of TetraQuads and of the inputs of a build: a
+#: 1e12-sized object 1e12 from the origin with room to spare, while squares and cubes of
+#: lengths (areas, volumes, quadric coefficients) stay far from float64's overflow.
+MAX_COORDINATE = 1e15
 #: Relative asymmetry |Q − Qᵀ| / max|Q| above which a quadric is rejected.
 SYMMETRY_TOLERANCE = 1e-9
 
@@ -39,8 +45,8 @@ def tet_volumes(vertices: NDArray, tets: NDArray) -> NDArray[np.float64]:
 def inverse_edges(vertices: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
     """(M, 3, 3) the inverse of E = [v1 − v0, v2 − v0, v3 − v0] (columns) of each tet:
     its rows are ∇λ_1..3 (λ_1..3 = E⁻¹ (p − v0)).  By the adjugate, rows
-    (e2 × e3, e3 × e1, e1 × e2) / det E, 4–7× faster than numpy's batched LAPACK
-    inverse; raises numpy.linalg.LinAlgError for a flat tet, as that does."""
+    (e2 × e3, e3 × e1, e1 × e2) / det E (vectorised cross products, not numpy's batched
+    LAPACK inverse); raises numpy.linalg.LinAlgError for a flat tet, as that does."""
     P = np.asarray(vertices, dtype=np.float64)[np.asarray(tets)]
     e1, e2, e3 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]
     rows = np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1)
@@ -129,6 +135,11 @@ class TetraQuad:
             raise TetraQuadError(
                 f"vertices contain NaN or infinite values ({int(bad.sum())} vertices, first at index {int(np.argmax(bad))})"
             )
+        top = float(np.abs(v).max())
+        if top > MAX_COORDINATE:
+            raise TetraQuadError(
+                f"vertices reach {top:.3g}; coordinates up to {MAX_COORDINATE:.0e} in magnitude are supported"
+            )
         bad = ~np.isfinite(q).all(axis=(1, 2))
         if bad.any():
             raise TetraQuadError(
@@ -154,7 +165,7 @@ class TetraQuad:
         inv = vol < 0
         if inv.any():
             raise TetraQuadError(
-                f"{int(inv.sum())} tets are inverted (negative volume; first: tet {int(np.argmax(inv))}); use TetraQuad.from_arrays(..., orient=True) to flip them"
+                f"{int(inv.sum())} tets are inverted (negative volume; first: tet {int(np.argmax(inv))}): each tet must list its corners in positive orientation"
             )
 
     # -- basic properties -----------------------------------------------------------
@@ -279,7 +290,7 @@ class TetraQuad:
     def gradient(
         self, points: ArrayLike, tet_ids: ArrayLike | None = None, mode: str = "exact"
     ) -> NDArray[np.float64]:
-        """∇C at points (P,3).  mode='exact' (true gradient) or 'blended' (the seed's
+        """∇C at points (P,3).  mode='exact' (true gradient) or 'blended' (the thesis's
         Σ λ_i ∇(p̂Q_ip̂ᵀ), i.e. 2 Q(p)[0:3,:] p̂).  NaN rows outside the mesh."""
         if mode not in ("exact", "blended"):
             raise ValueError("mode must be 'exact' or 'blended'")

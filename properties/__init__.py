@@ -2,7 +2,7 @@
 screenshot settings, build progress on the window manager, and add-on preferences.
 
 ``register()`` is idempotent; ``unregister()`` removes every class and every pointer
-property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``,
+property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``, ``Object.tetraquad_surface``,
 ``Scene.tetraquad_screenshot``, ``WindowManager.tetraquad_progress`` and
 ``WindowManager.tetraquad_progress_text``).
 """
@@ -10,16 +10,18 @@ property it added (``Object.tetraquad_display``, ``Object.tetraquad_build``,
 import bpy
 from bpy.props import FloatProperty, PointerProperty, StringProperty
 
-from . import build, display, preferences, screenshot
+from ..registration import part
+from . import build, display, preferences, screenshot, surface
 from .build import BUILD_FIELDS
 from .preferences import addon_preferences, apply_build_defaults, build_defaults
 
-CLASSES = display.CLASSES + build.CLASSES + screenshot.CLASSES + preferences.CLASSES
+CLASSES = display.CLASSES + surface.CLASSES + build.CLASSES + screenshot.CLASSES + preferences.CLASSES
 
 #: (owner type, attribute name, property factory)
 POINTERS = (
     (bpy.types.Object, "tetraquad_display", lambda: PointerProperty(type=display.TETRAQUAD_PG_display)),
     (bpy.types.Object, "tetraquad_build", lambda: PointerProperty(type=build.TETRAQUAD_PG_build)),
+    (bpy.types.Object, "tetraquad_surface", lambda: PointerProperty(type=surface.TETRAQUAD_PG_surface)),
     (bpy.types.Scene, "tetraquad_screenshot", lambda: PointerProperty(type=screenshot.TETRAQUAD_PG_screenshot)),
     (
         bpy.types.WindowManager,
@@ -46,31 +48,18 @@ POINTERS = (
     ),
 )
 
-_registered = False
-
-
-def register() -> None:
-    global _registered
-    if _registered:
-        return
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+def _attach() -> None:
     for owner, name, factory in POINTERS:
         setattr(owner, name, factory())
-    _registered = True
 
 
-def unregister() -> None:
-    global _registered
-    if not _registered:
-        return
+def _detach() -> None:
     for owner, name, _factory in reversed(POINTERS):
         if hasattr(owner, name):
             delattr(owner, name)
-    for cls in reversed(CLASSES):
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)
-    _registered = False
+
+
+register, unregister = part(CLASSES, _attach, _detach)
 
 
 __all__ = [

@@ -1,30 +1,29 @@
-"""Load the repository root as the package ``tetraquads``, whatever the checkout folder
-is called, so tests import it exactly as Blender does (``bl_ext.<repo>.tetraquads``
-uses the same relative imports)."""
+"""The package under test is ``tetraquads``, imported by name exactly as Blender imports
+an extension (``bl_ext.<repo>.tetraquads`` uses the same relative imports);
+``scripts/setup.sh`` makes this checkout importable under that name.  Helpers only the
+tests use live beside this file (mesh_checks.py, fit_reference.py)."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
+#: the tests' own helper modules (mesh_checks, fit_reference) import by name
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+try:
+    import tetraquads
+except ModuleNotFoundError:  # pragma: no cover - depends on the environment
+    raise pytest.UsageError("the package 'tetraquads' is not importable: run bash scripts/setup.sh") from None
+if Path(tetraquads.__file__).resolve().parent != ROOT:  # pragma: no cover
+    raise pytest.UsageError(
+        f"'tetraquads' is {Path(tetraquads.__file__).resolve().parent}, not this checkout {ROOT}: run bash scripts/setup.sh here"
+    )
 
 
-def _load_batch():
-    spec = importlib.util.spec_from_file_location("tetraquads_batch", ROOT / "batch.py")
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch
-
-
-#: batch.py: one place that knows how the folder becomes the package, and how a
-#: process that imported bpy ends.
-BATCH = _load_batch()
-BATCH.load_package()
 _exit_status = 0
 
 
@@ -38,7 +37,9 @@ def pytest_unconfigure(config):
     """With bpy imported, end the run as batch.py ends (``exit_program``): some bpy
     wheels crash or hang in their static destructors at process exit."""
     if "bpy" in sys.modules:
-        BATCH.exit_program(_exit_status)
+        from tetraquads import batch
+
+        batch.exit_program(_exit_status)
 
 
 @pytest.fixture

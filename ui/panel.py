@@ -15,6 +15,7 @@ import bpy
 
 from .. import storage
 from ..properties import BUILD_FIELDS
+from ..shaders.settings import DISPLAY_FIELDS
 
 #: (operator idname, button text, icon)
 BUTTONS = (
@@ -24,15 +25,6 @@ BUTTONS = (
     ("tetraquad.render_screenshot", "Render Screenshot", "RENDER_STILL"),
 )
 
-DISPLAY_FIELDS = (
-    "color",
-    "shading",
-    "normal_mode",
-    "show_wireframe",
-    "wire_color",
-    "newton_iterations",
-    "bisection_iterations",
-)
 
 
 class Button(NamedTuple):
@@ -104,6 +96,14 @@ def build_progress(context: Any) -> tuple[float, str] | None:
     return float(progress), getattr(wm, "tetraquad_progress_text", "") or f"{progress * 100:.0f} %"
 
 
+def _split_layout(panel):
+    """The panel's layout with labels beside the values and no animation decorators."""
+    layout = panel.layout
+    layout.use_property_split = True
+    layout.use_property_decorate = False
+    return layout
+
+
 class _Sidebar:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -129,12 +129,14 @@ class TETRAQUAD_PT_main(_Sidebar, bpy.types.Panel):
             fraction, text = progress
             layout.progress(factor=fraction, type="BAR", text=text)
         col = layout.column(align=True)
+        obj = context.active_object
         for button in panel_buttons():
             if button.available:
-                col.operator(button.idname, text=button.text, icon=button.icon)
+                op = col.operator(button.idname, text=button.text, icon=button.icon)
+                if button.idname == "tetraquad.convert_to_mesh" and storage.is_tetraquad(obj):
+                    apply_mesh_settings(op, obj.tetraquad_surface)
             else:
                 col.label(text=f"{button.text} (not available)", icon="ERROR")
-        obj = context.active_object
         if obj is None:
             layout.label(text="No active object", icon="INFO")
 
@@ -149,9 +151,7 @@ class TETRAQUAD_PT_build(_Sidebar, bpy.types.Panel):
         return context.active_object is not None
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.active_object.tetraquad_build
         for field in BUILD_FIELDS:
             layout.prop(settings, field)
@@ -164,15 +164,42 @@ class TETRAQUAD_PT_display(_ForTetraQuad, _Sidebar, bpy.types.Panel):
     bl_parent_id = "TETRAQUAD_PT_main"
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.active_object.tetraquad_display
         for field in DISPLAY_FIELDS:
             row = layout.row()
             row.prop(settings, field)
             if field == "wire_color":
                 row.enabled = settings.show_wireframe
+
+
+#: the display settings shaping the surface mesh, and the operator property each sets
+MESH_FIELDS = (("mesh_subdivisions", "subdivisions"), ("mesh_crop", "crop"))
+
+
+def apply_mesh_settings(op: Any, settings: Any) -> None:
+    """Give an extraction operator's button the object's surface-mesh settings."""
+    for field, prop in MESH_FIELDS:
+        setattr(op, prop, getattr(settings, field))
+
+
+class TETRAQUAD_PT_surface(_ForTetraQuad, _Sidebar, bpy.types.Panel):
+    bl_idname = "TETRAQUAD_PT_surface"
+    bl_label = "Surface Mesh"
+    bl_parent_id = "TETRAQUAD_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        settings = context.active_object.tetraquad_surface
+        for field, _prop in MESH_FIELDS:
+            layout.prop(settings, field)
+        row = layout.row(align=True)
+        for idname, text, icon in (("tetraquad.convert_to_mesh", "Convert", "MESH_DATA"),
+                                   ("tetraquad.export_mesh", "Export", "EXPORT")):
+            if operator_available(idname):
+                apply_mesh_settings(row.operator(idname, text=text, icon=icon), settings)
 
 
 class TETRAQUAD_PT_statistics(_ForTetraQuad, _Sidebar, bpy.types.Panel):
@@ -197,9 +224,7 @@ class TETRAQUAD_PT_screenshot(_Sidebar, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = _split_layout(self)
         settings = context.scene.tetraquad_screenshot
         for field in ("filepath", "width", "height", "use_scene_camera", "composite_scene"):
             layout.prop(settings, field)
@@ -209,6 +234,7 @@ CLASSES = (
     TETRAQUAD_PT_main,
     TETRAQUAD_PT_build,
     TETRAQUAD_PT_display,
+    TETRAQUAD_PT_surface,
     TETRAQUAD_PT_statistics,
     TETRAQUAD_PT_screenshot,
 )

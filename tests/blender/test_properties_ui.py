@@ -22,7 +22,7 @@ DISPLAY = {
 }
 BUILD = (
     "resolution", "samples", "method", "seed", "value_weight", "gradient_weight",
-    "smoothness_weight", "refinement_steps", "max_tets",
+    "smoothness_weight", "refinement_steps", "max_tets", "max_memory",
 )
 SCREENSHOT = ("filepath", "width", "height", "use_scene_camera", "composite_scene")
 
@@ -51,11 +51,56 @@ def test_display_properties():
     assert 0.6 < min(r, g, b) and max(r, g, b) < 0.95 and r >= b and a == 1.0  # warm light grey
     assert group.properties["wire_color"].array_length == 4
     assert {i.identifier for i in group.properties["shading"].enum_items} == {"PHONG", "NORMAL", "FIELD"}
-    assert {i.identifier for i in group.properties["normal_mode"].enum_items} == {"GRADIENT", "BLENDED"}
+    assert {i.identifier for i in group.properties["normal_mode"].enum_items} == {"SMOOTH", "GRADIENT", "BLENDED"}
+    assert group.properties["normal_mode"].default == "SMOOTH"  # continuous across tet faces
+    # the numbers a .blend stores: files saved before SMOOTH existed hold 0 or 1
+    assert {i.identifier: i.value for i in group.properties["normal_mode"].enum_items} == {
+        "GRADIENT": 0, "BLENDED": 1, "SMOOTH": 2}
+    tips = {i.identifier: i.description for i in group.properties["normal_mode"].enum_items}
+    assert "continuous across tet faces" in tips["SMOOTH"] and "seams" in tips["GRADIENT"]
+    assert "smooth across" not in tips["GRADIENT"].lower()
     newton = group.properties["newton_iterations"]
     assert (newton.default, newton.hard_min, newton.hard_max) == (4, 0, 16)
     bisect = group.properties["bisection_iterations"]
     assert (bisect.default, bisect.hard_min, bisect.hard_max) == (8, 1, 32)
+
+
+def test_display_properties_are_the_draws_settings():
+    """One list of display settings: the property group has DisplaySettings' fields, in
+    its order, with its defaults and its enum values."""
+    from tetraquads.shaders.settings import DISPLAY_FIELDS, NORMAL_MODES, SHADINGS, DisplaySettings
+
+    group = rna(bpy.types.Object, "tetraquad_display").fixed_type
+    names = [p.identifier for p in group.properties if p.identifier not in ("rna_type", "name")]
+    assert tuple(names) == DISPLAY_FIELDS
+    default = DisplaySettings()
+    for name in DISPLAY_FIELDS:
+        prop = group.properties[name]
+        value = tuple(prop.default_array) if getattr(prop, "is_array", False) else prop.default
+        expected = getattr(default, name)
+        assert value == pytest.approx(expected) if isinstance(expected, tuple) else value == expected, name
+    assert tuple(i.identifier for i in group.properties["shading"].enum_items) == SHADINGS
+    assert tuple(i.identifier for i in group.properties["normal_mode"].enum_items) == NORMAL_MODES
+
+
+def test_normal_mode_of_saved_files_is_kept(tmp_path):
+    """A .blend stores an enum as its number: a file that stored GRADIENT (0) or BLENDED
+    (1) keeps it after a save and a reopen, and reads the same as the draw's settings; an
+    object that never set the mode gets the default, the smooth gradient."""
+    from tetraquads.shaders.settings import DisplaySettings
+
+    objs = {mode: sphere_object(f"Ball_{mode}") for mode in ("GRADIENT", "BLENDED", "UNSET")}
+    objs["GRADIENT"].tetraquad_display.normal_mode = "GRADIENT"
+    objs["BLENDED"].tetraquad_display["normal_mode"] = 1  # the raw number an older file holds
+    path = tmp_path / "modes.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    read = {mode: bpy.data.objects[f"Ball_{mode}"] for mode in objs}
+    assert read["GRADIENT"].tetraquad_display.normal_mode == "GRADIENT"
+    assert read["BLENDED"].tetraquad_display.normal_mode == "BLENDED"
+    assert read["UNSET"].tetraquad_display.normal_mode == "SMOOTH"
+    assert [DisplaySettings.from_object(read[m]).normal_mode for m in objs] == ["GRADIENT", "BLENDED", "SMOOTH"]
 
 
 def test_display_values_clamp_and_redraw_callback_runs():
@@ -76,14 +121,14 @@ def test_build_properties_defaults():
     obj = bpy.data.objects.new("Holder", None)
     b = obj.tetraquad_build
     # the panel's defaults are the core's (batch.py builds with the same ones)
-    from tetraquads.core.build import BuildParams
+    from tetraquads.core.params import BuildParams
 
     core = BuildParams()
-    assert b.resolution == pytest.approx(core.resolution)
-    assert b.samples == core.samples == 100_000
-    assert b.method == core.method.upper()
-    assert b.gradient_weight == pytest.approx(core.gradient_weight)
-    assert b.refinement_steps == core.refinement_steps
+    assert b.resolution == pytest.approx(core.tets.resolution)
+    assert b.samples == core.sampling.samples == 100_000
+    assert b.method == core.fit.method.upper()
+    assert b.gradient_weight == pytest.approx(core.fit.gradient_weight)
+    assert b.refinement_steps == core.fit.refinement_steps
     assert {i.identifier for i in rna(b, "method").enum_items} == {"LOCAL", "GLOBAL"}
     assert set(b.as_dict()) == set(BUILD)
     assert set(properties.BUILD_FIELDS) == set(BUILD)
@@ -188,9 +233,28 @@ def test_preferences_when_enabled_as_addon():
 def test_panels_are_registered_in_the_sidebar():
     main = bpy.types.TETRAQUAD_PT_main
     assert (main.bl_space_type, main.bl_region_type, main.bl_category) == ("VIEW_3D", "UI", "TetraQuad")
-    for name in ("build", "display", "statistics", "screenshot"):
+    for name in ("build", "display", "surface", "statistics", "screenshot"):
         sub = getattr(bpy.types, f"TETRAQUAD_PT_{name}")
         assert sub.bl_parent_id == "TETRAQUAD_PT_main" and sub.bl_category == "TetraQuad"
+
+
+def test_surface_mesh_settings_reach_the_extraction_operators():
+    from types import SimpleNamespace
+
+    from tetraquads.core.extract import DEFAULT_SUBDIVISIONS
+
+    obj = sphere_object()
+    settings = obj.tetraquad_surface
+    assert settings.mesh_subdivisions == DEFAULT_SUBDIVISIONS and settings.mesh_crop is False
+    assert bpy.ops.tetraquad.convert_to_mesh.get_rna_type().properties["subdivisions"].default == DEFAULT_SUBDIVISIONS
+    assert bpy.ops.tetraquad.export_mesh.get_rna_type().properties["crop"].default is False
+    settings.mesh_subdivisions, settings.mesh_crop = 3, True
+    op = SimpleNamespace(subdivisions=None, crop=None)
+    panel.apply_mesh_settings(op, settings)
+    assert (op.subdivisions, op.crop) == (3, True)
+    assert bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
+    bpy.context.view_layer.objects.active = None
+    assert not bpy.types.TETRAQUAD_PT_surface.poll(bpy.context)
 
 
 def test_panel_buttons_follow_registration():

@@ -3,6 +3,7 @@ core.tetrahedralize (no bpy).  Coarse resolutions keep this file fast."""
 
 from __future__ import annotations
 
+import mesh_checks
 import numpy as np
 import pytest
 import trimesh
@@ -10,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from tetraquads.core import tetrahedralize as T
 from tetraquads.core.errors import BuildError
-from tetraquads.core.sampling import sample_surface
+from tetraquads.core.sampling import Samples, sample_surface
 from tetraquads.core.tetraquad import TetraQuad, tet_grid, tet_volumes
 
 
@@ -27,7 +28,7 @@ def _assert_conforming(v, t, boundary_area=None, rel=1e-9):
     """Every face is shared by at most two tets, and (when the region is known) the faces
     used once add up to the region's surface — a hanging node or a crack would add
     interior faces used once."""
-    faces, counts = T.boundary_faces(t)
+    faces, counts = mesh_checks.boundary_faces(t)
     assert counts.max() <= 2, "a face is shared by more than two tets"
     if boundary_area is not None:
         area = _face_areas(v, faces[counts == 1]).sum()
@@ -79,7 +80,7 @@ def test_refine_tets_is_conforming_oriented_and_conserves_volume(grid):
     vol = tet_volumes(v2, t2)
     assert (vol > 0).all()
     _assert_conforming(v2, t2, boundary_area=6.0)
-    assert T.hanging_vertices(v2, t2) == 0
+    assert mesh_checks.hanging_vertices(v2, t2) == 0
     # each output tet lies in its parent and the parents' volumes are conserved
     np.testing.assert_allclose(np.bincount(parent, weights=vol, minlength=len(t)), tet_volumes(v, t), rtol=1e-12)
     c = v2[t2].mean(axis=1)
@@ -148,13 +149,13 @@ def test_red_refine_is_conforming_with_eight_children(grid):
 def sphere_band():
     p, n = _sphere_samples(20_000, radius=1.0, center=(0.3, -0.2, 0.1))
     info: dict = {}
-    v, t = T.band_tets(p, n, resolution=0.08, info=info)
+    v, t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.08, band=1.5), info=info)
     return p, n, v, t, info
 
 
 def test_band_contains_the_samples_in_tet_interiors(sphere_band):
     p, _, v, t, _ = sphere_band
-    ids, lam = T.locate_samples(v, t, p[::4])
+    ids, lam = mesh_checks.locate_samples(v, t, p[::4])
     assert (ids >= 0).all(), f"{(ids < 0).sum()} samples outside the band"
     # the surface crosses tet interiors: no sample sits on a tet face
     assert np.mean(lam > 1e-9) > 0.999
@@ -194,13 +195,13 @@ def test_band_closes_holes_in_the_input():
     rng = np.random.default_rng(2)
     cone = np.array([0.0, 0.0, 1.0]) + 0.15 * rng.normal(size=(80, 3))
     cone /= np.linalg.norm(cone, axis=1, keepdims=True)
-    open_v, open_t = T.band_tets(p, n, resolution=0.05, band=1.0, close=0.0)
-    closed_v, closed_t = T.band_tets(p, n, resolution=0.05, band=1.0, close=0.2)
+    open_v, open_t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.05, band=1.0, close=0.0))
+    closed_v, closed_t = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.05, band=1.0, close=0.2))
     # without closing, rays leave through the hole; with it every ray hits the band
     assert not _rays_blocked(open_v, open_t, np.zeros(3), cone, 2.0).all()
     assert _rays_blocked(closed_v, closed_t, np.zeros(3), cone, 2.0).all()
     _assert_conforming(closed_v, closed_t)
-    ids, _ = T.locate_samples(closed_v, closed_t, p[::10])
+    ids, _ = mesh_checks.locate_samples(closed_v, closed_t, p[::10])
     assert (ids >= 0).all()
 
 
@@ -211,8 +212,8 @@ def test_band_on_an_open_sheet_and_several_components():
     a, _ = _sphere_samples(6000, radius=1.0, center=(4.0, 0.0, 0.0), seed=3)
     b, _ = _sphere_samples(6000, radius=1.2, center=(4.0, 3.5, 1.0), seed=4)
     pts = np.vstack([sheet, a, b])
-    v, t = T.band_tets(pts, None, resolution=0.03)
-    ids, lam = T.locate_samples(v, t, pts[::5])
+    v, t = T.band_tets(Samples.of(pts), T.BandParams(resolution=0.03, band=1.5))
+    ids, lam = mesh_checks.locate_samples(v, t, pts[::5])
     assert (ids >= 0).all()
     assert np.mean(lam > 1e-9) > 0.999
     # the spheres' centres are not filled and the gap between the parts is empty
@@ -223,7 +224,7 @@ def test_band_on_an_open_sheet_and_several_components():
 def test_band_works_in_tiny_and_huge_units(unit, offset):
     p, n = _sphere_samples(8000, seed=5)
     q = p * unit + offset
-    v, t = T.band_tets(q, n, resolution=0.1)
+    v, t = T.band_tets(Samples.of(q, n), T.BandParams(resolution=0.1, band=1.5))
     assert (tet_volumes(v, t) > 0).all()
     # results are in the input's own coordinates: around the unit sphere, out to the
     # band's outer layer (measured 1.88-2.09 units over runs: pytetwild's mesh of the
@@ -231,17 +232,17 @@ def test_band_works_in_tiny_and_huge_units(unit, offset):
     lo, hi = v.min(axis=0), v.max(axis=0)
     assert np.all(lo > offset - 2.5 * unit) and np.all(hi < offset + 2.5 * unit)
     assert np.all(lo < offset - 0.9 * unit) and np.all(hi > offset + 0.9 * unit)
-    ids, lam = T.locate_samples(v, t, q[::4])
+    ids, lam = mesh_checks.locate_samples(v, t, q[::4])
     assert (ids >= 0).all() and np.mean(lam > 1e-9) > 0.999
 
 
 def test_budget_is_checked_before_meshing_with_a_clear_message():
     p, n = _sphere_samples(5000, seed=6)
-    estimate = T.estimate_band_tets(p, resolution=0.01)
+    estimate = T.estimate_band_tets(p, T.BandParams(resolution=0.01, band=1.5))
     assert estimate > 100_000
     stages: list[str] = []
     with pytest.raises(BuildError) as err:
-        T.band_tets(p, n, resolution=0.01, max_tets=100_000, progress=lambda s, f=0.0: stages.append(s))
+        T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.01, band=1.5, max_tets=100_000), progress=lambda s, f=0.0: stages.append(s))
     assert not any("pytetwild" in s for s in stages), stages  # refused before meshing
     msg = str(err.value)
     assert "budget of 100,000" in msg and "tets" in msg and "\n" not in msg
@@ -251,7 +252,7 @@ def test_budget_is_checked_before_meshing_with_a_clear_message():
 def test_progress_reports_stages_in_order():
     p, n = _sphere_samples(4000, seed=7)
     calls: list[tuple[str, float]] = []
-    T.band_tets(p, n, resolution=0.1, progress=lambda s, f=0.0: calls.append((s, f)))
+    T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.1, band=1.5), progress=lambda s, f=0.0: calls.append((s, f)))
     fractions = [f for _, f in calls]
     assert all(0.0 <= f <= 1.0 for f in fractions)
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
@@ -288,5 +289,7 @@ def test_estimate_is_the_right_order_of_magnitude(sphere_band):
 )
 def test_band_refuses_bad_input_in_one_line(kwargs, words):
     with pytest.raises(BuildError) as err:
-        T.band_tets(**kwargs)
+        kwargs = dict(kwargs)
+        samples = Samples.of(kwargs.pop("points"), kwargs.pop("normals", None))
+        T.band_tets(samples, T.BandParams(band=1.5, **kwargs))
     assert words in str(err.value) and "\n" not in str(err.value)
