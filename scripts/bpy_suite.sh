@@ -8,9 +8,10 @@
 # venv inside that Debian root (scripts/debian_root.sh; bpy 5.1 - 5.3, numpy as bpy asks),
 # its wheels downloaded on the host into ~/.cache/tetraquads/wheels/cp313 and installed
 # offline.  Both venvs are reused while their pins stay the same.  The runtime pins come
-# from requirements.txt, pytest's from requirements-dev.txt.
+# from requirements.txt, the test tools' from requirements-dev.txt.
 #
-# pytest runs with CI=1 (a GPU that cannot start fails the run) and writes
+# The checkout is linked into the venv as the package ``tetraquads`` (as scripts/setup.sh
+# does for .venv).  pytest runs with CI=1 (a GPU that cannot start fails the run) and writes
 # out/ci-artifacts/bpy-VERSION.xml (JUnit).  Default PYTEST_ARGS: tests (the whole suite).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -31,13 +32,14 @@ pytest_args=("$@")
 
 log() { echo "[bpy_suite $version] $*" >&2; }
 pins() { grep -hv '^\s*#' requirements.txt | sed 's/#.*//' | grep -v '^\s*-r' | tr -s ' \n' ' '; }
-pytest_pin=$(grep -h '^pytest==' requirements-dev.txt)
+# the test tools of requirements-dev.txt (pytest, ...), without its bpy pin
+dev_pins=$(grep -hv '^\s*#' requirements-dev.txt | sed 's/#.*//' | grep -v '^\s*-r' | grep -v '^bpy==' | tr -s ' \n' ' ')
 mkdir -p out/ci-artifacts
 junit=out/ci-artifacts/bpy-$version.xml
 
 if [ -z "$root" ]; then
   venv=$CACHE/venvs/bpy-$version
-  want="bpy==$version numpy==1.26.4 $(pins) $pytest_pin"
+  want="bpy==$version numpy==1.26.4 $(pins) $dev_pins"
   if [ ! -f "$venv/.tetraquads-pins" ] || [ "$(cat "$venv/.tetraquads-pins")" != "$want" ]; then
     log "making $venv"
     rm -rf "$venv"
@@ -46,13 +48,15 @@ if [ -z "$root" ]; then
     "$venv/bin/python" -m pip install -q --disable-pip-version-check $want
     echo "$want" > "$venv/.tetraquads-pins"
   fi
+  # this checkout as the package ``tetraquads``, as scripts/setup.sh links it into .venv
+  ln -sfn "$REPO" "$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/tetraquads"
   log "pytest ${pytest_args[*]}"
   CI=1 "$venv/bin/python" -m pytest -p no:cacheprovider --junitxml="$junit" "${pytest_args[@]}"
 else
   bash scripts/debian_root.sh make "$root"
   wheels=$CACHE/wheels/cp313
   mkdir -p "$wheels"
-  want="bpy==$version $(pins) $pytest_pin"
+  want="bpy==$version $(pins) $dev_pins"
   venv=/opt/venvs/bpy-$version
   stamp=$CACHE/roots/$root$venv/.tetraquads-pins
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
@@ -68,5 +72,5 @@ else
   fi
   log "pytest ${pytest_args[*]} (Debian $root root)"
   bash scripts/debian_root.sh run "$root" -b "$REPO:/mnt/host/repo" -e CI=1 -- sh -c \
-    "cd /mnt/host/repo && $venv/bin/python -m pytest -p no:cacheprovider --junitxml=$junit ${pytest_args[*]}"
+    "ln -sfn /mnt/host/repo \$($venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()[\"purelib\"])')/tetraquads && cd /mnt/host/repo && $venv/bin/python -m pytest -p no:cacheprovider --junitxml=$junit ${pytest_args[*]}"
 fi

@@ -61,8 +61,7 @@ def _run(batch, argv: list[str]) -> dict:
         }
 
 
-def main() -> int:
-    batch = _load_batch(sys.argv[1])
+def main(batch) -> int:
     cases = json.load(sys.stdin)
     real_stdout = os.fdopen(os.dup(1), "w")
     for argv in cases:
@@ -72,4 +71,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # batch.py's own way out of a process that imported bpy (some bpy wheels crash or
+    # hang in their static destructors at exit).
+    batch = _load_batch(sys.argv[1])
+    batch.exit_program(main(batch))

@@ -402,6 +402,14 @@ def steps():
     RESULT["build_button"] = list(button)
     note(f"Build button at {button} in the sidebar; a first (unmeasured) build runs")
     yield from wait_build(result_name, t0, False)
+    # the viewport's own pace, redrawn at REDRAW_HZ with no build running
+    first, t0 = len(DRAWS), time.perf_counter()
+    while time.perf_counter() - t0 < 6.0:
+        tag_redraw()
+        yield 1.0 / REDRAW_HZ
+    idle = DRAWS[first:]
+    RESULT["idle_redraw_intervals"] = [b - a for a, b in zip(idle, idle[1:])]
+    note(f"idle viewport: {len(idle)} redraws in 6 s")
     result = None
     for k in range(ARGS.builds):
         if ARGS.batch:
