@@ -136,21 +136,22 @@ def build_from_points(
         samples = Samples(samples.points[~bad], None if samples.normals is None else samples.normals[~bad])
         warnings.append(f"dropped {int(bad.sum())} of {len(bad)} points as outliers (off the surface the others describe)")
     timings["outliers"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _report(progress, "normals", 0.0)
+    k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
     if samples.normals is None:
-        t0 = time.perf_counter()
-        _report(progress, "normals", 0.0)
-        k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
         samples = Samples(samples.points, estimate_normals(samples.points, k=k))
         warnings.append(f"the points had no normals; estimated them from {k} neighbours (orientation may be wrong in places)")
-        timings["normals"] = time.perf_counter() - t0
-    return _build(samples, params, progress, warnings, timings, surface)
+    timings["normals"] = time.perf_counter() - t0
+    return _build(samples, params, progress, warnings, timings, surface, noise)
 
 
 def _build(samples: Samples, params: BuildParams, progress: Progress | None, warnings: list[str],
-           timings: dict[str, float], surface: "Surface | None" = None) -> BuildResult:
+           timings: dict[str, float], surface: "Surface | None" = None, noise: float = 0.0) -> BuildResult:
     """Normalise, band-tetrahedralize, fit (with refinement), check the result (a zero
     set, the input's area and openness, float64's precision), return in input units;
-    ``timings`` holds the seconds of the stages before (sampling, normals)."""
+    ``timings`` holds the seconds of the stages before (sampling, normals); ``noise`` is
+    the samples' measured noise in input units (0 for samples drawn from a mesh)."""
     from .fit import fit
     from .sampling import Normalization
     from .tetrahedralize import unit_band_tets
@@ -166,7 +167,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
                           area=None if surface is None else surface.area, budget=params.budget())
     t_band = time.perf_counter() - t_start
     _report(progress, "fit", 0.0)
-    fitted = fit(v, t, unit, params.fit, max_tets=int(params.tets.max_tets),
+    fitted = fit(v, t, unit, params.fit, max_tets=int(params.tets.max_tets), noise=float(noise) * norm.scale,
                  progress=None if progress is None else (lambda stage, f: _report(progress, "fit", f)))
     if fitted.residual.get("outside_samples", 0):
         warnings.append(f"{int(fitted.residual['outside_samples'])} samples lie outside the band and were not fitted")
@@ -189,6 +190,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         "band": {k: x for k, x in band_info.items() if isinstance(x, (int, float, str))},
         "warnings": list(warnings),
         "samples": int(len(samples.points)),
+        "noise": float(noise),
     }
     # the band and its refinement are positively oriented, and a similarity keeps them so
     tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),

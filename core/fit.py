@@ -595,16 +595,38 @@ def fit_residual(tq: TetraQuad, points: ArrayLike, normals: ArrayLike) -> dict[s
     return _residual_stats(val, nerr, gn, float(np.linalg.norm(hi - lo)), int((~ok).sum()))
 
 
+def noise_weights(params: FitParams, noise: float, h: float) -> FitParams:
+    """The weights for samples with noise σ = ``noise`` on tets of edge ``h``: with
+    ρ = σ / (noise_tolerance · h) the gradient weight times 1 + ρ² and the smoothness
+    weight plus noise_smoothing · ρ² (:class:`FitParams`).  A value row C(p_s) = 0 of a
+    sample displaced by noise has a residual of variance σ² + (noise_tolerance · h)²,
+    so weighted by its inverse variance it counts 1 / (1 + ρ²) against the gradient
+    rows; the smoothness rows make neighbouring quadrics agree where the noisy values
+    alone would let them follow the noise."""
+    from dataclasses import replace
+
+    if not (noise > 0 and h > 0):
+        return params
+    rho2 = (float(noise) / (params.noise_tolerance * float(h))) ** 2
+    return replace(params, gradient_weight=params.gradient_weight * (1.0 + rho2),
+                   smoothness_weight=params.smoothness_weight + params.noise_smoothing * rho2)
+
+
 def fit(
     vertices: ArrayLike, tets: ArrayLike, samples: Samples,
     params: FitParams | None = None, progress: Progress | None = None, max_tets: int | None = None,
+    noise: float = 0.0,
 ) -> FitResult:
     """Fit quadrics with ``params.method``, then refine the worst tets and refit
     ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``); the
-    refinement stops before the mesh would exceed ``max_tets`` (the build's budget)."""
+    refinement stops before the mesh would exceed ``max_tets`` (the build's budget).
+    ``noise``: the samples' measured noise σ (their units); the weights follow it
+    (:func:`noise_weights`, on the band's median edge)."""
     params = params or FitParams()
     params.validate()
     v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
+    h0 = float(np.median(vertex_scales(v, tet_edges(t), len(v)))) if len(t) else 0.0
+    params = noise_weights(params, noise, h0)
     history: list[dict[str, float]] = []
     timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
@@ -614,7 +636,8 @@ def fit(
                                      (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))))
         timings["fit"] += time.perf_counter() - t0
         res = {k: float(x) for k, x in info.items()}
-        res.update(tets=int(len(t)), vertices=int(len(v)), step=step)
+        res.update(tets=int(len(t)), vertices=int(len(v)), step=step, noise=float(noise),
+                   gradient_weight=params.gradient_weight, smoothness_weight=params.smoothness_weight)
         history.append(res)
         if progress is not None:
             progress("fit", (step + 1) / (params.refinement_steps + 1))

@@ -118,6 +118,14 @@ class FitParams:
                         never split.
     max_iterations:     conjugate-gradient iterations of the global fit.
     tolerance:          relative residual at which conjugate gradients stop.
+    noise_tolerance:    noise of the samples (÷ the tetrahedron edge h) up to which the
+                        value rows count as exact.  With ρ = σ / (noise_tolerance · h), σ
+                        the noise measured in the data, the gradient weight is multiplied
+                        by 1 + ρ² (a value row's residual has variance ∝ 1 + ρ², so it
+                        counts that much less against the normals) and the smoothness
+                        weight gets ``noise_smoothing`` · ρ² added: noisy samples are
+                        averaged, not interpolated.
+    noise_smoothing:    smoothness weight per unit of ρ² (see ``noise_tolerance``).
     """
 
     method: str = "global"
@@ -134,11 +142,14 @@ class FitParams:
     refine_threshold: float = 0.3
     max_iterations: int = 60
     tolerance: float = 1e-6
+    noise_tolerance: float = 0.012
+    noise_smoothing: float = 0.001
 
     def validate(self) -> None:
         if self.method not in ("local", "global"):
             raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
-        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge"):
+        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge",
+                     "noise_smoothing"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise BuildError(f"{name} must be a finite number ≥ 0, got {v!r}")
@@ -148,6 +159,8 @@ class FitParams:
             raise BuildError(f"gradient_fraction must be in (0, 1], got {self.gradient_fraction!r}")
         if not 0 < self.refine_fraction <= 1:
             raise BuildError(f"refine_fraction must be in (0, 1], got {self.refine_fraction!r}")
+        if not (np.isfinite(self.noise_tolerance) and self.noise_tolerance > 0):
+            raise BuildError(f"noise_tolerance must be a positive number, got {self.noise_tolerance!r}")
         if self.refinement_steps < 0:
             raise BuildError(f"refinement_steps must be ≥ 0, got {self.refinement_steps!r}")
 

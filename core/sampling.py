@@ -297,42 +297,66 @@ def _plane_fit(points: NDArray[np.float64], nbr: NDArray[np.int64]) -> tuple[NDA
     return out_h, out_s
 
 
-def normal_neighbours(points: ArrayLike, k: int = 16, probes: int = 20_000, seed: int = 0) -> tuple[int, float]:
+#: Probe points of the noise estimate (its median is within a few per cent of the
+#: median over all points).
+NOISE_PROBES = 4000
+
+
+def normal_neighbours(points: ArrayLike, k: int = 16, probes: int = NOISE_PROBES, seed: int = 0) -> tuple[int, float]:
     """(neighbours for the PCA normals, the scan's noise level): at least ``k``, and
     enough that their radius is NOISE_RADII × the noise (the area of a disc of that
     radius at the scan's density), at most MAX_NORMAL_NEIGHBOURS.  The noise is
     :func:`noise_level` over that many neighbours (a small neighbourhood fits part of
-    the noise into its plane and underestimates it), iterated once."""
+    the noise into its quadric and underestimates it), iterated once."""
     from scipy.spatial import cKDTree
 
     p = _as_points(points)
-    rng = np.random.default_rng(seed)
-    probe = p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
+    tree = cKDTree(p)
+    probe = _probes(p, probes, seed)
     k = int(max(3, min(k, len(p) - 1)))
-    r_k = float(np.median(cKDTree(p).query(probe, k=k + 1, workers=-1)[0][:, -1]))
-    kk, sigma = k, noise_level(p, k, probes, seed)
+    r_k = float(np.median(tree.query(probe, k=k + 1, workers=-1)[0][:, -1]))
+    kk, sigma = k, _noise(p, tree, probe, k)
     for _ in range(2):
         kk = int(np.clip(np.ceil(k * (NOISE_RADII * sigma / max(r_k, 1e-300)) ** 2), k, MAX_NORMAL_NEIGHBOURS))
         kk = min(kk, len(p) - 1)
-        sigma = noise_level(p, kk, probes, seed)
+        sigma = _noise(p, tree, probe, kk)
     return kk, sigma
 
 
-def noise_level(points: ArrayLike, k: int = 16, probes: int = 20_000, seed: int = 0) -> float:
-    """Noise of a scan (its units): the median over ``probes`` points of the RMS distance
-    of their k nearest neighbours to the neighbours' least-squares plane (√ of the
-    smallest covariance eigenvalue).  Curvature adds about r_k²κ/4, so a clean sampling
-    of a smooth surface gives a small fraction of its sample spacing."""
+def noise_level(points: ArrayLike, k: int = 16, probes: int = NOISE_PROBES, seed: int = 0) -> float:
+    """Noise of a scan (its units): the median over ``probes`` points of the RMS residual
+    of their k nearest neighbours about the neighbours' least-squares quadric height
+    field w = a s² + b st + c t² + d s + e t + f over their PCA plane (s, t, w the PCA
+    frame), scaled by √(k / (k − 6)) for the six fitted coefficients.  The quadric takes
+    up the surface's curvature, which a plane leaves in its residual (about r_k²κ/4), so
+    a clean sampling of a smooth surface gives almost nothing, however sparse."""
     from scipy.spatial import cKDTree
 
     p = _as_points(points)
-    k = int(max(4, min(k, len(p))))
+    return _noise(p, cKDTree(p), _probes(p, probes, seed), k)
+
+
+def _probes(p: NDArray[np.float64], probes: int, seed: int) -> NDArray[np.float64]:
     rng = np.random.default_rng(seed)
-    probe = p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
-    _, nbr = cKDTree(p).query(probe, k=k, workers=-1)
+    return p[rng.choice(len(p), size=min(probes, len(p)), replace=False)]
+
+
+def _noise(p: NDArray[np.float64], tree, probe: NDArray[np.float64], k: int) -> float:
+    """:func:`noise_level` with the k-d tree of ``p`` and the probe points given."""
+    k = int(max(10, min(k, len(p))))
+    if len(p) < k:
+        return 0.0
+    _, nbr = tree.query(probe, k=k, workers=-1)
     local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", local, local) / k
-    return float(np.median(np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 0], 0.0))))
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    frame = np.einsum("nki,nij->nkj", local, vecs)  # columns: w (normal), then t, s
+    w, t, s = frame[..., 0], frame[..., 1], frame[..., 2]
+    scale = np.maximum(np.sqrt(np.mean(s * s + t * t, axis=1, keepdims=True)), 1e-300)
+    s, t = s / scale, t / scale
+    A = np.stack([s * s, s * t, t * t, s, t, np.ones_like(s)], axis=-1)  # (n, k, 6)
+    coef = np.linalg.solve(np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(6), np.einsum("nki,nk->ni", A, w))
+    residual = w - np.einsum("nki,ni->nk", A, coef)
+    return float(np.median(np.sqrt(np.mean(residual**2, axis=1) * k / (k - 6))))
 
 
 # ---------------------------------------------------------------------------------------

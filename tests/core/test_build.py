@@ -118,6 +118,27 @@ def test_point_cloud_without_normals_estimates_them_with_a_warning():
     assert np.abs(r2.tetraquad.field(on)).max() < 0.02 * 2.0
 
 
+def test_noisy_point_cloud_measures_its_noise_and_fits_with_it():
+    """The build measures a scan's noise (input units, in the metadata) and the fit's
+    weights follow it; a clean sampling gives a noise far below the tets' size."""
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sigma = 0.03
+    pts = 2.0 * d + rng.normal(scale=sigma, size=d.shape)
+    r = B.build_from_points(pts, None, B.BuildParams.from_dict(FAST))
+    meta = r.tetraquad.metadata
+    assert 0.7 * sigma < meta["noise"] < 1.3 * sigma
+    step = meta["refinement_history"][0]
+    assert step["gradient_weight"] > 2 * B.BuildParams().fit.gradient_weight
+    assert step["smoothness_weight"] > B.BuildParams().fit.smoothness_weight
+    diagonal = np.linalg.norm(np.ptp(pts, axis=0))
+    assert step["noise"] == pytest.approx(meta["noise"] / diagonal, rel=1e-9)  # the fit's unit frame
+    clean = B.build_from_points(2.0 * d, d, B.BuildParams.from_dict(FAST)).tetraquad.metadata
+    assert clean["noise"] < 0.02 * FAST["resolution"] * diagonal
+    assert clean["refinement_history"][0]["gradient_weight"] < 1.25 * B.BuildParams().fit.gradient_weight
+
+
 def test_torus_two_components_and_open_mesh():
     """A genus-one surface, a second component and an open (holed) mesh all build."""
     t = trimesh.creation.torus(major_radius=1.0, minor_radius=0.4)

@@ -240,6 +240,45 @@ def test_no_spurious_sheets_away_from_the_data():
     assert (np.sign(C[far]) == np.sign(true[far])).all()
 
 
+def test_noise_weights_follow_the_measured_noise():
+    params = F.FitParams()
+    assert F.noise_weights(params, 0.0, 0.1) == params
+    h = 0.1
+    for rho in (0.5, 3.0):
+        w = F.noise_weights(params, rho * params.noise_tolerance * h, h)
+        assert np.isclose(w.gradient_weight, params.gradient_weight * (1 + rho**2))
+        assert np.isclose(w.smoothness_weight, params.smoothness_weight + params.noise_smoothing * rho**2)
+        assert w.value_weight == params.value_weight
+
+
+def test_a_noisy_scan_is_averaged_not_interpolated():
+    """A sphere scanned with noise σ (without normals): fitted with the measured noise,
+    the zero set runs through the middle of the noise (mean error a fraction of σ, no
+    sheet farther than σ) and C stays a signed distance; fitted as if exact, the value
+    rows pull C to 0 throughout the noise shell (|∇C| collapses, a sheet strays)."""
+    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core.sampling import estimate_normals, normal_neighbours
+
+    rng = np.random.default_rng(5)
+    p, _ = sphere_samples(20_000, radius=0.6, seed=2)
+    sigma = 0.012
+    q = p + rng.normal(scale=sigma, size=p.shape)
+    v, t = band(p, n=12)
+    k, noise = normal_neighbours(q)
+    assert 0.8 * sigma < noise < 1.2 * sigma
+    samples = Samples(q, estimate_normals(q, k=k))
+    errors = {}
+    for measured in (0.0, noise):
+        res = F.fit(v, t, samples, noise=measured)
+        verts, _ = extract_zero_set(TetraQuad(res.vertices, res.tets, res.quadrics))
+        d = np.abs(np.linalg.norm(verts, axis=1) - 0.6)
+        errors[measured] = (d.mean(), d.max(), res.residual["mean_gradient_norm"])
+    mean, top, grad = errors[noise]
+    assert mean < 0.2 * sigma and top < sigma and grad > 0.85, errors
+    mean0, top0, grad0 = errors[0.0]
+    assert mean0 > 2 * mean and grad0 < 0.7, errors
+
+
 def test_refinement_reduces_the_residual():
     """A torus on a too-coarse band: each round of refinement lowers the residual."""
     p, n = torus_samples(6000, seed=5)
@@ -295,6 +334,8 @@ def test_fit_residual_measures_independently():
         (dict(value_weight=0.0, gradient_weight=0.0), "cannot both be 0"),
         (dict(refine_fraction=0.0), "refine_fraction must be in"),
         (dict(refinement_steps=-1), "refinement_steps must be"),
+        (dict(noise_tolerance=0.0), "noise_tolerance must be a positive number"),
+        (dict(noise_smoothing=-1.0), "noise_smoothing must be a finite number"),
     ],
 )
 def test_bad_parameters_are_refused_in_one_line(change, message):
