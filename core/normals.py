@@ -6,8 +6,10 @@ face of a continuous field agree).  The normals (:data:`NORMAL_MODES`):
 
 - ``smooth``: ∇C recovered on quadratic Lagrange elements, by nodal averaging as in the
   gradient recovery of Zienkiewicz and Zhu (:class:`SmoothGradient`): at every vertex
-  and every edge midpoint of the tets that may hold the surface, the mean of their ∇C
-  there; inside a tet the quadratic interpolation of its ten nodes,
+  and every edge midpoint of the tets that may hold the surface, the weighted mean of
+  their ∇C there (:func:`surface_weights`: the tets the surface runs through count
+  more than those it clips at a corner, whose ∇C at a far node is an extrapolation);
+  inside a tet the quadratic interpolation of its ten nodes,
   G = Σ_k λ_k (2 λ_k − 1) G_k + Σ_{a<b} 4 λ_a λ_b G_ab.  ∇C is itself quadratic on a tet,
   so G = ∇C wherever the tets around a node agree, and G's trace on a face depends on
   the face's six nodes only: G is continuous across faces.
@@ -64,6 +66,20 @@ def tet_edge_ids(tets: ArrayLike) -> tuple[NDArray[np.int64], int]:
     return inverse.reshape(t.shape[0], 6).astype(np.int64), int(len(unique))
 
 
+def surface_weights(low: ArrayLike, high: ArrayLike) -> NDArray[np.float64]:
+    """(M,) the weight of each tet in the smooth gradient's node means, from the smallest
+    and the largest of its Bernstein coefficients (core.bernstein.bernstein_range):
+    w = (min(−low, high) / (high − low))², 0 where they are of one strict sign (no
+    surface), up to ¼ where C spans as far below zero as above (the surface runs
+    through the tet's middle), small where the surface only clips a corner."""
+    lo = np.asarray(low, dtype=np.float64)
+    hi = np.asarray(high, dtype=np.float64)
+    span = hi - lo
+    with np.errstate(divide="ignore", invalid="ignore"):
+        balance = np.where(span > 0.0, np.minimum(-lo, hi) / span, 0.0)
+    return np.clip(balance, 0.0, None) ** 2
+
+
 def _node_means(values: NDArray, nodes: NDArray, n_nodes: int, weight: NDArray) -> NDArray[np.float64]:
     """(n_nodes, 3) per node the ``weight``-ed mean of the values (K, 3) at ``nodes`` (K,);
     the plain mean where a node's weights sum to zero, 0 where no value names it."""
@@ -96,18 +112,18 @@ class SmoothGradient:
         n_vertices: int,
         packed: ArrayLike,
         inverse: ArrayLike,
-        holds_surface: ArrayLike | None = None,
+        weights: ArrayLike | None = None,
     ) -> "SmoothGradient":
         """From each tet's packed Bernstein coefficients (M, 20)
         (core.bernstein.packed_bernstein) and inverse edge matrices (M, 3, 3): the
-        nodes are the means over the tets with ``holds_surface`` (default: those whose
-        coefficients are not all of one strict sign, which hold every point of C = 0),
-        over all of the node's tets where none of them does."""
+        nodes are the means over their tets with ``weights`` (default
+        :func:`surface_weights`, zero for the tets that hold no point of C = 0), the
+        plain means over all of a node's tets where its weights sum to zero."""
         t = np.asarray(tets, dtype=np.int64)
         S = np.asarray(packed, dtype=np.float64)
-        if holds_surface is None:
-            holds_surface = (S.min(axis=1) <= 0.0) & (S.max(axis=1) >= 0.0)
-        weight = np.asarray(holds_surface, dtype=np.float64)
+        if weights is None:
+            weights = surface_weights(S.min(axis=1), S.max(axis=1))
+        weight = np.asarray(weights, dtype=np.float64)
         b = gradient_control_vectors(S, inverse)  # (M, 10, 3)
         corner = b[:, _CORNER_PAIRS]  # (M, 4, 3): ∇C_T at the corners
         mid = 0.25 * b[:, _EDGE_PAIRS[:, 0]] + 0.5 * b[:, _EDGE_PAIRS[:, 1]] + 0.25 * b[:, _EDGE_PAIRS[:, 2]]

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from ..core.bernstein import bernstein_range, gradient_hull_of, packed_bernstein
 from ..core.errors import TetraQuadError
 from ..core.hull import covering_hull
-from ..core.normals import SmoothGradient
+from ..core.normals import SmoothGradient, surface_weights
 from ..core.quadric import pack
 from ..core.quadric import transform as quadric_transform
 from ..core.tetraquad import TET_EDGES, inverse_edges
@@ -172,7 +172,7 @@ def prepare(tq, cull: bool = True) -> PreparedTetraQuad:
     prepared.bernstein = packed.reshape(-1, 4).astype(np.float32)
     prepared.lambda_map = lambda_map(vertices, tets, inverse).reshape(-1, 4)
     prepared.gradient_nodes, prepared.tet_edges = smooth_gradient_texels(
-        SmoothGradient.from_bernstein(local, len(used), packed, inverse, (low <= 0.0)[keep] & (high >= 0.0)[keep]))
+        SmoothGradient.from_bernstein(local, len(used), packed, inverse, surface_weights(low[keep], high[keep])))
     lo, hi = bounds
     prepared.cover = covering_hull(drawn_vertices, COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
     sound = first_entries_positive(vertices, tq.tets, quadrics)
