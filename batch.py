@@ -127,13 +127,13 @@ def _signals_held(function):
     waits for the Blender call and then unwinds in Python."""
 
     @functools.wraps(function)
-    def held(*args, **kwargs):
-        from tetraquads.core.outputs import signals_held
+    def run_held(*args, **kwargs):
+        from tetraquads.core.signals import held
 
-        with signals_held():
+        with held():
             return function(*args, **kwargs)
 
-    return held
+    return run_held
 
 
 _registered_here = False
@@ -721,31 +721,8 @@ def _interruptible():
             signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
-def _start_libraries_with_signals_held() -> None:
-    """Import numpy and scipy (which start their worker threads) with SIGINT/SIGTERM held
-    back, so those threads never take the signals: they reach the main thread, where
-    Python turns them into exceptions — also while pytetwild runs, which resets SIGINT's
-    action and holds the signals back in the main thread meanwhile (core.tetrahedralize)."""
-    import signal
-    import threading
-
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
-        return
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
-        import numpy  # noqa: F401
-        import scipy.sparse  # noqa: F401
-        import scipy.spatial  # noqa: F401
-    except ImportError:  # reported where the command needs them
-        pass
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
-    _start_libraries_with_signals_held()
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
     load_package()

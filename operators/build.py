@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .. import storage
 from ..core.errors import TetraQuadError
+from .reports import report_failure
 
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
 ADDON_PACKAGE = __package__.rpartition(".")[0]
@@ -43,15 +44,6 @@ PACKAGE_ROOT = Path(__file__).parents[1]
 CHILD_MODULE = "tetraquads.core.job"
 NORMAL_ATTRIBUTE = "tq_normal"
 TIMER_SECONDS = 0.1
-
-#: the child process: load the package by path under a private name, run the core's job
-CHILD_SCRIPT = (
-    "import importlib, importlib.util, sys\n"
-    "root, name = sys.argv[1], '_tetraquads_build_job'\n"
-    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py', submodule_search_locations=[root])\n"
-    "pkg = importlib.util.module_from_spec(spec); sys.modules[name] = pkg; spec.loader.exec_module(pkg)\n"
-    "sys.exit(importlib.import_module(name + '.core.build').main(sys.argv[2:]))\n"
-)
 
 
 # ---------------------------------------------------------------------------------------
@@ -381,15 +373,8 @@ class _BuildBase:
             else:
                 result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
             message = self._store(context, source, result, settings)
-        except TetraQuadError as exc:
-            self.report({"ERROR"}, " ".join(str(exc).split()))
-            return {"CANCELLED"}
-        except Exception as exc:  # a bug or a library failure: one line here, details on the console
-            import traceback
-
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Build failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_failure(self, "Build", exc)
         finally:
             clear_progress(context)
         self._report_result(message, result)

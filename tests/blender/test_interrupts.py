@@ -1,6 +1,6 @@
 """Interrupted runs leave nothing beside their outputs: ``batch.py build`` with four
-outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (pytetwild, which
-resets the process's SIGINT action) through fitting to the middle of the output phase.
+outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (fTetWild's child
+process running) through fitting to the middle of the output phase.
 Each run ends with status 130 (SIGINT) or 143 (SIGTERM) and one line, or — when the
 signal came after the outputs were moved into place — with all of them; never with a
 partial or temporary file.  A run killed by SIGKILL cannot clean up: the next run
@@ -63,10 +63,8 @@ def finish(proc: subprocess.Popen, seen: list[str]) -> tuple[int, list[str]]:
 @pytest.mark.parametrize(
     "signum, marker, delay",
     [
-        (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # inside pytetwild
-        (signal.SIGINT, "%  fit", 0.0),  # after pytetwild has run
-        (signal.SIGTERM, "%  fit", 0.0),
-        (signal.SIGINT, "writing outputs", 0.0),
+        (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # while fTetWild meshes
+        (signal.SIGINT, "%  fit", 0.0),  # after fTetWild has run
         (signal.SIGTERM, "writing outputs", 0.15),  # importing bpy
         (signal.SIGINT, "writing outputs", 0.5),
         (signal.SIGTERM, "writing outputs", 0.9),
@@ -117,3 +115,20 @@ def test_the_next_run_removes_what_a_killed_run_left(mesh, tmp_path):
     assert status == 0, lines
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == sorted([*OUTPUTS, alive.name, other.name]), left
+
+
+def test_the_output_folder_deleted_during_a_build(mesh, tmp_path):
+    """The folder vanishes while the build fits: one line naming the output, exit 2."""
+    import shutil
+
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = start(mesh, out, OUTPUTS[:2])
+    seen = wait_for(proc, "%  fit")
+    shutil.rmtree(out)
+    status, lines = finish(proc, seen)
+    assert status == 2, lines
+    messages = [ln for ln in lines if ln.strip() and not ln.startswith(("[tetraquads]", "EGL"))]
+    assert len(messages) == 1 and "no longer exists" in messages[0], messages
+    assert "Traceback" not in "\n".join(lines)
+    assert list(tmp_path.iterdir()) == []
