@@ -269,6 +269,20 @@ def _print_input(name, tq, built, exact_reference, rows, gpu_part) -> None:
 def _print_summary(results) -> None:
     if not results:
         return
+    print("\n## per input: exact → smooth (blended), degrees; frame time smooth ÷ exact")
+    print("| input | tets | jump med | jump p95 | jump max | off input med | off input p95 | GPU seam med | frame ÷ |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, tq, _, exact_reference, rows, gpu_part in results:
+        e, s, b = rows["exact"], rows["smooth"], rows["blended"]
+        cells = [f"{name}{' (exact normal)' if exact_reference else ''}", f"{tq.n_tets:,}"]
+        cells += [f"{e[k]:.3g} → {s[k]:.1g}" for k in ("jump_med", "jump_p95", "jump_max")]
+        cells += [f"{e[k]:.3g} → {s[k]:.3g} ({b[k]:.3g})" for k in ("off_med", "off_p95")]
+        if gpu_part:
+            ge, gs, gb = gpu_part["exact"], gpu_part["smooth"], gpu_part["blended"]
+            cells += [f"{ge['seam_med']:.3g} → {gs['seam_med']:.3g} ({gb['seam_med']:.3g})", f"{gs['ms'] / ge['ms']:.2f}"]
+        else:
+            cells += ["", ""]
+        print("| " + " | ".join(cells) + " |")
     print("\n## summary over the inputs (median [range]); ratios to the exact gradient of the same input")
 
     def span(values):
