@@ -231,10 +231,10 @@ def _run_build(vertices, faces, normals, params, label: str):
 def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
     """The zero set C = 0 of ``tq`` as a triangle mesh file: core.extract's adaptive
     extraction (``subdivisions`` = its marching level, default the core's), cut down to
-    the parts near ``crop_samples`` when given (core.extract.crop_to_samples)."""
-    import trimesh
-
+    the parts near ``crop_samples`` when given (core.extract.crop_to_samples), written
+    by core.io.write_mesh (float64 positions in PLY, OBJ and OFF)."""
     from tetraquads.core import extract
+    from tetraquads.core.io import write_mesh
 
     n = extract.DEFAULT_SUBDIVISIONS if subdivisions is None else int(subdivisions)
     verts, faces = extract.extract_zero_set(tq, subdivisions=n)
@@ -244,7 +244,7 @@ def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None,
         verts, faces = extract.crop_to_samples(verts, faces, crop_samples, extract.crop_distance(tq, crop_samples))
         if len(faces) == 0:
             raise BadInput("--crop removed the whole zero set (no part of it lies near the samples)")
-    trimesh.Trimesh(verts, faces, process=False).export(str(path), file_type=file_type)
+    write_mesh(path, verts, faces, file_type)
 
 
 @_signals_held
@@ -327,7 +327,7 @@ def _write_tetraquad(path: Path, result) -> None:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from tetraquads.core.io import load_geometry
+    from tetraquads.core.io import float32_problem, load_geometry
 
     with _outputs(args.input) as outputs:
         npz_path = outputs.stage(args.tetraquad, (".npz",), "TetraQuad")
@@ -338,6 +338,9 @@ def cmd_build(args: argparse.Namespace) -> int:
             raise BadInput("--crop and --subdivisions shape the --mesh output; give --mesh OUT.ply too")
         params = _build_params(args)
         geometry = load_geometry(args.input)
+        problem = float32_problem(geometry.vertices, Path(args.mesh).name, Path(args.mesh).suffix) if args.mesh else None
+        if problem:  # before the build: its surface lies where the input does
+            raise BadInput(problem)
         result = _run_build(geometry.vertices, geometry.faces, geometry.normals, params, Path(args.input).name)
         tq = result.tetraquad
         _say("writing outputs")
@@ -449,6 +452,13 @@ def cmd_render(args: argparse.Namespace) -> int:
 # info
 
 
+def _shortest(x: float) -> str:
+    """The shortest decimal that reads back as the same float64 (Python's repr), without
+    a trailing ".0": positions 1e12 from the origin keep their last digits."""
+    text = repr(float(x))
+    return text[:-2] if text.endswith(".0") else text
+
+
 def tetraquad_statistics(contents) -> list[tuple[str, str]]:
     """(label, value) lines describing a loaded TetraQuad file."""
     import json
@@ -460,11 +470,12 @@ def tetraquad_statistics(contents) -> list[tuple[str, str]]:
     tq = contents.tetraquad
     lo, hi = tq.bounds()
     vol = tq.volumes() if callable(getattr(tq, "volumes", None)) else None
-    c_vertex = _q.evaluate(tq.quadrics, tq.vertices)  # C at each vertex (its own quadric)
-    fmt = lambda a: "[" + ", ".join(f"{x:.6g}" for x in np.asarray(a, dtype=float)) + "]"  # noqa: E731
+    c_vertex = _q.evaluate(tq.quadrics, tq.vertices)  # C at each vertex (its own quadric, local frame)
+    fmt = lambda a: "[" + ", ".join(_shortest(x) for x in np.asarray(a, dtype=float)) + "]"  # noqa: E731
     rows = [
         ("vertices", str(tq.n_vertices)),
         ("tets", str(tq.n_tets)),
+        ("origin", fmt(tq.origin) + ("" if tq.has_origin else " (none: vertices and quadrics in the file's coordinates)")),
         ("bounds min", fmt(lo)),
         ("bounds max", fmt(hi)),
         ("bounding-box diagonal", f"{float(np.linalg.norm(hi - lo)):.6g}"),

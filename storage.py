@@ -2,17 +2,24 @@
 
 A TetraQuad lives in an ordinary mesh datablock, in the object's local space:
 
-* mesh vertices = the tet vertices (float32 positions, for display, bounds and editing);
+* mesh vertices = the tet vertices in object space (float32 positions, for display,
+  bounds, selection and editing: Blender's own view of the object);
 * one 4-corner face per tetrahedron, its corners the tet's 4 vertex indices in order
   (so ``tets[k] = corner_vert[loop_start[k] : loop_start[k] + 4]``);
 * a POINT ``FLOAT4X4`` attribute ``tq_quadric`` with each vertex's 4×4 quadric Q_i
-  (float32; visible in the Spreadsheet);
+  (float32, relative to the origin below; visible in the Spreadsheet);
 * a lossless float64 side channel: the mesh custom properties ``_tq_vertices`` (N·3) and
-  ``_tq_quadrics`` (N·10, the packing of ``core.quadric``).  Names starting with ``_``
-  are hidden from the custom-properties panel.  Reading takes, per vertex, the float64
-  value where its float32 rounding still equals the mesh (position and ``tq_quadric``),
-  and the mesh's float32 value where the user has edited it; so an untouched object
-  round-trips exactly (also through saving and reopening the ``.blend``);
+  ``_tq_quadrics`` (N·10, the packing of ``core.quadric``), relative to the origin, and
+  ``_tq_origin`` (3, absent for origin 0: core.tetraquad's origin, in object space).
+  Names starting with ``_`` are hidden from the custom-properties panel.  Reading takes,
+  per vertex, the float64 value where its float32 rounding still equals the mesh
+  (position = origin + vertex, and ``tq_quadric``), and the mesh's float32 value where
+  the user has edited it; so an untouched object round-trips exactly (also through
+  saving and reopening the ``.blend``, undo, and linked duplicates, which share the
+  mesh and draw it each through its own object's matrix).  The origin belongs to the
+  data, not to the object's transform: the float32 object matrix would round an origin
+  10¹¹ away to steps of 8192, while the viewport draws every upload in a float64 local
+  frame (shaders/prepare.py) moved by the exact origin;
 * ``tq_metadata``: a JSON object (build parameters, residual, source object...).
 
 Every transfer goes through ``foreach_set``/``foreach_get`` with numpy buffers, so a
@@ -35,8 +42,11 @@ from .core.tetraquad import TetraQuad
 QUADRIC_ATTRIBUTE = "tq_quadric"
 EXACT_VERTICES_KEY = "_tq_vertices"
 EXACT_QUADRICS_KEY = "_tq_quadrics"
+#: the TetraQuad's origin (3 float64, object space); absent means 0
+ORIGIN_KEY = "_tq_origin"
 METADATA_KEY = "tq_metadata"
-#: the surface samples the fit used (float32 x y z, object space): what *crop* measures against
+#: the surface samples the fit used (float32 x y z, object space relative to the origin):
+#: what *crop* measures against
 SAMPLES_KEY = "_tq_samples"
 #: metadata key naming the object a TetraQuad was built from
 SOURCE_KEY = "source_object"
@@ -95,14 +105,15 @@ def set_samples(obj: Any, samples: Any) -> None:
         if SAMPLES_KEY in mesh:
             del mesh[SAMPLES_KEY]
         return
-    mesh[SAMPLES_KEY] = np.ascontiguousarray(samples, dtype=np.float32).reshape(-1)
+    local = np.asarray(samples, dtype=np.float64).reshape(-1, 3) - _origin(mesh)
+    mesh[SAMPLES_KEY] = np.ascontiguousarray(local, dtype=np.float32).reshape(-1)
 
 
 def get_samples(obj: Any) -> NDArray[np.float64] | None:
-    """The samples stored by :func:`set_samples` as (S, 3) float64, or None."""
+    """The samples stored by :func:`set_samples` as (S, 3) float64 (object space), or None."""
     mesh = _mesh_of(obj)
     a = None if mesh is None else _float_channel(mesh, SAMPLES_KEY)
-    return a.reshape(-1, 3) if a is not None and a.size and a.size % 3 == 0 else None
+    return a.reshape(-1, 3) + _origin(mesh) if a is not None and a.size and a.size % 3 == 0 else None
 
 
 def source_object_name(obj: Any) -> str | None:
@@ -122,12 +133,12 @@ def tetraquad_to_mesh(tq: TetraQuad, name: str = "TetraQuad", mesh: bpy.types.Me
         mesh = bpy.data.meshes.new(name)
     else:
         mesh.clear_geometry()
-        for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, METADATA_KEY, SAMPLES_KEY):
+        for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, ORIGIN_KEY, METADATA_KEY, SAMPLES_KEY):
             if key in mesh:
                 del mesh[key]
     vertices = np.ascontiguousarray(tq.vertices, dtype=np.float64)
     mesh.vertices.add(n)
-    mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
+    mesh.vertices.foreach_set("co", tq.positions().astype(np.float32).ravel())
     mesh.loops.add(4 * m)
     mesh.polygons.add(m)
     mesh.loops.foreach_set("vertex_index", tq.tets.astype(np.int32).ravel())
@@ -141,6 +152,8 @@ def tetraquad_to_mesh(tq: TetraQuad, name: str = "TetraQuad", mesh: bpy.types.Me
     attr.data.foreach_set("value", tq.quadrics.astype(np.float32).ravel())
     mesh[EXACT_VERTICES_KEY] = vertices.ravel()
     mesh[EXACT_QUADRICS_KEY] = np.ascontiguousarray(tq.packed_quadrics(), dtype=np.float64).ravel()
+    if tq.has_origin:
+        mesh[ORIGIN_KEY] = np.asarray(tq.origin, dtype=np.float64)
     mesh[METADATA_KEY] = metadata_json(tq.metadata)
     return mesh
 
@@ -260,7 +273,7 @@ def geometry_fingerprint(obj: Any) -> bytes:
     for a in _mesh_arrays(mesh):
         h.update(np.int64(a.size).tobytes())
         h.update(a.tobytes())
-    for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY):
+    for key in (EXACT_VERTICES_KEY, EXACT_QUADRICS_KEY, ORIGIN_KEY):
         raw = mesh.get(key)
         try:
             data = bytes(memoryview(raw)) if raw is not None else b"-"
@@ -285,13 +298,9 @@ def _read_mesh(mesh: bpy.types.Mesh, label: str) -> TetraQuad:
         )
     tets = corner_vert[loop_start[:, None] + np.arange(4, dtype=np.int32)].astype(np.int64)
 
-    vertices = co32.astype(np.float64)
+    origin = _origin(mesh)
+    vertices = _local_vertices(mesh, co32, origin)
     quadrics = q32.astype(np.float64)
-    exact_v = _exact_channel(mesh, EXACT_VERTICES_KEY, 3 * n)
-    if exact_v is not None:
-        exact_v = exact_v.reshape(n, 3)
-        same = (exact_v.astype(np.float32) == co32).all(axis=1)
-        vertices[same] = exact_v[same]
     exact_q = _exact_channel(mesh, EXACT_QUADRICS_KEY, 10 * n)
     if exact_q is not None:
         exact_q = _q.unpack(exact_q.reshape(n, 10))
@@ -300,9 +309,44 @@ def _read_mesh(mesh: bpy.types.Mesh, label: str) -> TetraQuad:
     if not _symmetric(quadrics):  # a hand-edited attribute: use its symmetric part
         quadrics = 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2))
     try:
-        return TetraQuad(vertices, tets, quadrics, get_metadata(mesh))
+        return TetraQuad(vertices, tets, quadrics, get_metadata(mesh), origin)
     except TetraQuadError as exc:
         raise TetraQuadError(f"'{label}': {exc}") from None
+
+
+def _origin(mesh: bpy.types.Mesh) -> NDArray[np.float64]:
+    """The stored origin (3,) float64; zeros when absent or unreadable."""
+    o = _exact_channel(mesh, ORIGIN_KEY, 3)
+    return o if o is not None and np.isfinite(o).all() else np.zeros(3)
+
+
+def _local_vertices(mesh: bpy.types.Mesh, co32: NDArray[np.float32], origin: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3) float64 vertices relative to ``origin``: the exact side channel where
+    origin + it still rounds to the mesh's float32 position, the edited position minus
+    the origin elsewhere."""
+    n = len(co32)
+    vertices = co32.astype(np.float64) - origin
+    exact_v = _exact_channel(mesh, EXACT_VERTICES_KEY, 3 * n)
+    if exact_v is not None:
+        exact_v = exact_v.reshape(n, 3)
+        same = ((exact_v + origin).astype(np.float32) == co32).all(axis=1)
+        vertices[same] = exact_v[same]
+    return vertices
+
+
+def object_bounds(obj: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(min, max) of a TetraQuad object's vertices in object space, in float64 from the
+    exact side channels (the float32 ``bound_box`` rounds an object 10¹¹ away to steps
+    of 8192); an object in edit mode, or a mesh without them, gives ``bound_box``."""
+    mesh = _mesh_of(obj)
+    if mesh is None or mesh.is_editmode or len(mesh.vertices) == 0 or EXACT_VERTICES_KEY not in mesh:
+        box = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)
+        return box.min(axis=0), box.max(axis=0)
+    co32 = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", co32)
+    origin = _origin(mesh)
+    local = _local_vertices(mesh, co32.reshape(-1, 3), origin)
+    return local.min(axis=0) + origin, local.max(axis=0) + origin
 
 
 def _symmetric(q: NDArray[np.float64]) -> bool:

@@ -5,7 +5,12 @@
 
 Everything in between runs in normalised coordinates p' = s (p − c) (s = 1 / diagonal),
 so tolerances are relative to the diagonal; the returned TetraQuad is in the input's own
-coordinates with C ≈ signed distance in input units (C < 0 inside).  The samples are
+coordinates with C ≈ signed distance in input units (C < 0 inside).  It comes back in
+the local frame x = p − c scaled to input units, with c as its origin (core.tetraquad),
+so its quadrics keep float64's precision at any offset; an input within FOLD_DISTANCE
+diagonals of the origin gets origin 0 instead (the quadrics translated into its own
+coordinates, the form every reader of the ``.npz`` format knows, at a rounding below
+~1e-10 of the diagonal).  The samples are
 validated once (:class:`core.sampling.Samples`) and normalised once; every stage after
 that trusts them.
 
@@ -36,9 +41,10 @@ __all__ = ["MIN_SAMPLES", "BuildParams", "BuildResult", "BuildSummary", "build_f
 
 #: Area of the zero set ÷ the input's area outside which the result gets a warning.
 AREA_RATIO_WARNING = 2.0
-#: |C| error at the vertices, ÷ the diagonal, from evaluating the returned quadrics in the
-#: input's coordinates, above which the input lies too far from the origin for them.
-PRECISION_LIMIT = 1e-3
+#: Distance of the input's box centre from the origin, in diagonals, up to which a build
+#: returns origin 0: a quadric's terms there are at most ~FOLD_DISTANCE² times its values
+#: near the surface, so float64 rounding stays near 1e-16 · 1e6 of the diagonal.
+FOLD_DISTANCE = 1e3
 
 
 @dataclass(frozen=True)
@@ -149,7 +155,7 @@ def build_from_points(
 def _build(samples: Samples, params: BuildParams, progress: Progress | None, warnings: list[str],
            timings: dict[str, float], surface: "Surface | None" = None, noise: float = 0.0) -> BuildResult:
     """Normalise, band-tetrahedralize, fit (with refinement), check the result (a zero
-    set, the input's area and openness, float64's precision), return in input units;
+    set, the input's area and openness), return in input units (module doc: the origin);
     ``timings`` holds the seconds of the stages before (sampling, normals); ``noise`` is
     the samples' measured noise in input units (0 for samples drawn from a mesh)."""
     from .fit import fit
@@ -172,7 +178,6 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     if fitted.residual.get("outside_samples", 0):
         warnings.append(f"{int(fitted.residual['outside_samples'])} samples lie outside the band and were not fitted")
     _report(progress, "finish", 0.0)
-    quadrics = norm.inverse_quadrics(fitted.quadrics)
     residual = dict(fitted.residual)
     for key in ("rms_value", "max_value"):
         if key in residual:
@@ -192,15 +197,15 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         "samples": int(len(samples.points)),
         "noise": float(noise),
     }
-    # the band and its refinement are positively oriented, and a similarity keeps them so
-    tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),
-                   metadata)
-    check_precision(tq, fitted.vertices, fitted.quadrics, norm)
-    # judged in the normalised frame, where the fitted values are exact (in the input's
-    # coordinates far from the origin, rounding flips the signs of values near zero)
+    # judged in the normalised frame, where the fitted values are exact
     unit_quadrics = np.asarray(fitted.quadrics, dtype=np.float64)
     unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
     warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
+    # the band and its refinement are positively oriented, and a similarity keeps them so
+    local = norm.local_quadrics(unit.quadrics)
+    tq = TetraQuad(norm.local(unit.vertices), unit.tets, 0.5 * (local + np.swapaxes(local, 1, 2)), metadata, norm.c)
+    if float(np.abs(norm.c).max()) * norm.scale <= FOLD_DISTANCE:
+        tq = tq.rebased(np.zeros(3))
     tq.metadata["warnings"] = list(warnings)
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
@@ -264,26 +269,6 @@ def check_budget(params: BuildParams, samples: int, area: float, estimated_norma
     from .budget import band_tets_from_area
 
     params.budget().check(samples, band_tets_from_area(area, float(params.tets.resolution)), estimated_normals=estimated_normals)
-
-
-def check_precision(tq: TetraQuad, vertices: NDArray, quadrics: NDArray, norm) -> None:
-    """BuildError when the quadrics, once in the input's coordinates, no longer hold the
-    fitted field: C at each vertex, evaluated in input units, against the normalised
-    fit's value (÷ s).  Rounding grows as (distance from the origin ÷ diagonal)², so an
-    input far from the origin for its size (an offset of 1e11 on a unit object) cannot
-    keep its surface in float64."""
-    from . import quadric as _qm
-
-    with np.errstate(all="ignore"):
-        normalised = _qm.evaluate(quadrics, vertices) / norm.scale
-        in_input = _qm.evaluate(tq.quadrics, tq.vertices)
-        error = float(np.max(np.abs(in_input - normalised))) * norm.scale
-    if not (error <= PRECISION_LIMIT):
-        offset = float(np.max(np.abs(norm.c)))
-        raise BuildError(
-            f"the input lies too far from the origin for its size (offset {offset:.3g}, diagonal {1.0 / norm.scale:.3g}): "
-            f"the quadrics in its coordinates lose the surface to rounding (error {error:.2g} of the diagonal); move it nearer the origin"
-        )
 
 
 def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagonal: float | None = None) -> list[str]:

@@ -133,7 +133,10 @@ def extract_zero_set(
     farther than ``tolerance`` × (the mean edge of its tetrahedron) from C = 0, at most
     ``max_rounds`` times; 0 keeps the uniform marching triangles.  Faces are oriented
     with normals towards C > 0 (outwards); empty arrays when there is no surface.
+    Vertices are in the TetraQuad's coordinates: found in its local frame, then moved by
+    its origin (one rounding, in float64).
     """
+    origin, tq = tq.origin, tq.at_origin()
     n = int(subdivisions)
     if not 1 <= n <= MAX_SUBDIVISIONS:
         raise TetraQuadError(f"subdivisions must be between 1 and {MAX_SUBDIVISIONS}, got {subdivisions}")
@@ -160,7 +163,7 @@ def extract_zero_set(
     vertices, faces, face_tet = _marching(tq, sel, n)
     if len(faces) and tolerance > 0.0 and max_rounds > 0:
         vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel)
-    return vertices, faces
+    return (vertices + origin if origin.any() else vertices), faces
 
 
 def _lattice_ids(names: NDArray[np.int64], base: int) -> NDArray[np.int64]:
@@ -239,7 +242,11 @@ def project_to_zero_set(tq: TetraQuad, points: ArrayLike, tet_ids: ArrayLike, re
     C(p + s d) is exactly the cubic  p̂Q_pp̂ᵀ + s (2 d̂Q_pp̂ᵀ + p̂Q_dp̂ᵀ) + s² (d̂Q_pd̂ᵀ +
     2 d̂Q_dp̂ᵀ) + s³ d̂Q_dd̂ᵀ  (d̂ = [d, 0]); Newton's method from s = 0 finds its root.
     Returns (points, converged: |s| < ``reach`` and |C| at the root ≤ 1e-6 |C(p)|); points
-    that did not converge are returned unchanged."""
+    that did not converge are returned unchanged.  Points in the TetraQuad's coordinates,
+    solved in its local frame."""
+    if tq.has_origin:
+        moved, ok = project_to_zero_set(tq.at_origin(), tq.to_local(points), tet_ids, reach, iterations)
+        return moved + tq.origin, ok
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     ids = np.asarray(tet_ids, dtype=np.int64).reshape(-1)
     reach = np.broadcast_to(np.asarray(reach, dtype=np.float64), (len(p),))

@@ -5,16 +5,24 @@
 =============  ==============  =====================================================
 key            shape / dtype   meaning
 =============  ==============  =====================================================
-``vertices``   (N, 3) float64  tet vertex positions
+``vertices``   (N, 3) float64  tet vertex positions, relative to ``origin``
 ``tets``       (M, 4) int64    vertex indices of each tetrahedron (positive volume)
-``quadrics``   (N, 10) float64 packed quadric per vertex (a..j, see core.quadric)
+``quadrics``   (N, 10) float64 packed quadric per vertex (a..j, see core.quadric),
+                               over coordinates relative to ``origin``
+``origin``     (3,) float64    optional: the point the two above are relative to
+                               (absent: 0); written only when it is not 0, so a file
+                               of an origin-0 TetraQuad is the same as before the key
 ``samples``    (S, 3) float64  optional: the surface samples the fit used
 ``normals``    (S, 3) float64  optional: their unit normals
 ``metadata``   () str          optional: JSON object (build parameters, residual...)
 =============  ==============  =====================================================
 
 The field C = p̂ Q p̂ᵀ is negative inside.  ``quadrics`` may also be stored as
-(N, 4, 4); the reader accepts both and always writes the packed form.
+(N, 4, 4); the reader accepts both and always writes the packed form.  A point p of the
+file's coordinates has the local coordinates p − origin, where the vertices and quadrics
+are given (core.tetraquad); ``samples`` and ``normals`` are in the file's coordinates.
+A reader that ignores ``origin`` reads an origin-0 file right, and puts a file with an
+origin at 0 (its shape intact, its placement lost).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .errors import FormatError, TetraQuadError
@@ -36,7 +44,7 @@ from .sampling import bounding_diagonal, check_coordinates
 from .tetraquad import TetraQuad
 
 NPZ_REQUIRED = ("vertices", "tets", "quadrics")
-NPZ_OPTIONAL = ("samples", "normals", "metadata")
+NPZ_OPTIONAL = ("origin", "samples", "normals", "metadata")
 #: Refuse archives whose members would unpack to more than this many bytes.
 MAX_UNPACKED_BYTES = 8 * 1024**3
 
@@ -50,6 +58,8 @@ def npz_arrays(
         "tets": tq.tets.astype(np.int64),
         "quadrics": tq.packed_quadrics(),
     }
+    if tq.has_origin:
+        arrays["origin"] = tq.origin.astype(np.float64)
     if samples is not None:
         arrays["samples"] = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
     if normals is not None:
@@ -189,8 +199,14 @@ def load_npz(path: str | os.PathLike) -> NpzContents:
     metadata: dict[str, Any] = {}
     if "metadata" in data:
         metadata = parse_metadata(data["metadata"], name)
+    origin = None
+    if "origin" in data:
+        o = data["origin"]
+        if o.shape != (3,) or not np.issubdtype(o.dtype, np.number) or np.iscomplexobj(o):
+            raise FormatError(f"{name}: origin must be three real numbers, got {o.shape} {o.dtype}")
+        origin = o.astype(np.float64)
     try:
-        tq = TetraQuad(data["vertices"], data["tets"], q, metadata)
+        tq = TetraQuad(data["vertices"], data["tets"], q, metadata, origin)
     except TetraQuadError as exc:
         raise FormatError(f"{name}: {exc}") from None
     except MemoryError:
@@ -262,6 +278,77 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+# ---------------------------------------------------------------------------------------
+# writing triangle meshes
+
+#: Mesh files the writer makes; PLY (binary, double), OBJ and OFF (17 significant digits)
+#: keep float64 positions; STL and glTF binary store float32 by their specifications.
+MESH_WRITE_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".glb")
+FLOAT32_FORMATS = (".stl", ".glb")
+#: Rounding to float32 (half a unit in the last place of the largest coordinate), ÷ the
+#: mesh's diagonal, above which a float32 format is refused: a 1-unit object 10¹¹ from
+#: the origin would be rounded to steps of 8192.
+FLOAT32_LIMIT = 1e-4
+
+
+def float32_problem(vertices: ArrayLike, name: str, file_type: str) -> str | None:
+    """Why a float32 mesh format cannot hold ``vertices`` (None when it can): rounding to
+    float32 moves them by more than FLOAT32_LIMIT of their diagonal."""
+    kind = str(file_type).lower().lstrip(".")
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if "." + kind not in FLOAT32_FORMATS or len(v) == 0:
+        return None
+    top = float(np.abs(v).max())
+    rounding = top * 2.0**-24
+    diagonal = bounding_diagonal(v)
+    if rounding <= FLOAT32_LIMIT * diagonal:
+        return None
+    return (f"{name}: {kind.upper()} stores float32 coordinates, which round these vertices (up to {top:.3g} from the "
+            f"origin) by up to {rounding:.3g}, {rounding / max(diagonal, 1e-300):.2g} of the surface's size; write PLY, "
+            "OBJ or OFF (float64) instead")
+
+
+def write_mesh(path: str | os.PathLike, vertices: ArrayLike, faces: ArrayLike, file_type: str) -> None:
+    """Write a triangle mesh straight to ``path`` (a path already staged by core.outputs)
+    as ``file_type`` (ply, obj, off, stl, glb).  PLY, OBJ and OFF keep the float64
+    positions (PLY's ``double`` properties; 17 significant digits, which read back to the
+    same float64, in the text formats) at any scale and offset.  STL and GLB hold float32
+    only: TetraQuadError (one line) when float32 would move the vertices by more than
+    FLOAT32_LIMIT of the diagonal."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    kind = str(file_type).lower().lstrip(".")
+    name = Path(path).name
+    if kind == "ply":
+        head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty double x\n"
+                f"property double y\nproperty double z\nelement face {len(f)}\n"
+                "property list uchar int vertex_indices\nend_header\n")
+        rows = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rows["n"], rows["i"] = 3, f
+        with open(path, "wb") as fh:
+            fh.write(head.encode("ascii"))
+            fh.write(v.astype("<f8").tobytes())
+            fh.write(rows.tobytes())
+    elif kind in ("obj", "off"):
+        with open(path, "w", encoding="ascii", newline="\n") as fh:
+            if kind == "obj":
+                np.savetxt(fh, v, fmt="v %.17g %.17g %.17g")
+                np.savetxt(fh, f + 1, fmt="f %d %d %d")
+            else:
+                fh.write(f"OFF\n{len(v)} {len(f)} 0\n")
+                np.savetxt(fh, v, fmt="%.17g %.17g %.17g")
+                np.savetxt(fh, f, fmt="3 %d %d %d")
+    elif "." + kind in FLOAT32_FORMATS:
+        import trimesh
+
+        problem = float32_problem(v, name, kind)
+        if problem:
+            raise TetraQuadError(problem)
+        trimesh.Trimesh(v, f, process=False).export(str(path), file_type=kind)
+    else:
+        raise TetraQuadError(f"{name}: meshes are written as {' '.join(MESH_WRITE_EXTENSIONS)}, not '.{kind}'")
 
 
 # ---------------------------------------------------------------------------------------

@@ -227,12 +227,16 @@ def classify(clip: ArrayLike) -> Projection:
 
 
 def classify_tetraquad(tq, mvp: ArrayLike) -> Projection:
-    """Classification of every tetrahedron of a TetraQuad under ``mvp`` (projection @ view @ model)."""
-    return classify(clip_positions(tq.vertices, tq.tets, mvp))
+    """Classification of every tetrahedron of a TetraQuad under ``mvp`` (projection @ view @ model),
+    applied to its local frame moved by its origin (mvp · T(origin), in float64)."""
+    m = np.array(mvp, dtype=np.float64)
+    m[:, 3] = m[:, :3] @ tq.origin + m[:, 3]
+    return classify(clip_positions(tq.vertices, tq.tets, m))
 
 
 def corner_attributes(tq, projection: Projection, tet_ids: ArrayLike | None = None):
-    """(p_in, p_out, Q_in, Q_out) per corner, shapes (M,12,3), (M,12,3), (M,12,4,4) ×2."""
+    """(p_in, p_out, Q_in, Q_out) per corner, shapes (M,12,3), (M,12,3), (M,12,4,4) ×2, in the
+    TetraQuad's local frame (its vertices' and quadrics' own)."""
     ids = np.arange(tq.n_tets) if tet_ids is None else np.asarray(tet_ids)
     V = tq.vertices[tq.tets[ids]]
     Q = tq.quadrics[tq.tets[ids]]

@@ -218,3 +218,22 @@ def transform(Q: ArrayLike, matrix: ArrayLike) -> NDArray[np.float64]:
     # two broadcast products: numpy runs each as one matrix product over the stack
     # (a three-operand einsum loops in C over every quadric)
     return np.matmul(np.matmul(Minv.T, np.asarray(Q, dtype=np.float64)), Minv)
+
+
+def translate(Q: ArrayLike, offset: ArrayLike) -> NDArray[np.float64]:
+    """Quadrics (..., 4, 4) of the same field in coordinates moved by ``offset`` (3,):
+    with p = p' + offset, C(p) = p̂ Q p̂ᵀ = p̂' Q' p̂'ᵀ for Q' = Tᵀ Q T, T = [[I, t], [0ᵀ, 1]].
+    Written out, Q = [[A, b], [bᵀ, c]] becomes A' = A, b' = b + A t, c' = c + tᵀ(2 b + A t):
+    no matrix inverse, and an offset of zero returns Q unchanged bit for bit."""
+    Q = np.asarray(Q, dtype=np.float64)
+    t = np.asarray(offset, dtype=np.float64).reshape(3)
+    out = np.array(Q, dtype=np.float64, copy=True)
+    if not t.any():
+        return out
+    At = Q[..., :3, :3] @ t  # (..., 3)
+    b = Q[..., :3, 3]
+    b_new = b + At
+    out[..., :3, 3] = b_new
+    out[..., 3, :3] = b_new
+    out[..., 3, 3] = Q[..., 3, 3] + (2.0 * b + At) @ t
+    return out

@@ -33,6 +33,11 @@ start at the near plane); the exact test is the clipping above, so the boxes onl
 to be conservative.  Pixels × candidate tets are processed in vectorised chunks.
 Perspective and orthographic projections are handled alike (the near/far points come
 from :func:`core.camera.pixel_rays`).
+
+Frame.  The rays are cast in the TetraQuad's local frame turned to world axes (origin at
+the world point of its origin, :func:`world_tetraquad`): the view matrix is moved there
+in float64 (V · T(origin)), so an object 10¹² from the world's origin keeps the
+precision it has at the origin; hit points are returned in world coordinates.
 """
 
 from __future__ import annotations
@@ -187,8 +192,10 @@ def _pair_chunks(col_lo, col_hi, row_lo, row_hi, width: int, chunk: int):
 
 
 def world_tetraquad(tq: TetraQuad, model_matrix: ArrayLike | None) -> TetraQuad:
-    """The TetraQuad in world coordinates p = M p_obj: vertices M v̂, quadrics M⁻ᵀ Q M⁻¹
-    (tets re-oriented if M mirrors)."""
+    """The TetraQuad in world coordinates p = M p_obj, as a TetraQuad whose origin is the
+    world point M ô of the object's origin o and whose arrays are turned by M's linear
+    part L only: vertices L v, quadrics L⁻ᵀ Q L⁻¹ (tets re-oriented if M mirrors), so
+    no term of them grows with the translation."""
     if model_matrix is None:
         return tq
     M = np.asarray(model_matrix, dtype=np.float64)
@@ -198,10 +205,13 @@ def world_tetraquad(tq: TetraQuad, model_matrix: ArrayLike | None) -> TetraQuad:
         raise TetraQuadError("model matrix must be affine (last row 0 0 0 1)")
     if abs(np.linalg.det(M[:3, :3])) < 1e-300:
         raise TetraQuadError("model matrix is singular")
-    vw = tq.vertices @ M[:3, :3].T + M[:3, 3]
-    Qw = _q.transform(tq.quadrics, M)
+    L = np.eye(4)
+    L[:3, :3] = M[:3, :3]
+    vw = tq.vertices @ L[:3, :3].T
+    Qw = _q.transform(tq.quadrics, L)
     Qw = 0.5 * (Qw + np.swapaxes(Qw, 1, 2))
-    return TetraQuad.from_arrays(vw, tq.tets, Qw, orient=True, metadata=tq.metadata)
+    origin = M[:3, :3] @ tq.origin + M[:3, 3]
+    return TetraQuad.from_arrays(vw, tq.tets, Qw, orient=True, metadata=tq.metadata, origin=origin)
 
 
 def raycast(
@@ -223,9 +233,13 @@ def raycast(
     width, height = int(width), int(height)
     if width <= 0 or height <= 0:
         raise TetraQuadError(f"image size must be positive, got {width}x{height}")
-    V = np.asarray(view, dtype=np.float64)
     P = np.asarray(projection, dtype=np.float64)
     tw = world_tetraquad(tq, model_matrix)
+    # the view from the world TetraQuad's local frame (module doc: Frame)
+    to_world = np.eye(4)
+    to_world[:3, 3] = tw.origin
+    V = np.asarray(view, dtype=np.float64) @ to_world
+    tw = tw.at_origin()
 
     p_near, p_far, _ = pixel_rays(V, P, width, height)
     p_near = p_near.reshape(-1, 3)
@@ -283,7 +297,7 @@ def raycast(
     depth = np.ones(n_pix)
     if hit.any():
         ph = p_near[hit] + best_s[hit, None] * ray[hit]
-        points[hit] = ph
+        points[hit] = ph + to_world[:3, 3]
         depth[hit] = window_depth(ph, V, P)
         n_exact[hit] = _unit(tw.gradient(ph, best_tet[hit], mode="exact"))
         n_blend[hit] = _unit(tw.gradient(ph, best_tet[hit], mode="blended"))

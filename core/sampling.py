@@ -511,6 +511,17 @@ class Normalization:
         """p = p' / s + c."""
         return np.asarray(points, dtype=np.float64) / self.scale + self.c
 
+    def local(self, points: ArrayLike) -> NDArray[np.float64]:
+        """x = p' / s: normalised points in input units relative to the centre, p = x + c."""
+        return np.asarray(points, dtype=np.float64) / self.scale
+
+    def local_quadrics(self, quadrics: ArrayLike) -> NDArray[np.float64]:
+        """Q_x = Sᵀ Q' S / s with S = diag(s, s, s, 1) (normalised-unit field → field in
+        input units over x = p − c, :meth:`local`), (..., 4, 4): the scale of
+        :meth:`inverse_quadrics` without its translation, so no term grows with |c|."""
+        S = np.array([self.scale, self.scale, self.scale, 1.0])
+        return np.asarray(quadrics, dtype=np.float64) * (S[:, None] * S[None, :]) / self.scale
+
     def forward_quadrics(self, quadrics: ArrayLike) -> NDArray[np.float64]:
         """Q' = s T⁻ᵀ Q T⁻¹ (input-unit field → normalised-unit field), (..., 4, 4)."""
         Tinv = np.linalg.inv(self.matrix())

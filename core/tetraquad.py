@@ -10,6 +10,16 @@ with C < 0 inside.  Its exact gradient is
     ∇C(p) = Σ_i λ_i(p) · 2 Q_i[0:3, :] p̂  +  Σ_i (p̂ Q_i p̂ᵀ) ∇λ_i,
 
 where the first sum alone is the thesis's "blended-quadric" normal.
+
+Origin.  A TetraQuad stores its vertices and quadrics relative to an ``origin`` (a
+translation, float64, zero by default): a point p of the TetraQuad's coordinates (the
+input's, or the object space in Blender) has local coordinates x = p − origin, and the
+arrays ``vertices`` and ``quadrics`` are in x.  A quadric's terms grow as the square of
+the distance from where it is expressed, so an object 10¹¹ of its diagonals from the
+origin keeps its field in float64 only in such a local frame.  The queries (``field``,
+``gradient``, ``locate``, ``barycentric``, ``bounds``, ``positions``) take and return
+points p; :meth:`TetraQuad.at_origin` views the same data with origin 0 (the local
+frame), and :meth:`TetraQuad.rebased` expresses it relative to another origin.
 """
 
 from __future__ import annotations
@@ -67,7 +77,8 @@ def orient_tets(vertices: ArrayLike, tets: ArrayLike) -> NDArray[np.int64]:
 
 @dataclass(eq=False)
 class TetraQuad:
-    """Vertices (N,3) float64, tets (M,4) int64, quadrics (N,4,4) float64 symmetric.
+    """Vertices (N,3) float64, tets (M,4) int64, quadrics (N,4,4) float64 symmetric,
+    all relative to ``origin`` (3,) float64 (module doc; zero by default).
 
     Construction validates; every fault raises :class:`TetraQuadError` with a one-line
     message.  ``metadata`` is a JSON-serialisable dict (build parameters, residual...).
@@ -77,11 +88,13 @@ class TetraQuad:
     tets: NDArray[np.int64]
     quadrics: NDArray[np.float64]
     metadata: dict[str, Any] = dc_field(default_factory=dict)
+    origin: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         self.vertices = _as_float_array(self.vertices, "vertices")
         self.quadrics = _as_float_array(self.quadrics, "quadrics")
         self.tets = _as_index_array(self.tets)
+        self.origin = np.zeros(3) if self.origin is None else _as_float_array(self.origin, "origin")
         self.metadata = dict(self.metadata or {})
         self.validate()
         self._cache: dict[str, Any] = {}
@@ -96,8 +109,10 @@ class TetraQuad:
         *,
         orient: bool = True,
         metadata: dict[str, Any] | None = None,
+        origin: ArrayLike | None = None,
     ) -> "TetraQuad":
-        """Build from raw arrays; quadrics may be (N,4,4) or packed (N,10).
+        """Build from raw arrays (relative to ``origin``); quadrics may be (N,4,4) or
+        packed (N,10).
 
         With ``orient`` inverted tetrahedra are flipped instead of rejected.
         """
@@ -110,12 +125,16 @@ class TetraQuad:
             t = _as_index_array(t)
             _check_indices(t, len(v))
             t = orient_tets(v, t)
-        return cls(np.asarray(vertices), t, q, metadata or {})
+        return cls(np.asarray(vertices), t, q, metadata or {}, origin)
 
     # -- validation -----------------------------------------------------------------
     def validate(self) -> None:
         """Raise TetraQuadError naming the first fault found."""
-        v, t, q = self.vertices, self.tets, self.quadrics
+        v, t, q, o = self.vertices, self.tets, self.quadrics, self.origin
+        if o.shape != (3,):
+            raise TetraQuadError(f"origin must have shape (3,), got {o.shape}")
+        if not np.isfinite(o).all():
+            raise TetraQuadError("origin contains NaN or infinite values")
         if v.ndim != 2 or v.shape[1] != 3:
             raise TetraQuadError(f"vertices must have shape (N, 3), got {v.shape}")
         if t.ndim != 2 or t.shape[1] != 4:
@@ -135,7 +154,7 @@ class TetraQuad:
             raise TetraQuadError(
                 f"vertices contain NaN or infinite values ({int(bad.sum())} vertices, first at index {int(np.argmax(bad))})"
             )
-        top = float(np.abs(v).max())
+        top = float(np.abs(v).max() + np.abs(o).max())
         if top > MAX_COORDINATE:
             raise TetraQuadError(
                 f"vertices reach {top:.3g}; coordinates up to {MAX_COORDINATE:.0e} in magnitude are supported"
@@ -181,15 +200,61 @@ class TetraQuad:
         """(N, 10) coefficients in the project's packing (see core.quadric)."""
         return _q.pack(self.quadrics)
 
+    @property
+    def has_origin(self) -> bool:
+        """Whether the origin is not zero (the arrays are relative to a point elsewhere)."""
+        return bool(self.origin.any())
+
+    def positions(self) -> NDArray[np.float64]:
+        """(N, 3) the vertices in the TetraQuad's coordinates, origin + vertices (each
+        rounded once to float64 there)."""
+        return self.vertices + self.origin if self.has_origin else self.vertices.copy()
+
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Axis-aligned bounding box (min, max) of the vertices."""
-        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+        """Axis-aligned bounding box (min, max) of the vertices, in the TetraQuad's
+        coordinates (origin included)."""
+        return self.vertices.min(axis=0) + self.origin, self.vertices.max(axis=0) + self.origin
+
+    def diagonal(self) -> float:
+        """Length of the bounding box's diagonal (the same in every frame)."""
+        return float(np.linalg.norm(self.vertices.max(axis=0) - self.vertices.min(axis=0)))
 
     def volumes(self) -> NDArray[np.float64]:
         return tet_volumes(self.vertices, self.tets)
 
     def copy(self) -> "TetraQuad":
-        return TetraQuad(self.vertices.copy(), self.tets.copy(), self.quadrics.copy(), dict(self.metadata))
+        return TetraQuad(self.vertices.copy(), self.tets.copy(), self.quadrics.copy(), dict(self.metadata),
+                         self.origin.copy())
+
+    def to_local(self, points: ArrayLike) -> NDArray[np.float64]:
+        """Points of the TetraQuad's coordinates in its local frame, p − origin (exact
+        for a point within a factor two of the origin, Sterbenz)."""
+        p = np.asarray(points, dtype=np.float64)
+        return p - self.origin if self.has_origin else p
+
+    def at_origin(self) -> "TetraQuad":
+        """The same arrays seen from the origin (origin 0, the local frame): no copy, no
+        validation, and the caches (barycentric maps, the locate tree) shared, since they
+        are made in the local frame."""
+        if not self.has_origin:
+            return self
+        view = object.__new__(TetraQuad)
+        view.vertices, view.tets, view.quadrics, view.metadata = self.vertices, self.tets, self.quadrics, self.metadata
+        view.origin = np.zeros(3)
+        view._cache = self._cache
+        return view
+
+    def rebased(self, origin: ArrayLike) -> "TetraQuad":
+        """The same TetraQuad relative to ``origin`` (3,): vertices moved by the change d
+        = old − new origin, quadrics by core.quadric.translate(Q, −d) (the field at every
+        point is kept; exactly when d is zero).  Relative to 0 it is the TetraQuad in its
+        coordinates' own form, which loses precision as (distance ÷ size)² far away."""
+        new = np.asarray(origin, dtype=np.float64).reshape(3)
+        d = self.origin - new
+        if not d.any():
+            return self
+        q = _q.translate(self.quadrics, -d)
+        return TetraQuad(self.vertices + d, self.tets, 0.5 * (q + np.swapaxes(q, 1, 2)), dict(self.metadata), new)
 
     # -- barycentric coordinates ----------------------------------------------------
     def _inverse_edges(self) -> NDArray[np.float64]:
@@ -208,7 +273,11 @@ class TetraQuad:
 
     def barycentric(self, points: ArrayLike, tet_ids: ArrayLike) -> NDArray[np.float64]:
         """(P,4) barycentric coordinates of points (P,3) in tets tet_ids (P,)."""
-        p = np.asarray(points, dtype=np.float64)
+        return self._barycentric(self.to_local(points), tet_ids)
+
+    def _barycentric(self, p: NDArray[np.float64], tet_ids: ArrayLike) -> NDArray[np.float64]:
+        """barycentric() of local points."""
+        p = np.asarray(p, dtype=np.float64)
         ids = np.asarray(tet_ids, dtype=np.int64)
         v0 = self.vertices[self.tets[ids, 0]]
         l123 = np.einsum("pij,pj->pi", self._inverse_edges()[ids], p - v0)
@@ -220,9 +289,12 @@ class TetraQuad:
         Candidates are the tetrahedra with the nearest centroids (scipy KD-tree); a point
         is inside when every barycentric coordinate is ≥ −tolerance.
         """
+        return self._locate(self.to_local(np.asarray(points, dtype=np.float64).reshape(-1, 3)), tolerance)
+
+    def _locate(self, p: NDArray[np.float64], tolerance: float = 1e-9) -> NDArray[np.int64]:
+        """locate() of local points (P, 3)."""
         from scipy.spatial import cKDTree
 
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if "kdtree" not in self._cache:
             centroids = self.vertices[self.tets].mean(axis=1)
             self._cache["kdtree"] = cKDTree(centroids)
@@ -244,7 +316,7 @@ class TetraQuad:
                 if not open_.any():
                     break
                 ids = cand[open_, j]
-                lam = self.barycentric(p[todo][open_], ids)
+                lam = self._barycentric(p[todo][open_], ids)
                 inside = (lam >= -tolerance).all(axis=1)
                 sub = np.flatnonzero(open_)[inside]
                 found[sub] = ids[inside]
@@ -254,7 +326,7 @@ class TetraQuad:
                 break
         if len(todo):
             # Points outside the bounding box are in no tet: skip the slow search for them.
-            lo, hi = self.bounds()
+            lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
             margin = tolerance * float(np.linalg.norm(hi - lo))
             todo = todo[((p[todo] >= lo - margin) & (p[todo] <= hi + margin)).all(axis=1)]
         if len(todo):
@@ -264,7 +336,7 @@ class TetraQuad:
                 cand = cand[np.isfinite(d)]
                 if len(cand) == 0:
                     continue
-                lam = self.barycentric(np.repeat(p[idx : idx + 1], len(cand), 0), cand)
+                lam = self._barycentric(np.repeat(p[idx : idx + 1], len(cand), 0), cand)
                 inside = np.flatnonzero((lam >= -tolerance).all(axis=1))
                 if len(inside):
                     result[idx] = cand[inside[0]]
@@ -272,8 +344,9 @@ class TetraQuad:
 
     # -- the field --------------------------------------------------------------------
     def _resolve(self, points: ArrayLike, tet_ids: ArrayLike | None):
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        ids = self.locate(p) if tet_ids is None else np.asarray(tet_ids, dtype=np.int64).reshape(-1)
+        """(local points, tet ids, whether each is in a tet) of query points."""
+        p = self.to_local(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        ids = self._locate(p) if tet_ids is None else np.asarray(tet_ids, dtype=np.int64).reshape(-1)
         ok = ids >= 0
         return p, ids, ok
 
@@ -282,7 +355,7 @@ class TetraQuad:
         p, ids, ok = self._resolve(points, tet_ids)
         out = np.full(len(p), np.nan)
         if ok.any():
-            lam = self.barycentric(p[ok], ids[ok])
+            lam = self._barycentric(p[ok], ids[ok])
             Qp = np.einsum("pk,pkij->pij", lam, self.quadrics[self.tets[ids[ok]]])
             out[ok] = _q.evaluate(Qp, p[ok])
         return out
@@ -298,7 +371,7 @@ class TetraQuad:
         out = np.full((len(p), 3), np.nan)
         if ok.any():
             pk, ik = p[ok], ids[ok]
-            lam = self.barycentric(pk, ik)
+            lam = self._barycentric(pk, ik)
             Qv = self.quadrics[self.tets[ik]]  # (P,4,4,4)
             Qp = np.einsum("pk,pkij->pij", lam, Qv)
             g = _q.gradient(Qp, pk)

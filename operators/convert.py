@@ -1,10 +1,17 @@
 """``tetraquad.convert_to_mesh``: a new mesh object holding the zero set C = 0 of the
 active TetraQuad (``core.extract.extract_zero_set``), with the same transform and in the
-same collections.  The TetraQuad object itself is left as it is."""
+same collections.  The TetraQuad object itself is left as it is.
+
+A Blender mesh holds float32 positions, so the new mesh holds the surface relative to
+the TetraQuad's origin (core.tetraquad; 0 for most) and the new object's transform
+carries the origin: the shape keeps float32's precision relative to its own size at
+any distance, while the placement is as exact as Blender's float32 object matrix (an
+origin 10¹¹ away rounds to steps of 8192)."""
 
 from __future__ import annotations
 
 import bpy
+from mathutils import Matrix
 
 from ..core.errors import TetraQuadError
 from .import_export import CROP, SUBDIVISIONS, _active_tetraquad_poll, _one_line, mesh_from_triangles, zero_set_of
@@ -27,7 +34,7 @@ class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
     def execute(self, context):
         src = context.active_object
         try:
-            verts, faces = zero_set_of(src, self.subdivisions, self.crop)
+            verts, faces, origin = zero_set_of(src, self.subdivisions, self.crop)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -38,7 +45,7 @@ class TETRAQUAD_OT_convert_to_mesh(bpy.types.Operator):
         mesh = mesh_from_triangles(name, verts, faces)
         mesh.shade_smooth()
         obj = bpy.data.objects.new(name, mesh)
-        obj.matrix_world = src.matrix_world.copy()
+        obj.matrix_world = src.matrix_world @ Matrix.Translation(tuple(float(x) for x in origin))
         collections = list(src.users_collection) or [context.collection]
         for coll in collections:
             coll.objects.link(obj)

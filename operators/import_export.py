@@ -270,15 +270,19 @@ class TETRAQUAD_OT_export_npz(bpy.types.Operator, ExportHelper):
 
 
 def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
-    """(vertices, faces) of the zero set C = 0 of a TetraQuad object, in object space
-    (core.extract's adaptive extraction); with ``crop`` only the parts near the samples
-    its fit used (core.extract.crop_to_samples)."""
+    """(vertices, faces, origin) of the zero set C = 0 of a TetraQuad object: float64
+    vertices relative to the TetraQuad's origin (3,), object space = origin + vertex
+    (core.extract's adaptive extraction, in its local frame); with ``crop`` only the
+    parts near the samples its fit used (core.extract.crop_to_samples)."""
     from ..core.extract import crop_distance, crop_to_samples, extract_zero_set
 
-    tq = storage.object_to_tetraquad(obj)
+    stored = storage.object_to_tetraquad(obj)
+    origin, tq = stored.origin, stored.at_origin()
     samples = storage.get_samples(obj) if crop else None
     if crop and samples is None:
         raise TetraQuadError(f"'{obj.name}' keeps no fit samples to crop against (build it again, or import an .npz that has samples)")
+    if samples is not None:
+        samples = samples - origin
     verts, faces = extract_zero_set(tq, subdivisions=subdivisions)
     verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -288,7 +292,7 @@ def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
         verts, faces = crop_to_samples(verts, faces, samples, crop_distance(tq, samples))
         if len(faces) == 0:
             raise TetraQuadError(f"'{obj.name}': cropping removed the whole zero set (no part of it lies near the samples)")
-    return verts, faces
+    return verts, faces, origin
 
 
 def _extract_default() -> int:
@@ -326,7 +330,8 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
     crop: CROP
     use_world_space: BoolProperty(
         name="World Space",
-        description="Apply the object's transform (otherwise write object-space coordinates, like the .npz)",
+        description="Apply the object's transform (otherwise write object-space coordinates, like the .npz); "
+        "positions are written in float64",
         default=False,
     )
 
@@ -335,8 +340,7 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
         return _active_tetraquad_poll(cls, context)
 
     def execute(self, context):
-        import trimesh
-
+        from ..core.io import write_mesh
         from ..core.outputs import atomic_output
 
         try:
@@ -350,12 +354,11 @@ class TETRAQUAD_OT_export_mesh(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         obj = context.active_object
         try:
-            verts, faces = zero_set_of(obj, self.subdivisions, self.crop)
-            if self.use_world_space:
-                m = np.array(obj.matrix_world, dtype=np.float64)
-                verts = verts @ m[:3, :3].T + m[:3, 3]
-            mesh = trimesh.Trimesh(verts, faces, process=False)
-            atomic_output(path, lambda tmp: mesh.export(str(tmp), file_type=ext[1:]), "mesh", MESH_EXPORT_EXTENSIONS)
+            verts, faces, origin = zero_set_of(obj, self.subdivisions, self.crop)
+            m = np.array(obj.matrix_world, dtype=np.float64) if self.use_world_space else np.eye(4)
+            # the origin joins the transform's translation first: one rounding per position
+            verts = verts @ m[:3, :3].T + (m[:3, :3] @ origin + m[:3, 3])
+            atomic_output(path, lambda tmp: write_mesh(tmp, verts, faces, ext), "mesh", MESH_EXPORT_EXTENSIONS)
         except TetraQuadError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

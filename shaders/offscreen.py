@@ -112,10 +112,15 @@ def render_tetraquad(
 
 
 def world_bounds(objects: Iterable) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Axis-aligned world bounds of the objects' local bounding boxes."""
+    """Axis-aligned world bounds of the objects' bounding boxes (in float64: the exact
+    vertices of a TetraQuad object, storage.object_bounds, whose float32 ``bound_box``
+    rounds an object far from the origin)."""
+    from .. import storage
+
     corners = []
     for obj in objects:
-        box = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)  # (8, 3) local
+        lo, hi = storage.object_bounds(obj)
+        box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         M = np.array(obj.matrix_world, dtype=np.float64)
         corners.append(box @ M[:3, :3].T + M[:3, 3])
     if not corners:

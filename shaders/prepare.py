@@ -2,9 +2,10 @@
 CPU once per upload, as plain numpy arrays (no ``gpu``: testable without a GPU).
 
 - the local frame: everything is stored relative to the centre of the object's box
-  (``frame`` maps it to object space; the quadrics are translated exactly in float64,
-  Q' = Tᵀ Q T), so the cubic's coefficients are formed in float32 without the
-  cancellation large coordinates cause;
+  (``frame`` maps it to object space: the TetraQuad's origin plus the centre of its
+  local box; the quadrics are translated in float64 by that centre only,
+  core.quadric.translate), so the cubic's coefficients are formed in float32 without
+  the cancellation large coordinates cause, and an origin 10¹² away never meets them;
 - only the tetrahedra that may hold a piece of the surface (core.bernstein: all
   Bernstein coefficients of one strict sign means no zero there; drawn or not, the image
   is the same) and the vertices they use;
@@ -32,8 +33,7 @@ from ..core.bernstein import bernstein_range, gradient_hull_of, packed_bernstein
 from ..core.errors import TetraQuadError
 from ..core.hull import covering_hull
 from ..core.normals import SmoothGradient, surface_weights
-from ..core.quadric import pack
-from ..core.quadric import transform as quadric_transform
+from ..core.quadric import pack, translate
 from ..core.tetraquad import TET_EDGES, inverse_edges
 from ..core.topology import first_entries_positive
 from .culling import BackfaceCulling, FacingAway, RayStarts
@@ -144,11 +144,12 @@ def prepare(tq, cull: bool = True) -> PreparedTetraQuad:
     """Prepare a TetraQuad for upload (module doc); ``cull=False`` keeps every tet."""
     if tq.n_vertices >= MAX_VERTICES:
         raise TetraQuadError(f"too many vertices for the GPU ray caster: {tq.n_vertices} (at most {MAX_VERTICES - 1})")
-    origin = 0.5 * (tq.vertices.min(axis=0) + tq.vertices.max(axis=0))
+    centre = tq.origin + 0.5 * (tq.vertices.min(axis=0) + tq.vertices.max(axis=0))
+    shift = centre - tq.origin  # exactly what centre adds to the origin (Sterbenz), so frame = origin + shift
     frame = np.eye(4)
-    frame[:3, 3] = origin
-    vertices = tq.vertices - origin
-    quadrics = quadric_transform(tq.quadrics, np.linalg.inv(frame))
+    frame[:3, 3] = centre
+    vertices = tq.vertices - shift
+    quadrics = translate(tq.quadrics, shift)
     low, high = bernstein_range(vertices, tq.tets, quadrics)
     keep = ((low <= 0.0) & (high >= 0.0)) if cull else np.ones(tq.n_tets, bool)
     tets = tq.tets[keep]

@@ -8,7 +8,8 @@ code, JSON nested
 past the parser's stack, ``.npy`` headers claiming 10¹² rows, archives claiming
 terabytes, NaN / infinite / 1e308 coordinates, flat and degenerate meshes, face indices
 out of range, PLY files whose data disagrees with their header, point clouds of four
-distinct points, a mesh far from the origin for its size, parts smaller than the
+distinct points, coordinates beyond 10¹⁵, a float32 mesh output of a surface far from
+the origin for its size, parts smaller than the
 tetrahedra, bad option values of every option, output paths that are folders, missing,
 equal to an input or with the wrong extension, and broken camera files.  Every one must
 end with exit status 2 and exactly one error line, no traceback, no file left in its
@@ -192,6 +193,9 @@ def make_inputs(folder: Path, marker: Path) -> dict[str, Path]:
     nan[3, 1] = np.nan
     files["nan_vertices.npz"] = _npz(folder / "nan_vertices.npz", **{**good, "vertices": nan})
     files["huge_vertices.npz"] = _npz(folder / "huge_vertices.npz", **{**good, "vertices": sphere.vertices * 1e300})
+    files["nan_origin.npz"] = _npz(folder / "nan_origin.npz", **good, origin=np.array([0.0, np.nan, 0.0]))
+    files["short_origin.npz"] = _npz(folder / "short_origin.npz", **good, origin=np.zeros(2))
+    files["beyond_origin.npz"] = _npz(folder / "beyond_origin.npz", **good, origin=np.array([3e15, 0.0, 0.0]))
     files["inverted.npz"] = _npz(folder / "inverted.npz", **{**good, "tets": sphere.tets[:, [1, 0, 2, 3]]})
     files["out_of_range.npz"] = _npz(folder / "out_of_range.npz", **{**good, "tets": sphere.tets + n})
     path = folder / "pickle.npz"
@@ -229,8 +233,10 @@ def make_inputs(folder: Path, marker: Path) -> dict[str, Path]:
     put("latin1.xyz", "0 0 0\n".encode() + b"\xff\xfe\xfa 1 2\n" * 20)
     put("count_only.pts", "1000\n")
     put("short_rows.xyz", "1 2\n3 4\n" * 20)
-    far = ball.vertices + 1e11  # a unit ball 1e11 from the origin: float64 quadrics cannot hold it
-    files["far.obj"] = _obj(folder / "far.obj", far, f)
+    # a unit ball 1e11 from the origin builds (in its local frame), but STL's float32 would
+    # round it to steps of 8192; one 2e15 away is beyond the coordinates read
+    files["far.obj"] = _obj(folder / "far.obj", ball.vertices + 1e11, f)
+    files["beyond.obj"] = _obj(folder / "beyond.obj", ball.vertices + 2e15, f)
     a = trimesh.creation.icosphere(subdivisions=2, radius=1e-3)
     b = a.copy()
     b.apply_translation([1e3, 0, 0])
@@ -277,18 +283,20 @@ def command_cases(inp: dict[str, Path], out: Path) -> list[list]:
         "str_vertices.npz", "complex_vertices.npz", "float_tets.npz", "bool_tets.npz", "str_quadrics.npz",
         "int_metadata.npz", "str_samples.npz", "no_vertices.npz", "no_tets.npz", "no_quadrics.npz",
         "flat_vertices.npz", "short_quadrics.npz", "nan_vertices.npz", "huge_vertices.npz", "inverted.npz",
+        "nan_origin.npz", "short_origin.npz", "beyond_origin.npz",
         "out_of_range.npz", "pickle.npz", "nested.npz", "huge_header.npz", "terabytes.npz",
     ):
         cases.append(["info", inp[name]])
-    for name in ("pickle.npz", "nested.npz", "huge_header.npz", "huge_vertices.npz"):
+    for name in ("pickle.npz", "nested.npz", "huge_header.npz", "huge_vertices.npz", "nan_origin.npz"):
         render(inp[name])
     for name in (
         "nan.obj", "inf.obj", "e308.obj", "flat.obj", "triangle.obj", "collinear.obj", "coincident.obj",
         "faces_out_of_range.obj", "claims_more.ply", "claims_fewer.ply", "faces_out_of_range.ply",
         "truncated_binary.ply", "four_points.xyz", "three_points.xyz", "nan_points.xyz", "words.xyz",
-        "latin1.xyz", "count_only.pts", "short_rows.xyz", "far.obj", "tiny_parts.obj",
+        "latin1.xyz", "count_only.pts", "short_rows.xyz", "beyond.obj", "tiny_parts.obj",
     ):
         build(inp[name], *FAST)
+    build(inp["far.obj"], "--mesh", "{out}/x.stl", *FAST)
     # bad option values
     for option, value in (
         ("--samples", "0"), ("--samples", "-5"), ("--samples", "abc"), ("--samples", "1e9"), ("--samples", "1000000000"),
@@ -471,7 +479,7 @@ IMPORT_FILES = (
        "float_tets.npz", "bool_tets.npz", "str_quadrics.npz", "int_metadata.npz", "str_samples.npz", "no_vertices.npz",
        "no_tets.npz", "no_quadrics.npz", "flat_vertices.npz", "short_quadrics.npz", "nan_vertices.npz",
        "inverted.npz", "out_of_range.npz", "pickle.npz", "nested.npz", "huge_header.npz", "terabytes.npz",
-       "nan.obj", "inf.obj", "e308.obj", "faces_out_of_range.obj", "claims_more.ply", "claims_fewer.ply",
+       "nan_origin.npz", "short_origin.npz", "beyond_origin.npz", "beyond.obj", "nan.obj", "inf.obj", "e308.obj", "faces_out_of_range.obj", "claims_more.ply", "claims_fewer.ply",
        "faces_out_of_range.ply", "truncated_binary.ply", "nan_points.xyz", "words.xyz",
        "latin1.xyz", "count_only.pts", "short_rows.xyz", "junk.blend"]
 )

@@ -333,3 +333,63 @@ def test_binary_junk_and_missing_geometry_files(tmp_path):
         io.load_geometry(tmp_path / "gone.obj")
     with raises(f"{tmp_path.name}: not a file"):
         io.load_geometry(tmp_path)
+
+
+# -- the origin ------------------------------------------------------------------------
+
+
+def test_an_origin_round_trips_and_origin_zero_files_stay_as_they_were(tmp_path, tq):
+    far = TetraQuad(tq.vertices, tq.tets, tq.quadrics, tq.metadata, np.array([1e12, -3.5e11, 7.25]))
+    io.save_npz(tmp_path / "far.npz", far)
+    back = io.load_npz(tmp_path / "far.npz").tetraquad
+    np.testing.assert_array_equal(back.origin, far.origin)
+    np.testing.assert_array_equal(back.vertices, far.vertices)
+    np.testing.assert_array_equal(back.quadrics, far.quadrics)
+    with np.load(tmp_path / "far.npz", allow_pickle=False) as z:
+        assert z["origin"].dtype == np.float64 and z["origin"].shape == (3,)
+    # an origin-0 TetraQuad writes no origin key: readers that predate it read it right
+    io.save_npz(tmp_path / "near.npz", tq)
+    with np.load(tmp_path / "near.npz", allow_pickle=False) as z:
+        assert "origin" not in z.files
+
+
+def test_a_file_without_an_origin_reads_as_origin_zero(tmp_path, tq):
+    path = write_npz(tmp_path / "old.npz", **good_arrays(tq))
+    back = io.load_npz(path).tetraquad
+    assert not back.has_origin
+    np.testing.assert_array_equal(back.vertices, tq.vertices)
+
+
+@pytest.mark.parametrize("origin, message", [
+    (np.zeros(2), "origin must be three real numbers"),
+    (np.zeros((1, 3)), "origin must be three real numbers"),
+    (np.array([True, False, True]), "origin must be three real numbers"),
+    (np.array([1.0, np.inf, 0.0]), "origin contains NaN or infinite values"),
+    (np.array([1e16, 0.0, 0.0]), "vertices reach"),
+])
+def test_bad_origins_are_refused(tmp_path, tq, origin, message):
+    refused(write_npz(tmp_path / "o.npz", origin=origin, **good_arrays(tq)), message)
+
+
+@pytest.mark.parametrize("scale, offset", [(1.0, 1e12), (1e-9, 0.0), (1e12, 0.0), (1e-9, 1e3)])
+@pytest.mark.parametrize("kind", ["ply", "obj", "off"])
+def test_mesh_writer_keeps_float64_at_any_scale_and_offset(tmp_path, scale, offset, kind):
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = sphere.vertices * scale + offset + np.array([0.0, 1.0, 2.0]) * scale * 0.1
+    path = tmp_path / f"m.{kind}"
+    io.write_mesh(path, v, sphere.faces, kind)
+    g = io.load_geometry(path)
+    np.testing.assert_array_equal(g.vertices, v)
+    np.testing.assert_array_equal(g.faces, sphere.faces)
+
+
+def test_float32_formats_are_refused_where_they_would_move_the_vertices(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    for kind in ("stl", "glb"):
+        with pytest.raises(TetraQuadError, match="stores float32 coordinates") as e:
+            io.write_mesh(tmp_path / f"far.{kind}", sphere.vertices + 1e11, sphere.faces, kind)
+        one_line(e)
+        assert not (tmp_path / f"far.{kind}").exists()
+        io.write_mesh(tmp_path / f"near.{kind}", sphere.vertices + 10.0, sphere.faces, kind)  # 1e-6 of the size
+        g = io.load_geometry(tmp_path / f"near.{kind}")
+        assert np.abs(g.vertices[g.faces] - (sphere.vertices + 10.0)[sphere.faces]).max() < 1e-5

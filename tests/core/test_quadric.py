@@ -141,3 +141,18 @@ def test_transform_moves_the_zero_set(rng):
     p = rng.normal(size=(12, 3))
     p_new = p @ A.T + M[:3, 3]
     np.testing.assert_allclose(q.evaluate(q.transform(Q, M), p_new), q.evaluate(Q, p), rtol=1e-9, atol=1e-9)
+
+
+def test_translate_moves_the_field_and_matches_the_affine_transform(rng):
+    A = rng.normal(size=(5, 4, 4))
+    Q = 0.5 * (A + np.swapaxes(A, 1, 2))
+    t = np.array([0.7, -1.3, 2.1])
+    moved = q.translate(Q, t)
+    x = rng.normal(size=(5, 3))
+    # p = x + t: the field over x is the old one at p
+    np.testing.assert_allclose(q.evaluate(moved, x), q.evaluate(Q, x + t), rtol=1e-12, atol=1e-12)
+    T = np.eye(4)
+    T[:3, 3] = -t  # x = T p
+    np.testing.assert_allclose(moved, q.transform(Q, T), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(moved, np.swapaxes(moved, 1, 2))
+    assert np.array_equal(q.translate(Q, np.zeros(3)), Q)

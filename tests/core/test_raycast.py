@@ -351,3 +351,36 @@ def test_clip_ray_tets_entry_and_exit():
     np.testing.assert_allclose([s_in[1], s_out[1]], [1 / 1.3, 1.0])  # ends inside: far clip
     assert s_in[2] >= s_out[2]  # misses
     np.testing.assert_allclose([s_in[3], s_out[3]], [0.0, 1.0])  # starts inside
+
+
+@pytest.mark.parametrize("offset", [1e6, 1e11, 1e12])
+def test_a_far_origin_renders_as_at_the_origin_with_the_camera_moved(sphere_tq, offset):
+    """The TetraQuad relative to an origin 1e12 away, seen from a camera moved by the
+    same offset: the same image as at the origin (hit for hit; depth to the float64
+    rounding of a view matrix 1e12 from the world's origin), and hit points on the
+    analytic sphere there.  Folded into world coordinates, the same field is noise."""
+    origin = np.array([offset, -0.75 * offset, 0.5 * offset])
+    far = TetraQuad(sphere_tq.vertices, sphere_tq.tets, sphere_tq.quadrics, {}, origin)
+    V0, P = cam.frame_bounds(*sphere_tq.bounds(), 1.0, margin=0.8)
+    T = np.eye(4)
+    T[:3, 3] = -origin
+    V = V0 @ T  # the camera moved by the origin: world p ↦ V0 (p − origin)
+    near_image = rc.raycast(sphere_tq, V0, P, 32, 32)
+    far_image = rc.raycast(far, V, P, 32, 32)
+    assert near_image.hit.sum() > 100
+    np.testing.assert_array_equal(far_image.hit, near_image.hit)
+    hit = near_image.hit
+    # the view matrix 1e12 away is itself rounded to its float64 spacing there (1.2e-4):
+    # the eye moves by that much, and the image with it; folded, the error would be O(1)
+    eye_rounding = np.spacing(offset)
+    np.testing.assert_allclose(far_image.depth[hit], near_image.depth[hit], atol=1e-9 + 2 * eye_rounding)
+    np.testing.assert_allclose(far_image.normal_exact[hit], near_image.normal_exact[hit], atol=1e-6 + 10 * eye_rounding)
+    radius = np.linalg.norm(far_image.points[hit] - (CENTER + origin), axis=1)
+    np.testing.assert_allclose(radius, RADIUS, atol=4 * eye_rounding + 1e-9)
+    # a model matrix moves the origin with it (rotation, then the translation)
+    M = np.eye(4)
+    M[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    M[:3, 3] = [5.0, 0.0, 0.0]
+    moved = rc.raycast(far, V @ np.linalg.inv(M), P, 32, 32, model_matrix=M)
+    np.testing.assert_array_equal(moved.hit, near_image.hit)
+    np.testing.assert_allclose(moved.depth[hit], near_image.depth[hit], atol=1e-9 + 2 * eye_rounding)

@@ -3,8 +3,9 @@ cannot be right refused or flagged.
 
 - Files keep their vertices at scales 1e-9 … 1e12 and offsets up to 1e12 (the vertex
   merge is relative; trimesh's absolute one collapsed them), and a build at those
-  scales returns a surface on the input's sphere to a fraction of the resolution;
-  an input too far from the origin for float64 quadrics is refused saying so.
+  scales and offsets returns a surface on the input's sphere to a fraction of the
+  resolution; far from the origin for its size it carries its box centre as origin
+  (its quadrics in a local frame), near it origin 0.
 - Over-budget builds (tets, memory, the closure's volume) are refused before the
   meshing starts, naming the budget; the estimates stay within a factor of the truth.
 - No zero set is refused; a surface of the wrong area or open where the input is
@@ -65,21 +66,45 @@ def test_the_merge_is_relative_and_keeps_file_order():
         np.testing.assert_array_equal(faces, [[0, 1, 2], [0, 1, 2]])
 
 
-@pytest.mark.parametrize("scale, offset", [(1e-9, 0.0), (1e12, 0.0), (1e6, 1e12)])
+@pytest.mark.parametrize("scale, offset", [(1e-9, 0.0), (1e12, 0.0), (1e6, 1e12), (1.0, 1e11), (1.0, 1e12)])
 def test_a_build_at_any_scale_returns_the_input_surface(scale, offset):
     sphere = trimesh.creation.icosphere(subdivisions=3)
     result = B.build_from_mesh(sphere.vertices * scale + offset, sphere.faces, BuildParams.from_dict(FAST))
     assert not result.warnings, result.warnings
-    v, f = extract_zero_set(result.tetraquad)
+    tq = result.tetraquad
+    far = offset > B.FOLD_DISTANCE * 2 * np.sqrt(3) * scale
+    assert tq.has_origin == far
+    if far:  # the local frame: vertices within the box, origin at its centre
+        np.testing.assert_allclose(tq.origin, offset, rtol=0, atol=0.05 * scale)  # the samples' box centre
+        assert np.abs(tq.vertices).max() < 2 * scale
+    v, f = extract_zero_set(tq)
     radius = np.linalg.norm(v - offset, axis=1) / scale
     assert len(f) > 100 and np.abs(radius - 1.0).max() < 0.03  # the resolution is 0.12 of the diagonal 3.46
+    # the field in the input's coordinates: |C| ≈ distance to the sphere, negative inside
+    on = sphere.vertices * scale + offset
+    c_on = tq.field(on)
+    c_in = tq.field(0.9 * sphere.vertices * scale + offset)  # inside, within the band
+    assert np.isfinite(c_on).all() and np.isfinite(c_in).mean() > 0.9
+    assert np.abs(c_on).max() < 0.03 * scale and (c_in[np.isfinite(c_in)] < 0).all()
 
 
-def test_an_input_too_far_from_the_origin_is_refused_saying_why():
+def test_a_unit_sphere_keeps_its_precision_at_every_offset():
+    """The same input at 0 and 1e12: the fitted field (relative to each one's origin)
+    agrees to the rounding of the input itself (1e12 has steps of 1.2e-4), not to
+    (1e12)² of it as quadrics in the input's coordinates would."""
     sphere = trimesh.creation.icosphere(subdivisions=3)
-    with pytest.raises(BuildError, match="too far from the origin for its size") as info:
-        B.build_from_mesh(sphere.vertices + 1e11, sphere.faces, BuildParams.from_dict(FAST))
-    assert "move it nearer the origin" in str(info.value) and "\n" not in str(info.value)
+    params = BuildParams.from_dict(FAST)
+    near = B.build_from_mesh(sphere.vertices, sphere.faces, params).tetraquad
+    for offset in (1e6, 1e9, 1e12):
+        far = B.build_from_mesh(sphere.vertices + offset, sphere.faces, params).tetraquad
+        probe = sphere.vertices * 0.9
+        c_near = near.field(probe)
+        c_far = far.field(probe + offset)
+        ok = np.isfinite(c_near) & np.isfinite(c_far)
+        assert ok.mean() > 0.9
+        # two fits of inputs that differ by the input's rounding (and a band that is
+        # not the same twice): the same field to a small share of the resolution
+        assert np.median(np.abs(c_near[ok] - c_far[ok])) < 0.01, offset
 
 
 def test_coordinates_beyond_the_limit_are_refused(tmp_path):

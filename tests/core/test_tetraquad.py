@@ -339,3 +339,81 @@ def test_inverse_edges_matches_lapack(rng):
     flat = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
     with pytest.raises(np.linalg.LinAlgError):
         inverse_edges(flat, np.array([[0, 1, 2, 3]]))
+
+
+# ---------------------------------------------------------------------------------------
+# the origin: arrays relative to a point far away
+
+
+def _random_tq(rng, n=3):
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), n, jitter=0.2, seed=4)
+    A = rng.normal(size=(len(v), 4, 4))
+    return TetraQuad(v, t, 0.5 * (A + np.swapaxes(A, 1, 2)))
+
+
+@pytest.mark.parametrize("offset", [1e-3, 7.5, 1e6, 1e12])
+def test_the_origin_moves_the_field_without_touching_its_arrays(rng, offset):
+    base = _random_tq(rng)
+    origin = np.array([offset, -0.5 * offset, 0.25 * offset])
+    far = TetraQuad(base.vertices, base.tets, base.quadrics, {}, origin)
+    assert far.has_origin and not base.has_origin
+    np.testing.assert_array_equal(far.vertices, base.vertices)
+    x = rng.uniform(-0.9, 0.9, (300, 3))
+    p = x + origin  # the points of the far TetraQuad's coordinates
+    x_seen = p - origin  # what it evaluates: x up to the rounding of p
+    ids = base.locate(x_seen)
+    np.testing.assert_array_equal(far.locate(p), ids)
+    np.testing.assert_array_equal(far.field(p), base.field(x_seen))
+    np.testing.assert_array_equal(far.gradient(p), base.gradient(x_seen))
+    np.testing.assert_array_equal(far.barycentric(p, ids), base.barycentric(x_seen, ids))
+    lo, hi = far.bounds()
+    np.testing.assert_array_equal(lo, base.vertices.min(0) + origin)
+    np.testing.assert_array_equal(far.positions(), base.vertices + origin)
+    assert far.diagonal() == base.diagonal()
+    view = far.at_origin()
+    assert not view.has_origin and view.vertices is far.vertices
+    np.testing.assert_array_equal(view.field(x), base.field(x))
+    copy = far.copy()
+    np.testing.assert_array_equal(copy.origin, origin)
+    assert copy.origin is not far.origin
+
+
+def test_rebased_keeps_the_field(rng):
+    tq = _random_tq(rng)
+    moved = tq.rebased([0.3, -0.2, 0.1])
+    np.testing.assert_array_equal(moved.origin, [0.3, -0.2, 0.1])
+    np.testing.assert_allclose(moved.positions(), tq.vertices, atol=1e-15)
+    p = rng.uniform(-0.9, 0.9, (200, 3))
+    np.testing.assert_allclose(moved.field(p), tq.field(p), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(moved.gradient(p), tq.gradient(p), rtol=1e-12, atol=1e-12)
+    back = moved.rebased(np.zeros(3))
+    np.testing.assert_allclose(back.quadrics, tq.quadrics, atol=1e-13)
+    assert tq.rebased(np.zeros(3)) is tq  # no change, no copy
+
+
+def test_a_far_origin_keeps_what_folding_would_lose(rng):
+    """A unit sphere 1e11 away: relative to its origin the field is the sphere's to
+    float64 rounding; folded into the coordinates 1e11 away the same quadric is noise."""
+    local = constant_tetraquad(q.sphere((0.0, 0.0, 0.0), 0.6), n=4)
+    origin = np.array([1e11, 2e11, -3e11])
+    far = TetraQuad(local.vertices, local.tets, local.quadrics, {}, origin)
+    surface = rng.normal(size=(100, 3))
+    surface *= 0.6 / np.linalg.norm(surface, axis=1, keepdims=True)
+    inside = 0.5 * surface
+    # the points themselves are rounded to 1.5e-5 at 1e11: the field sees that rounding
+    assert np.abs(far.field(surface + origin)).max() < 1e-4
+    assert (far.field(inside + origin) < -0.1).all()
+    folded = far.rebased(np.zeros(3))
+    assert np.abs(folded.field(surface + origin)).max() > 1.0
+
+
+@pytest.mark.parametrize("origin, message", [
+    ([0.0, 1.0], "origin must have shape (3,)"),
+    ([np.nan, 0.0, 0.0], "origin contains NaN"),
+    ([2e15, 0.0, 0.0], "vertices reach"),
+    (["a", "b", "c"], "origin must be a real numeric array"),
+])
+def test_bad_origins_are_refused(rng, origin, message):
+    base = _random_tq(rng, n=1)
+    with pytest.raises(TetraQuadError, match=re.escape(message)):
+        TetraQuad(base.vertices, base.tets, base.quadrics, {}, np.array(origin))
