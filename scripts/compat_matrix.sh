@@ -3,9 +3,9 @@
 # after the README's test command):
 #
 #   1. bpy 4.2.23 (the oldest supported API) and 4.5.18 wheels, Python 3.11 venvs on the
-#      host: the Blender part of the suite (registration, operators, offscreen GPU
-#      renders against the CPU reference, the zip installed);
-#   2. bpy 5.3.1 (the newest), Python 3.13 in a Debian 13 root: the whole suite;
+#      host: the Blender API tests (API_TESTS below);
+#   2. bpy 5.3.1 (the newest), Python 3.13 and numpy 2 in a Debian 13 root: the whole
+#      Blender part of the suite and the readers;
 #   3. real Blender windows under Xvfb: Debian 13's Blender 4.3.2 and Debian unstable's
 #      5.2.2 (tests/gui);
 #   4. the support table (out/ci-artifacts/support-matrix.md, and README.md's table) and
@@ -40,13 +40,23 @@ PY
   [ "$status" -eq 0 ] || failed+=("$name")
 }
 
+# What the older APIs run: registration, the shaders and offscreen renders against the
+# CPU reference, the screenshot and viewport paths, properties and panel, storage,
+# import/export, convert, the build operator, the zip installed.  The newest bpy runs the
+# whole Blender part and the readers (numpy 2).
+API_TESTS=(tests/blender/test_register.py tests/blender/test_render.py tests/blender/test_render_viewport.py
+           tests/blender/test_screenshot.py tests/blender/test_install.py tests/blender/test_properties_ui.py
+           tests/blender/test_storage.py tests/blender/test_import_export.py tests/blender/test_convert.py
+           tests/blender/test_build_operator.py tests/blender/test_workflow.py tests/shaders)
+NEWEST_TESTS=(tests/blender tests/shaders tests/core/test_io.py)
+
 all=(bpy-4.2 bpy-4.5 bpy-5.3 window-trixie window-sid table)
 [ $# -gt 0 ] && all=("$@")
 for s in "${all[@]}"; do
   case "$s" in
-    bpy-4.2) stage "$s" bash scripts/bpy_suite.sh 4.2.23 -- tests/blender ;;
-    bpy-4.5) stage "$s" bash scripts/bpy_suite.sh 4.5.18 -- tests/blender ;;
-    bpy-5.3) stage "$s" bash scripts/bpy_suite.sh 5.3.1 --root trixie -- tests ;;
+    bpy-4.2) stage "$s" bash scripts/bpy_suite.sh 4.2.23 -- "${API_TESTS[@]}" ;;
+    bpy-4.5) stage "$s" bash scripts/bpy_suite.sh 4.5.18 -- "${API_TESTS[@]}" ;;
+    bpy-5.3) stage "$s" bash scripts/bpy_suite.sh 5.3.1 --root trixie -- "${NEWEST_TESTS[@]}" ;;
     window-trixie) stage "$s" bash scripts/window_test.sh trixie --panel-image docs/images/sidebar-panel.png ;;
     window-sid) stage "$s" bash scripts/window_test.sh sid ;;
     table) stage "$s" .venv/bin/python scripts/support_table.py --readme README.md ;;

@@ -6,15 +6,18 @@ Reads the JUnit files ``bpy-VERSION.xml`` of the suites run on bpy wheels and th
 real-window runs ``window-NAME/{window-run,coverage}.json`` under the artifacts folder,
 and writes ``support-matrix.md`` there: one row per Blender series of
 scripts/support_matrix.py, one column per platform, each cell saying what it was tested
-with.  Cells no run reached say what the packaging tests checked for them (Blender's own
-compatibility and wheel filters, tests/blender/test_install.py).  With ``--readme`` the
-table between the ``<!-- support-matrix -->`` markers of that file is replaced.
+with (cells no run reached say what the packaging tests checked for them: Blender's own
+compatibility and wheel filters, tests/blender/test_install.py), and a table of the
+window runs' build times and redraw intervals.  With ``--readme`` the tables between the
+``<!-- support-matrix -->`` and ``<!-- window-timings -->`` markers of that file are
+replaced.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -25,6 +28,7 @@ from support_matrix import BLENDERS, DISTRIBUTION_BLENDERS, PLATFORMS  # noqa: E
 
 ROOT = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- support-matrix -->", "<!-- /support-matrix -->"
+TIMES_BEGIN, TIMES_END = "<!-- window-timings -->", "<!-- /window-timings -->"
 #: Debian root of each real-window run -> the distribution series it ran.
 WINDOW_ROOTS = {"trixie": "4.3 (Debian 13)", "sid": "5.2 (Debian unstable)"}
 #: Where each bpy wheel suite ran.
@@ -69,7 +73,7 @@ def window_cell(folder: Path) -> str | None:
     shots = coverage.get("shots", {})
     agreement = ", ".join(f"{k} {v['agreement']:.3f}" for k, v in shots.items()) or "no screenshot judged"
     driver = report.get("driver", {})
-    gui = [b["seconds"] for b in driver.get("builds", [])]
+    gui = [b["seconds"] for b in driver.get("builds", []) if not b["forced_redraws"]]
     batch = [b["seconds"] for b in driver.get("batch_builds", []) if b.get("exit") == 0]
     times = ""
     if gui and batch:
@@ -113,23 +117,54 @@ def table(artifacts: Path) -> str:
     return "\n".join(rows) + "\n"
 
 
+def _spread(values: list[float], unit: str = "s", scale: float = 1.0) -> str:
+    if not values:
+        return "—"
+    v = sorted(x * scale for x in values)
+    return f"{statistics.median(v):.{1 if unit == 's' else 0}f} ({v[0]:.{1 if unit == 's' else 0}f}–{v[-1]:.{1 if unit == 's' else 0}f}) {unit}"
+
+
+def timings(artifacts: Path) -> str:
+    """Panel build vs ``batch.py build`` and the viewport's redraw intervals, per window run."""
+    rows = ["| Blender (window) | panel Build, viewport idle | panel Build, viewport redrawn at 30 Hz | `blender -b -P batch.py -- build` | idle ÷ batch (medians) | redraw interval, no build | redraw interval during the build |",
+            "|" + " --- |" * 7]
+    for name in WINDOW_ROOTS:
+        run = artifacts / f"window-{name}" / "window-run.json"
+        if not run.is_file():
+            continue
+        d = json.loads(run.read_text()).get("driver", {})
+        idle = [b["seconds"] for b in d.get("builds", []) if not b["forced_redraws"]]
+        forced = [b["seconds"] for b in d.get("builds", []) if b["forced_redraws"]]
+        batch = [b["seconds"] for b in d.get("batch_builds", []) if b.get("exit") == 0]
+        during = [i for b in d.get("builds", []) if b["forced_redraws"] for i in b["redraw_intervals"]]
+        ratio = f"{statistics.median(idle) / statistics.median(batch):.2f}×" if idle and batch else "—"
+        rows.append(f"| {d.get('blender', name)} | {_spread(idle)} | {_spread(forced)} | {_spread(batch)} | {ratio} | "
+                    f"{_spread(d.get('idle_redraw_intervals', []), 'ms', 1000.0)} | {_spread(during, 'ms', 1000.0)} |")
+    return "\n".join(rows) + "\n"
+
+
+def replace_section(text: str, begin: str, end: str, body: str) -> str:
+    if begin not in text or end not in text:
+        raise SystemExit(f"support_table: no {begin} ... {end} section")
+    head, rest = text.split(begin, 1)
+    _old, tail = rest.split(end, 1)
+    return head + begin + "\n" + body + end + tail
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--artifacts", type=Path, default=ROOT / "out" / "ci-artifacts")
     ap.add_argument("--readme", type=Path)
     args = ap.parse_args(argv)
-    text = table(args.artifacts)
+    text, times = table(args.artifacts), timings(args.artifacts)
     args.artifacts.mkdir(parents=True, exist_ok=True)
-    (args.artifacts / "support-matrix.md").write_text(text)
+    (args.artifacts / "support-matrix.md").write_text(text + "\n" + times)
     if args.readme:
         readme = args.readme.read_text(encoding="utf-8")
-        if BEGIN not in readme or END not in readme:
-            print(f"support_table: {args.readme} has no {BEGIN} ... {END} section", file=sys.stderr)
-            return 1
-        head, rest = readme.split(BEGIN, 1)
-        _old, tail = rest.split(END, 1)
-        args.readme.write_text(head + BEGIN + "\n" + text + END + tail, encoding="utf-8")
-    print(text)
+        readme = replace_section(readme, BEGIN, END, text)
+        readme = replace_section(readme, TIMES_BEGIN, TIMES_END, times)
+        args.readme.write_text(readme, encoding="utf-8")
+    print(text + "\n" + times)
     return 0
 
 
