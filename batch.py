@@ -806,10 +806,13 @@ def exit_program(status: int) -> None:
       finalised: 4.2 crashes once any Python property update callback was registered
       (even after unregistering), 4.5 hangs while one is still registered.
     - Inside a Blender executable (``blender -b -P batch.py``): a SystemExit from a
-      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``),
-      which crashes some versions after GPU work, and a script that fails by raising
-      still exits 0.  So success returns from the script (Blender exits 0 on its own
-      path) and a failure ends the process through :func:`_end_process`."""
+      ``-P`` script makes Blender finalise Python from inside the script (``Py_Exit``);
+      while Python still holds gpu objects (the drawing code's cached shaders,
+      textures, offscreen buffers) freeing them there crashes (Blender 4.3.2 and
+      5.2.2: exit 139 with one GPUOffScreen alive, 0 when the script returns), and a
+      script that fails by raising still exits 0.  So success returns from the script
+      (Blender exits 0 on its own path) and a failure ends the process through
+      :func:`_end_process`."""
     if "bpy" not in sys.modules:
         sys.exit(status)
     if not inside_blender_binary() or status != 0:
