@@ -44,7 +44,7 @@ PY
 # CPU reference, the screenshot and viewport paths, properties and panel, storage,
 # import/export, convert, the build operator, the zip installed.  The newest bpy runs the
 # whole Blender part and the readers (numpy 2).
-API_TESTS=(tests/blender/test_register.py tests/blender/test_render.py tests/blender/test_render_viewport.py
+API_TESTS=(tests/blender/test_register.py tests/blender/test_exit.py tests/blender/test_render.py tests/blender/test_render_viewport.py
            tests/blender/test_screenshot.py tests/blender/test_install.py tests/blender/test_properties_ui.py
            tests/blender/test_storage.py tests/blender/test_import_export.py tests/blender/test_convert.py
            tests/blender/test_build_operator.py tests/blender/test_workflow.py tests/shaders)
