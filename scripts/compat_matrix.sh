@@ -63,6 +63,12 @@ for s in "${all[@]}"; do
     *) echo "compat_matrix: unknown stage '$s'" >&2; failed+=("$s") ;;
   esac
 done
+# Nothing of the roots' runs may be left behind: no mount below the roots, no process in them.
+left=$(awk -v r="${TETRAQUADS_CACHE:-$HOME/.cache/tetraquads}/roots/" 'index($2, r) == 1 {print $2}' /proc/self/mounts)
+if [ -n "$left" ]; then
+  echo "compat_matrix: mounts left behind: $left" >&2
+  failed+=(mounts)
+fi
 if [ ${#failed[@]} -gt 0 ]; then
   echo "compat_matrix: failed: ${failed[*]}" >&2
   exit 1
