@@ -7,7 +7,8 @@ Inputs: the meshes of ``../shared/data`` (bunny, spot, fandisk; skipped with a m
 when absent), procedural shapes made here (a thin disk, a tube along a trefoil knot, a
 faceted low-poly solid, a creased box, a critter with horns, ears and a tail), and a
 *scan* of each (``NAME-scan``): ``--samples`` area-uniform points with Gaussian noise of
-σ = 0.2 % or 0.5 % of the diagonal (alternating by input) plus 0.5 % outliers uniform in
+σ = 0.2 % or 0.5 % of the diagonal (alternating along the list of all inputs, so a scan
+gets the same σ and seed in any ``--inputs`` subset) plus 0.5 % outliers uniform in
 the box, written without normals to an ``.xyz`` file.
 
 For each input the product's own command line runs in a child process with its defaults:
@@ -297,7 +298,9 @@ def default_inputs() -> list[str]:
     return names + [f"{n}-scan" for n in names]
 
 
-def bench_input(name: str, index: int, args, workdir: Path) -> list[dict]:
+def bench_input(name: str, args, workdir: Path) -> list[dict]:
+    all_inputs = default_inputs()
+    index = all_inputs.index(name) if name in all_inputs else len(all_inputs)
     shape = load_input(name)
     if shape is None:
         return []
@@ -365,8 +368,8 @@ def main(argv=None) -> int:
         return 1
     rows = []
     with tempfile.TemporaryDirectory(prefix="tq_bench_") as tmp:
-        for index, name in enumerate(n.strip() for n in args.inputs.split(",") if n.strip()):
-            rows += bench_input(name, index, args, Path(tmp))
+        for name in (n.strip() for n in args.inputs.split(",") if n.strip()):
+            rows += bench_input(name, args, Path(tmp))
     print()
     print(_header())
     for r in rows:

@@ -153,14 +153,21 @@ def extract_zero_set(
             raise TetraQuadError(f"tet indices out of range: valid indices are 0..{tq.n_tets - 1}")
     if len(sel) == 0:
         return empty
-    # tets where C has one strict sign (Bernstein bound) hold no surface: skip them
-    sel = sel[may_contain_surface(tq.vertices, tq.tets[sel], tq.quadrics)]
-    if len(sel) == 0:
-        return empty
-    vertices, faces, face_tet = _marching(tq, sel, n)
+    vertices, faces, face_tet, sel = marching_zero_set(tq, n, sel)
     if len(faces) and tolerance > 0.0 and max_rounds > 0:
         vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel)
     return vertices, faces
+
+
+def marching_zero_set(tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: NDArray[np.int64] | None = None):
+    """Steps 1–4 (no adaptive refinement) on the tets ``tets`` (indices, default all)
+    whose Bernstein range holds 0: (vertices, faces, the tet of each face, those tets)."""
+    sel = np.arange(tq.n_tets) if tets is None else np.asarray(tets, dtype=np.int64)
+    # tets where C has one strict sign (Bernstein bound) hold no surface: skip them
+    sel = sel[may_contain_surface(tq.vertices, tq.tets[sel], tq.quadrics)]
+    if len(sel) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64), sel
+    return (*_marching(tq, sel, int(subdivisions)), sel)
 
 
 def _lattice_ids(names: NDArray[np.int64], base: int) -> NDArray[np.int64]:

@@ -343,11 +343,12 @@ def fit_local(
 # global fit
 
 
-def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams):
+def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edges: NDArray | None = None):
     """Per edge (i, j) (E,2) at its midpoint m: the value and gradient rows (E,4,2,10) of
     C_i − C_j (side 0 = +c_i, side 1 = −c_j) and the Hessian rows (E,6,2) on the
-    coefficients a..f of each side, weighted by √smoothness_weight."""
-    e = tet_edges(t)
+    coefficients a..f of each side, weighted by √smoothness_weight; over every edge of
+    the tets ``t``, or over ``edges`` when given."""
+    e = tet_edges(t) if edges is None else edges
     E = len(e)
     m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
     he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
@@ -469,33 +470,50 @@ def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
 def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: FitParams,
                   progress: Progress | None = None):
     """min |A c − b|² + ridge |c − c⁰|² from N = AᵀA, r = Aᵀb (:func:`_normal_equations`):
-    conjugate gradients on (N + ridge I) c = r + ridge c⁰, preconditioned by the inverses
-    of the diagonal 10×10 blocks of N + ridge I (block Jacobi).  N is modified (ridge)."""
-    n = len(c0)
+    conjugate gradients on (N + ridge I) c = r + ridge c⁰ (:func:`_conjugate_gradients`).
+    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs)."""
     on = _diagonal_positions(N)
     N.data[on] += ridge * np.eye(10)
-    inv = np.linalg.inv(N.data[on])
     rhs = r + ridge * c0.ravel()
+    return (*_conjugate_gradients(N, rhs, x0, params, progress), rhs)
+
+
+def _conjugate_gradients(N: sp.bsr_matrix, rhs: NDArray, x0: NDArray, params: FitParams,
+                         progress: Progress | None = None, extra: sp.spmatrix | None = None,
+                         extra_diagonal: NDArray | None = None, reduction: float = 0.0):
+    """Solve (N + extra) c = rhs by conjugate gradients from x0, preconditioned by the
+    inverses of the diagonal 10×10 blocks of N + extra (block Jacobi; ``extra_diagonal``
+    (n,10,10) holds those of ``extra``), until the residual is ``params.tolerance`` ×
+    |rhs| — or ``reduction`` × the starting residual, for a correction of a solution
+    x0 — or ``params.max_iterations``; (c (n,10), iterations, relative residual)."""
+    n = N.shape[0] // 10
+    diagonal = N.data[_diagonal_positions(N)]
+    if extra_diagonal is not None:
+        diagonal = diagonal + extra_diagonal
+    inv = np.linalg.inv(diagonal)
 
     def prec(r):
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
 
     def op(x):
-        return N @ x
+        return N @ x if extra is None else N @ x + extra @ x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
+    norm0 = float(np.linalg.norm(rhs)) or 1.0
+    stop = max(params.tolerance * norm0, reduction * float(np.linalg.norm(r)))
+    if np.linalg.norm(r) <= stop:
+        return x.reshape(n, 10), 0, float(np.linalg.norm(r) / norm0)
     z = prec(r)
     pdir = z.copy()
     rz = float(r @ z)
-    norm0 = float(np.linalg.norm(rhs)) or 1.0
     it = 0
     for it in range(1, params.max_iterations + 1):
         Ap = op(pdir)
         alpha = rz / float(pdir @ Ap)
         x += alpha * pdir
         r -= alpha * Ap
-        if np.linalg.norm(r) <= params.tolerance * norm0:
+        if np.linalg.norm(r) <= stop:
             break
         z = prec(r)
         rz_new = float(r @ z)
@@ -504,6 +522,30 @@ def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: Fi
         if progress is not None and it % 20 == 0:
             progress("fit", min(1.0, it / params.max_iterations))
     return x.reshape(n, 10), it, float(np.linalg.norm(r) / norm0)
+
+
+def _smoothness_matrix(v: NDArray, t: NDArray, h: NDArray, edges: NDArray, weight: float
+                       ) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
+    """BᵀB of the smoothness rows (:func:`_smoothness_rows`, weight ``weight``) of the
+    edges ``edges`` (E,2) only, and its diagonal 10×10 blocks (n,10,10)."""
+    from dataclasses import replace
+
+    n = len(v)
+    _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight), edges)
+    E = len(edges)
+    rows = np.zeros((E, 10, 2, 10))
+    rows[:, :4] = vg
+    i6 = np.arange(6)
+    rows[:, 4 + i6, 0, i6] = hess[:, :, 0]
+    rows[:, 4 + i6, 1, i6] = hess[:, :, 1]
+    R = rows.reshape(E * 10, 20)
+    cols = np.repeat(10 * edges[:, None, :, None] + np.arange(10), 10, axis=1).reshape(E * 10, 20)
+    B = sp.csr_matrix((R.ravel(), cols.ravel(), np.arange(0, R.size + 1, 20)), shape=(E * 10, 10 * n))
+    gram = np.einsum("eris,erjt->eisjt", rows, rows)  # (E,2,10,2,10)
+    diagonal = np.zeros((n, 10, 10))
+    np.add.at(diagonal, edges[:, 0], gram[:, 0, :, 0, :])
+    np.add.at(diagonal, edges[:, 1], gram[:, 1, :, 1, :])
+    return (B.T @ B).tocsr(), diagonal
 
 
 def fit_global(
@@ -516,9 +558,25 @@ def fit_global(
     return _fit_once(v, t, p, nrm, params, "global", progress)[0]
 
 
+@dataclass
+class _System:
+    """What a global fit keeps for refits on the same mesh: the scales, the located
+    samples and their rows, the tangent-plane distances at the vertices, the normal
+    matrix with the ridge, its right-hand side and the solution."""
+
+    h: NDArray[np.float64]
+    samples: _Samples
+    rows: tuple
+    dist: NDArray[np.float64]
+    N: sp.bsr_matrix
+    rhs: NDArray[np.float64]
+    c: NDArray[np.float64]
+
+
 def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress | None = None):
     """One fit on a fixed mesh; returns (quadrics, info incl. residual and stage seconds,
-    per-tet residual rms |C|/h + rms normal error)."""
+    per-tet residual rms |C|/h + rms normal error, the :class:`_System` of a global fit
+    or None)."""
     clock = time.perf_counter
     t0 = clock()
     h = vertex_scales(v, tet_edges(t), len(v))
@@ -532,14 +590,23 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     c = np.linalg.solve(N_local, r_local[..., None])[..., 0]
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
+    system = None
     if method == "global":
         N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel = _solve_global(N, r, ridge, c0, c, params, progress)
+        c, it, rel, rhs = _solve_global(N, r, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
+        system = _System(h, s, rows, dist, N, rhs, c)
+    Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
+    return Q, info, per_tet, system
+
+
+def _evaluate(v, t, h, s: _Samples, rows, c, info: dict) -> tuple[NDArray, NDArray]:
+    """Quadrics of the coefficients c and the residual at the samples (into ``info``),
+    per-tet residual rms |C|/h + rms normal error."""
+    t4 = time.perf_counter()
     Q = to_quadrics(c, v, h)
-    t4 = clock()
     # C and ∇C at the samples from their rows: value rows give C/h_s, gradient rows ∇C
     corners, value, grad = rows
     cs = c[corners]  # (P,4,10)
@@ -553,8 +620,56 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         np.bincount(s.tet, nerr**2, minlength=len(t)) / cnt
     )
     info.update(_residual_stats(val, nerr, gn, float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))), s.outside))
-    info["seconds_residual"] = clock() - t4
-    return Q, info, per_tet
+    info["seconds_residual"] = time.perf_counter() - t4
+    return Q, per_tet
+
+
+#: A repair's correction is solved until its residual is this share of its first one
+#: (the new rows change the field only around the repaired tets).
+REPAIR_REDUCTION = 0.01
+
+
+def _repair(v, t, system: _System, params: FitParams, info: dict):
+    """Regularise the field where its zero set has pieces that no group of samples
+    supports (core.support): smoothness rows of weight ``repair_weight`` on the edges
+    among the corners of the tets those pieces cross and their neighbours (one ring),
+    where the data leave the field free to change sign, then conjugate gradients again
+    from the last solution; up to ``repair_rounds`` times.  Returns (quadrics, per-tet
+    residual) or None when nothing was unsupported."""
+    from .support import sample_groups, unsupported_tets
+
+    h, s = system.h, system.samples
+    groups = sample_groups(s.points)
+    n = len(v)
+    edges = tet_edges(t)
+    smoothed = np.zeros(len(edges), dtype=bool)
+    extra, extra_diagonal = None, np.zeros((n, 10, 10))
+    rounds = comps = 0
+    for _ in range(params.repair_rounds):
+        bad, comps = unsupported_tets(TetraQuad(v, t, to_quadrics(system.c, v, h)), s.tet, groups)
+        if not bad.any():
+            break
+        near = np.zeros(n, dtype=bool)
+        near[t[bad]] = True
+        near[t[near[t].any(axis=1)]] = True  # and the tets touching them
+        new = near[edges].all(axis=1) & ~smoothed
+        if not new.any():
+            break
+        smoothed |= new
+        B, diagonal = _smoothness_matrix(v, t, h, edges[new], params.repair_weight)
+        extra = B if extra is None else extra + B
+        extra_diagonal += diagonal
+        system.c, it, rel = _conjugate_gradients(system.N, system.rhs, system.c, params, extra=extra,
+                                                 extra_diagonal=extra_diagonal, reduction=REPAIR_REDUCTION)
+        info["iterations"] = info.get("iterations", 0) + it
+        info["relative_residual"] = rel
+        rounds += 1
+    else:
+        comps = unsupported_tets(TetraQuad(v, t, to_quadrics(system.c, v, h)), s.tet, groups)[1]
+    info.update(repair_rounds=rounds, repaired_edges=int(smoothed.sum()), zero_set_components=comps)
+    if rounds == 0:
+        return None
+    return _evaluate(v, t, h, s, system.rows, system.c, info)
 
 
 def _residual_stats(val, nerr, gn, diag: float, outside: int) -> dict[str, float]:
@@ -631,10 +746,17 @@ def fit(
     timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
         t0 = time.perf_counter()
-        Q, info, per_tet = _fit_once(v, t, p, nrm, params, params.method,
-                                     None if progress is None else
-                                     (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))))
+        Q, info, per_tet, system = _fit_once(v, t, p, nrm, params, params.method,
+                                             None if progress is None else
+                                             (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))))
         timings["fit"] += time.perf_counter() - t0
+        if system is not None and params.repair_rounds > 0:
+            t0 = time.perf_counter()
+            repaired = _repair(v, t, system, params, info)
+            if repaired is not None:
+                Q, per_tet = repaired
+            timings["repair"] = timings.get("repair", 0.0) + time.perf_counter() - t0
+        del system
         res = {k: float(x) for k, x in info.items()}
         res.update(tets=int(len(t)), vertices=int(len(v)), step=step, noise=float(noise),
                    gradient_weight=params.gradient_weight, smoothness_weight=params.smoothness_weight)

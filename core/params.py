@@ -126,6 +126,11 @@ class FitParams:
                         weight gets ``noise_smoothing`` · ρ² added: noisy samples are
                         averaged, not interpolated.
     noise_smoothing:    smoothness weight per unit of ρ² (see ``noise_tolerance``).
+    repair_rounds:      rounds of regularising the field where its zero set has pieces
+                        no group of samples supports (core.support; global fit only;
+                        0 = none).
+    repair_weight:      weight of the smoothness rows those rounds add on the edges
+                        around the tets such pieces cross.
     """
 
     method: str = "global"
@@ -144,12 +149,14 @@ class FitParams:
     tolerance: float = 1e-6
     noise_tolerance: float = 0.012
     noise_smoothing: float = 0.001
+    repair_rounds: int = 3
+    repair_weight: float = 0.1
 
     def validate(self) -> None:
         if self.method not in ("local", "global"):
             raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
         for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge",
-                     "noise_smoothing"):
+                     "noise_smoothing", "repair_weight"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise BuildError(f"{name} must be a finite number ≥ 0, got {v!r}")
@@ -161,6 +168,8 @@ class FitParams:
             raise BuildError(f"refine_fraction must be in (0, 1], got {self.refine_fraction!r}")
         if not (np.isfinite(self.noise_tolerance) and self.noise_tolerance > 0):
             raise BuildError(f"noise_tolerance must be a positive number, got {self.noise_tolerance!r}")
+        if self.repair_rounds < 0:
+            raise BuildError(f"repair_rounds must be ≥ 0, got {self.repair_rounds!r}")
         if self.refinement_steps < 0:
             raise BuildError(f"refinement_steps must be ≥ 0, got {self.refinement_steps!r}")
 

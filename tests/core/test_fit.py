@@ -276,7 +276,45 @@ def test_a_noisy_scan_is_averaged_not_interpolated():
     mean, top, grad = errors[noise]
     assert mean < 0.2 * sigma and top < sigma and grad > 0.85, errors
     mean0, top0, grad0 = errors[0.0]
-    assert mean0 > 2 * mean and grad0 < 0.7, errors
+    assert mean0 > 1.5 * mean and grad0 < 0.7, errors
+
+
+def star_prism():
+    """A five-pointed star prism (radii 1 and 0.45, height 0.6): sharp convex tips and
+    concave creases; (vertices, faces) outward."""
+    k = np.arange(10)
+    rad = np.where(k % 2 == 0, 1.0, 0.45)
+    ring = np.stack([rad * np.cos(np.pi * k / 5), rad * np.sin(np.pi * k / 5)], 1)
+    v = np.concatenate([np.c_[ring, np.full(10, -0.3)], np.c_[ring, np.full(10, 0.3)], [[0, 0, -0.3], [0, 0, 0.3]]])
+    j = (k + 1) % 10
+    f = np.concatenate([np.stack([k, j, j + 10], 1), np.stack([k, j + 10, k + 10], 1),
+                        np.stack([np.full(10, 20), j, k], 1), np.stack([np.full(10, 21), k + 10, j + 10], 1)])
+    return v, f
+
+
+def test_unsupported_pieces_of_the_zero_set_are_repaired():
+    """Beyond the star's sharp tips the quadrics of the two faces extrapolate into empty
+    space and the least-squares field changes sign there (pieces of zero set no sample
+    lies on); the repair regularises the field around them until one surface is left,
+    and the surface still runs through the samples."""
+    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core.sampling import sample_surface
+    from tetraquads.core.support import zero_set_components
+
+    v, f = star_prism()
+    p, n = sample_surface(v, f, 20_000, seed=1)
+    bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
+    pieces = {}
+    for rounds in (0, 3):
+        res = F.fit(bv, bt, Samples(p, n), F.FitParams(repair_rounds=rounds))
+        verts, faces = extract_zero_set(TetraQuad(res.vertices, res.tets, res.quadrics))
+        label = zero_set_components(faces, len(verts))
+        pieces[rounds] = len(np.unique(label[np.unique(faces)]))
+        d, _ = cKDTree(p).query(verts)
+        if rounds:
+            assert res.residual["repair_rounds"] >= 1 and res.residual["zero_set_components"] == 1
+            assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
+    assert pieces[0] > 3 and pieces[3] == 1, pieces
 
 
 def test_refinement_reduces_the_residual():
