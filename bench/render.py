@@ -73,7 +73,8 @@ def triangle_batch(tq, keep):
 
     from tetraquads.core.extract import extract_zero_set
 
-    verts, faces = extract_zero_set(tq, subdivisions=1, tets=keep)
+    # uniform marching tetrahedra, one level (no adaptive refinement): the baseline mesh
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=keep, tolerance=0.0)
     shader = gpu.shader.from_builtin("SMOOTH_COLOR")
     vn = np.zeros_like(verts)
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
@@ -111,7 +112,7 @@ def stand_in_options(root: tuple[str, str] | None = None, resolve: tuple[str, st
 
     return DrawOptions(
         root_shader=program.make_root_shader(stand_in(*root)) if root else None,
-        resolve_shader=program.make_resolve_shader(stand_in(*resolve), "PHONG", True) if resolve else None,
+        resolve_shader=program.make_resolve_shader(stand_in(*resolve), "PHONG", "GRADIENT") if resolve else None,
     )
 
 

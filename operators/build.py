@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .. import storage
 from ..core.errors import TetraQuadError
+from .reports import report_failure
 
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
 ADDON_PACKAGE = __package__.rpartition(".")[0]
@@ -43,15 +44,6 @@ PACKAGE_ROOT = Path(__file__).parents[1]
 CHILD_MODULE = "tetraquads.core.job"
 NORMAL_ATTRIBUTE = "tq_normal"
 TIMER_SECONDS = 0.1
-
-#: the child process: load the package by path under a private name, run the core's job
-CHILD_SCRIPT = (
-    "import importlib, importlib.util, sys\n"
-    "root, name = sys.argv[1], '_tetraquads_build_job'\n"
-    "spec = importlib.util.spec_from_file_location(name, root + '/__init__.py', submodule_search_locations=[root])\n"
-    "pkg = importlib.util.module_from_spec(spec); sys.modules[name] = pkg; spec.loader.exec_module(pkg)\n"
-    "sys.exit(importlib.import_module(name + '.core.build').main(sys.argv[2:]))\n"
-)
 
 
 # ---------------------------------------------------------------------------------------
@@ -193,14 +185,20 @@ def replace_tetraquad(obj: bpy.types.Object, tq: Any, meta: dict[str, Any], samp
 
 
 def set_progress(context: bpy.types.Context, fraction: float, text: str) -> None:
+    """Show the build's progress in the sidebar and the status bar.  Only a change is
+    shown, and only the regions showing it are redrawn: a viewport redrawn on every
+    timer tick (a full frame on a software rasteriser) took the CPU the build needs."""
+    fraction = float(min(max(fraction, 0.0), 1.0))
     wm = context.window_manager
     if hasattr(wm, "tetraquad_progress"):
-        wm.tetraquad_progress = float(min(max(fraction, 0.0), 1.0))
+        if abs(wm.tetraquad_progress - fraction) < 1e-6 and wm.tetraquad_progress_text == text:
+            return
+        wm.tetraquad_progress = fraction
         wm.tetraquad_progress_text = text
     workspace = getattr(context, "workspace", None)
     if workspace is not None and not bpy.app.background:
         workspace.status_text_set(f"TetraQuads: {text} ({fraction * 100:.0f} %) - Esc to cancel")
-    _redraw(context)
+    _redraw_progress(context)
 
 
 def clear_progress(context: bpy.types.Context) -> None:
@@ -211,16 +209,19 @@ def clear_progress(context: bpy.types.Context) -> None:
     workspace = getattr(context, "workspace", None)
     if workspace is not None and not bpy.app.background:
         workspace.status_text_set(None)
-    _redraw(context)
+    _redraw_progress(context)
 
 
-def _redraw(context: bpy.types.Context) -> None:
+def _redraw_progress(context: bpy.types.Context) -> None:
+    """Tag the sidebars of the 3D views (where the panel's progress bar is)."""
     screen = getattr(context, "screen", None)
     if screen is None:
         return
     for area in screen.areas:
-        if area.type in {"VIEW_3D", "PROPERTIES"}:
-            area.tag_redraw()
+        if area.type == "VIEW_3D":
+            for region in area.regions:
+                if region.type == "UI":
+                    region.tag_redraw()
 
 
 def build_running(context: bpy.types.Context) -> bool:
@@ -381,15 +382,8 @@ class _BuildBase:
             else:
                 result = core_build.build_from_mesh(geometry.vertices, geometry.faces, params, progress=progress)
             message = self._store(context, source, result, settings)
-        except TetraQuadError as exc:
-            self.report({"ERROR"}, " ".join(str(exc).split()))
-            return {"CANCELLED"}
-        except Exception as exc:  # a bug or a library failure: one line here, details on the console
-            import traceback
-
-            traceback.print_exc()
-            self.report({"ERROR"}, f"Build failed: {type(exc).__name__}: {' '.join(str(exc).split())}"[:400])
-            return {"CANCELLED"}
+        except Exception as exc:
+            return report_failure(self, "Build", exc)
         finally:
             clear_progress(context)
         self._report_result(message, result)
