@@ -136,21 +136,22 @@ def build_from_points(
         samples = Samples(samples.points[~bad], None if samples.normals is None else samples.normals[~bad])
         warnings.append(f"dropped {int(bad.sum())} of {len(bad)} points as outliers (off the surface the others describe)")
     timings["outliers"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _report(progress, "normals", 0.0)
+    k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
     if samples.normals is None:
-        t0 = time.perf_counter()
-        _report(progress, "normals", 0.0)
-        k, noise = normal_neighbours(samples.points, int(params.sampling.normal_neighbours))
         samples = Samples(samples.points, estimate_normals(samples.points, k=k))
         warnings.append(f"the points had no normals; estimated them from {k} neighbours (orientation may be wrong in places)")
-        timings["normals"] = time.perf_counter() - t0
-    return _build(samples, params, progress, warnings, timings, surface)
+    timings["normals"] = time.perf_counter() - t0
+    return _build(samples, params, progress, warnings, timings, surface, noise)
 
 
 def _build(samples: Samples, params: BuildParams, progress: Progress | None, warnings: list[str],
-           timings: dict[str, float], surface: "Surface | None" = None) -> BuildResult:
+           timings: dict[str, float], surface: "Surface | None" = None, noise: float = 0.0) -> BuildResult:
     """Normalise, band-tetrahedralize, fit (with refinement), check the result (a zero
     set, the input's area and openness, float64's precision), return in input units;
-    ``timings`` holds the seconds of the stages before (sampling, normals)."""
+    ``timings`` holds the seconds of the stages before (sampling, normals); ``noise`` is
+    the samples' measured noise in input units (0 for samples drawn from a mesh)."""
     from .fit import fit
     from .sampling import Normalization
     from .tetrahedralize import unit_band_tets
@@ -166,7 +167,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
                           area=None if surface is None else surface.area, budget=params.budget())
     t_band = time.perf_counter() - t_start
     _report(progress, "fit", 0.0)
-    fitted = fit(v, t, unit, params.fit, max_tets=int(params.tets.max_tets),
+    fitted = fit(v, t, unit, params.fit, max_tets=int(params.tets.max_tets), noise=float(noise) * norm.scale,
                  progress=None if progress is None else (lambda stage, f: _report(progress, "fit", f)))
     if fitted.residual.get("outside_samples", 0):
         warnings.append(f"{int(fitted.residual['outside_samples'])} samples lie outside the band and were not fitted")
@@ -189,12 +190,17 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         "band": {k: x for k, x in band_info.items() if isinstance(x, (int, float, str))},
         "warnings": list(warnings),
         "samples": int(len(samples.points)),
+        "noise": float(noise),
     }
     # the band and its refinement are positively oriented, and a similarity keeps them so
     tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),
                    metadata)
     check_precision(tq, fitted.vertices, fitted.quadrics, norm)
-    warnings.extend(check_zero_set(tq, surface, norm.scale))
+    # judged in the normalised frame, where the fitted values are exact (in the input's
+    # coordinates far from the origin, rounding flips the signs of values near zero)
+    unit_quadrics = np.asarray(fitted.quadrics, dtype=np.float64)
+    unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
+    warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
     tq.metadata["warnings"] = list(warnings)
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
@@ -280,11 +286,12 @@ def check_precision(tq: TetraQuad, vertices: NDArray, quadrics: NDArray, norm) -
         )
 
 
-def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list[str]:
+def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagonal: float | None = None) -> list[str]:
     """Refuse a TetraQuad without a zero set; warn (returned lines) when the zero set's
     area or openness contradicts the input's.  Measured on the zero set of the tets
     whose corner values change sign (marching tetrahedra without subdivision: cheap,
-    and within a few per cent of the area)."""
+    and within a few per cent of the area); ``scale`` turns ``tq``'s lengths into
+    diagonals of the input, ``diagonal`` is the input's (for the message)."""
     from .extract import extract_zero_set
     from .sampling import face_areas_normals
 
@@ -295,10 +302,11 @@ def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float) -> list
         verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
     if len(faces) == 0:
         lo, hi = tq.bounds()
+        diagonal = float(np.linalg.norm(hi - lo)) if diagonal is None else float(diagonal)
         raise BuildError(
             "the fitted field has no zero set (C = 0 nowhere in the band): the surface's parts are smaller than the "
             f"tetrahedra (resolution {tq.metadata.get('build_params', {}).get('resolution', '?')} of the diagonal "
-            f"{float(np.linalg.norm(hi - lo)):.3g}); lower the resolution value or build the parts separately"
+            f"{diagonal:.3g}); lower the resolution value or build the parts separately"
         )
     warnings = []
     if surface is not None and surface.area > 0:
