@@ -300,14 +300,25 @@ def float32_problem(vertices: ArrayLike, name: str, file_type: str) -> str | Non
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if "." + kind not in FLOAT32_FORMATS or len(v) == 0:
         return None
+    if not float32_frame(v).any():
+        return None
     top = float(np.abs(v).max())
     rounding = top * 2.0**-24
     diagonal = bounding_diagonal(v)
-    if rounding <= FLOAT32_LIMIT * diagonal:
-        return None
     return (f"{name}: {kind.upper()} stores float32 coordinates, which round these vertices (up to {top:.3g} from the "
             f"origin) by up to {rounding:.3g}, {rounding / max(diagonal, 1e-300):.2g} of the surface's size; write PLY, "
             "OBJ or OFF (float64) instead")
+
+
+def float32_frame(vertices: ArrayLike) -> NDArray[np.float64]:
+    """The offset (3,) a float32 copy of ``vertices`` should be taken relative to: the
+    centre of their box where float32 would round them by more than FLOAT32_LIMIT of
+    their diagonal (a Blender mesh far from the origin for its size, its object's
+    location carrying the offset), else zeros."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    if len(v) == 0 or float(np.abs(v).max()) * 2.0**-24 <= FLOAT32_LIMIT * bounding_diagonal(v):
+        return np.zeros(3)
+    return 0.5 * (v.min(axis=0) + v.max(axis=0))
 
 
 def write_mesh(path: str | os.PathLike, vertices: ArrayLike, faces: ArrayLike, file_type: str) -> None:

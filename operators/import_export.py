@@ -177,10 +177,17 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
         return obj
 
     def _import_geometry(self, context, path: Path):
-        from ..core.io import load_geometry
+        from ..core.io import float32_frame, load_geometry
 
         geom = load_geometry(path)
         warning = None
+        # far from the origin for its size, float32 would collapse the mesh: it is kept
+        # relative to its box centre, which the object's location carries
+        offset = float32_frame(geom.vertices)
+        if offset.any():
+            geom.vertices = geom.vertices - offset
+            warning = (f"{path.name} lies {float(np.abs(offset).max()):.3g} from the origin, too far for Blender's float32 "
+                       "for its size: its mesh is relative to its centre, the object's location carries the offset")
         normals = geom.normals
         if geom.is_point_cloud and normals is None:
             from ..core.sampling import estimate_normals
@@ -189,12 +196,13 @@ class TETRAQUAD_OT_import_file(bpy.types.Operator, ImportHelper):
             if len(geom.vertices) < 3:
                 raise TetraQuadError(f"{path.name}: a point cloud needs at least 3 points to estimate normals, got {len(geom.vertices)}")
             normals = np.asarray(estimate_normals(geom.vertices, k=k), dtype=np.float64)
-            warning = f"{path.name} has no normals: estimated them from {k} neighbours per point"
+            warning = "; ".join(filter(None, [warning, f"{path.name} has no normals: estimated them from {k} neighbours per point"]))
         mesh = mesh_from_triangles(path.stem, geom.vertices, None if geom.is_point_cloud else geom.faces)
         try:
             if geom.is_point_cloud:
                 set_point_normals(mesh, normals)
             obj = bpy.data.objects.new(path.stem, mesh)
+            obj.location = tuple(float(x) for x in offset)
         except Exception:
             bpy.data.meshes.remove(mesh)
             raise

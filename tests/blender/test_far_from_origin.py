@@ -334,3 +334,33 @@ def test_screenshot_of_a_far_object(gpu_ready, tmp_path, sphere_tq):
     ref = raycast(storage.object_to_tetraquad(obj), view, projection, SIZE, SIZE)
     assert ref.hit.mean() > 0.04
     assert float((alpha != ref.hit).mean()) < 0.01
+
+
+def test_import_of_a_far_mesh_keeps_its_shape_and_builds(tmp_path, capfd):
+    """A unit lumpy shape 1e11 away in float32 would collapse to a few points; the mesh
+    is kept relative to its centre and the object's location carries the offset, so a
+    build from it sees the shape (and returns origin 0 in that object's space)."""
+    from tetraquads.core.io import write_mesh
+
+    v, f = lumpy()
+    offset = 1e11 * DIRECTION
+    write_mesh(tmp_path / "far.ply", v + offset, f, "ply")
+    assert bpy.ops.tetraquad.import_file(filepath=str(tmp_path / "far.ply")) == {"FINISHED"}
+    printed = capfd.readouterr()
+    assert "too far for Blender's float32" in printed.out + printed.err
+    obj = bpy.data.objects["far"]
+    co = np.empty(3 * len(obj.data.vertices), dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    centre = 0.5 * (v.min(0) + v.max(0))
+    # the file's shape relative to its box centre: float32 of values near 1 (and the
+    # file's own rounding at 1e11)
+    expected = (v + offset) - (offset + centre)
+    assert np.abs(co.reshape(-1, 3) - expected).max() < 1e-6 + 2 * np.spacing(1e11)
+    np.testing.assert_allclose(np.array(obj.location), offset + centre, rtol=1e-7)
+    s = obj.tetraquad_build
+    s.samples, s.resolution, s.seed = 3000, 0.12, 1
+    assert bpy.ops.tetraquad.build() == {"FINISHED"}
+    built = bpy.context.active_object
+    tq = storage.object_to_tetraquad(built)
+    assert not tq.has_origin and np.abs(tq.vertices).max() < 4.0
+    np.testing.assert_array_equal(np.array(built.matrix_world), np.array(obj.matrix_world))
