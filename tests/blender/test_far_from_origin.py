@@ -364,3 +364,32 @@ def test_import_of_a_far_mesh_keeps_its_shape_and_builds(tmp_path, capfd):
     tq = storage.object_to_tetraquad(built)
     assert not tq.has_origin and np.abs(tq.vertices).max() < 4.0
     np.testing.assert_array_equal(np.array(built.matrix_world), np.array(obj.matrix_world))
+
+
+def test_build_and_rebuild_of_a_mesh_far_from_its_object_origin():
+    """A source whose mesh lies 2900 of its diagonals from its object's origin (what
+    float32 still holds: steps of 0.06 on a 200-unit sphere 1e6 away): Build and Rebuild
+    store a TetraQuad with an origin, and its zero set is the sphere."""
+    from tetraquads.core.extract import extract_zero_set
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    centre = np.array([1e6, -2e5, 3e5])
+    mesh = bpy.data.meshes.new("FarSphere")
+    mesh.from_pydata((sphere.vertices * 100.0 + centre).tolist(), [], sphere.faces.tolist())
+    src = bpy.data.objects.new("FarSphere", mesh)
+    bpy.context.scene.collection.objects.link(src)
+    bpy.context.view_layer.objects.active = src
+    src.select_set(True)
+    s = src.tetraquad_build
+    s.samples, s.resolution, s.seed = 3000, 0.12, 1
+    assert bpy.ops.tetraquad.build() == {"FINISHED"}
+    built = bpy.context.active_object
+    for step in ("build", "rebuild"):
+        tq = storage.object_to_tetraquad(built)
+        assert tq.has_origin, step
+        np.testing.assert_allclose(tq.origin, centre, rtol=0, atol=10.0)
+        v, _ = extract_zero_set(tq)
+        radius = np.linalg.norm(v - centre, axis=1)
+        assert np.abs(radius - 100.0).max() < 3.0, step  # a fraction of the resolution (41)
+        if step == "build":
+            assert bpy.ops.tetraquad.rebuild() == {"FINISHED"}
