@@ -64,7 +64,7 @@ class BuildSummary:
 
 @dataclass
 class BuildResult:
-    """A finished build: the TetraQuad (input coordinates; its metadata holds params,
+    """A finished build: the TetraQuad (input coordinates, perhaps with an origin; its metadata holds params,
     residual, seconds, timings, warnings), the samples and normals the fit used (input
     coordinates), the residual dict of core.fit (plus ``*_input_units``), total seconds
     and seconds per stage."""

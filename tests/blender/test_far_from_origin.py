@@ -181,7 +181,11 @@ def test_the_command_line_renders_a_far_tetraquad_like_the_one_at_the_origin(tmp
     save_camera(tmp_path / "near_cam.npz", view, projection)
     save_camera(tmp_path / "far_cam.npz", moved(view, origin), projection)
     res = ["--resolution", str(SIZE), str(SIZE)]
+    storage.create_tetraquad_object(bpy.context, far, "Far")
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "far.blend"))
     results = batch_many([
+        ["render", tmp_path / "far.blend", "--image", tmp_path / "blend.png", "--depth", tmp_path / "blend_d.npz",
+         "--camera", tmp_path / "far_cam.npz", *res],
         ["render", tmp_path / "near.npz", "--image", tmp_path / "near.png", "--depth", tmp_path / "near_d.npz",
          "--camera", tmp_path / "near_cam.npz", *res],
         ["render", tmp_path / "far.npz", "--image", tmp_path / "far.png", "--depth", tmp_path / "far_d.npz",
@@ -194,6 +198,8 @@ def test_the_command_line_renders_a_far_tetraquad_like_the_one_at_the_origin(tmp
     with np.load(tmp_path / "far_d.npz") as z:
         far_depth, V, P = z["depth"], z["view_matrix"], z["projection_matrix"]
     assert_same_depth(far_depth, near_depth, "far vs at the origin, camera moved", np.spacing(offset))
+    # the .blend holding it (its mesh's origin) draws the same
+    assert_same_depth(np.load(tmp_path / "blend_d.npz")["depth"], far_depth, "far .blend vs far .npz")
     ref = raycast(far, V, P, SIZE, SIZE)  # the CPU reference of the far TetraQuad itself
     assert_same_depth(far_depth, np.where(ref.hit, ref.depth, 1.0).astype(np.float32), "far vs CPU reference")
     # the automatic framing finds the far object from its float64 bounds
