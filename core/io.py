@@ -149,13 +149,24 @@ def read_npz(
     return data
 
 
+#: numpy's public .npy header readers (numpy 2 has no private ``_read_array_header``);
+#: ``write_array`` writes 1.0, or 2.0 for headers over 64 KiB.
+_NPY_HEADER_READERS = {
+    (1, 0): np.lib.format.read_array_header_1_0,
+    (2, 0): np.lib.format.read_array_header_2_0,
+}
+
+
 def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, name: str) -> NDArray:
     """One ``.npy`` member, its header checked before the array is allocated."""
     member = info.filename
     with zf.open(info) as fh:
         try:
             version = np.lib.format.read_magic(fh)
-            shape, _fortran, dtype = np.lib.format._read_array_header(fh, version)
+            read_header = _NPY_HEADER_READERS.get(version)
+            if read_header is None:
+                raise FormatError(f"{name}: member {member} is .npy format {version[0]}.{version[1]}, not 1.0 or 2.0")
+            shape, _fortran, dtype = read_header(fh)
         except (ValueError, SyntaxError, TypeError, EOFError) as exc:
             raise FormatError(f"{name}: member {member} has no readable array header ({_first_line(exc)})") from None
         header_bytes = fh.tell()
