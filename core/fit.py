@@ -17,7 +17,12 @@ Rows (each with its weight from :class:`FitParams`):
 * value rows      C(p_s) / h_s = 0                       (the samples lie on C = 0)
 * gradient rows   ∇C(p_s) = n_s                           (C behaves like a signed distance)
 * smoothness rows per edge (i, j), at its midpoint m: value, gradient and Hessian of
-  C_i − C_j, scaled by the edge length (neighbouring quadrics describe the same field)
+  C_i − C_j, scaled by the edge length (neighbouring quadrics describe the same field);
+  the value and gradient rows alone (``continuity_weight``) keep ∇C from jumping across
+  tet faces where the surface passes: ∇C = Σ_k λ_k ∇C_k + Σ_k C_k ∇λ_k, and the second
+  sum, which differs from tet to tet, is Σ_k (C_k − C) ∇λ_k — the disagreement of the
+  corners' quadrics (without these rows a vertex lying on the surface made a visible
+  cone point, the quadrics around it disagreeing there by a tenth of an edge)
 * distance rows   C(v_i) = d_i, where d_i is the signed distance of v_i to the tangent planes
   of its nearest samples, weighted by how far v_i is from the data (kills spurious sheets
   in the band's empty parts)
@@ -345,22 +350,24 @@ def fit_local(
 
 def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edges: NDArray | None = None):
     """Per edge (i, j) (E,2) at its midpoint m: the value and gradient rows (E,4,2,10) of
-    C_i − C_j (side 0 = +c_i, side 1 = −c_j) and the Hessian rows (E,6,2) on the
-    coefficients a..f of each side, weighted by √smoothness_weight; over every edge of
-    the tets ``t``, or over ``edges`` when given."""
+    C_i − C_j (side 0 = +c_i, side 1 = −c_j), weighted by √(smoothness_weight +
+    continuity_weight), and the Hessian rows (E,6,2) on the coefficients a..f of each
+    side, weighted by √smoothness_weight; over every edge of the tets ``t``, or over
+    ``edges`` when given."""
     e = tet_edges(t) if edges is None else edges
     E = len(e)
     m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
     he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    wc = np.sqrt(params.smoothness_weight + params.continuity_weight)
     ws = np.sqrt(params.smoothness_weight)
     vg = np.empty((E, 4, 2, 10))
     hess = np.empty((E, 6, 2))
-    for side, sign in ((0, ws), (1, -ws)):
+    for side, sign in ((0, 1.0), (1, -1.0)):
         hi = h[e[:, side]]
         u = (m - v[e[:, side]]) / hi[:, None]
-        vg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
-        vg[:, 1:4, side] = sign * basis_gradient(u)
-        hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
+        vg[:, 0, side] = (sign * wc) * (hi / he)[:, None] * basis(u)
+        vg[:, 1:4, side] = (sign * wc) * basis_gradient(u)
+        hess[:, :, side] = (sign * ws) * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
     return e, vg, hess
 
 
@@ -423,7 +430,7 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     # samples in tet order: rows of one tet are summed before they are spread over pairs
     order = np.argsort(s.tet, kind="stable")
     tet_ids, sample_tet = np.unique(s.tet[order], return_inverse=True)
-    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight > 0 else None
+    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight + params.continuity_weight > 0 else None
     edges = smooth[0] if smooth is not None else np.zeros((0, 2), dtype=np.int64)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
     if k > 1:
@@ -531,7 +538,7 @@ def _smoothness_matrix(v: NDArray, t: NDArray, h: NDArray, edges: NDArray, weigh
     from dataclasses import replace
 
     n = len(v)
-    _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight), edges)
+    _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight, continuity_weight=0.0), edges)
     E = len(edges)
     rows = np.zeros((E, 10, 2, 10))
     rows[:, :4] = vg

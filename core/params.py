@@ -105,6 +105,10 @@ class FitParams:
                         k-th sample, weighted up by k; fewer rows, faster products).
     smoothness_weight:  weight of the per-edge rows making neighbouring quadrics agree
                         (value, gradient, Hessian at the edge midpoint); global fit only.
+    continuity_weight:  weight of the per-edge value and gradient rows alone (no
+                        Hessian): neighbouring quadrics agree where they meet, so ∇C does
+                        not jump across tet faces (a kink where the surface passes near a
+                        vertex); global fit only.
     distance_weight:    weight of the rows C(v_i) = signed distance to the nearest tangent
                         planes, for vertices ≥ ``far_distance`` edge lengths from the data
                         (ramped quadratically below that); 0 turns them off.
@@ -138,6 +142,7 @@ class FitParams:
     gradient_weight: float = 0.003
     gradient_fraction: float = 1.0
     smoothness_weight: float = 0.0
+    continuity_weight: float = 3e-4
     distance_weight: float = 0.1
     far_distance: float = 1.5
     ridge: float = 1e-3
@@ -155,7 +160,7 @@ class FitParams:
     def validate(self) -> None:
         if self.method not in ("local", "global"):
             raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
-        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge",
+        for name in ("value_weight", "gradient_weight", "smoothness_weight", "continuity_weight", "distance_weight", "ridge",
                      "noise_smoothing", "repair_weight"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:

@@ -48,7 +48,7 @@ def global_system(v: NDArray, t: NDArray, h: NDArray, s: F._Samples, dist: NDArr
              ((wg * grad).reshape(Pg * 3, 40), np.repeat(gcols, 3, axis=0))]
     rhs = [np.zeros(P), (wg * gnormals).ravel()]
     # smoothness rows per edge: value, gradient, Hessian of C_i − C_j at the midpoint
-    if params.smoothness_weight > 0:
+    if params.smoothness_weight + params.continuity_weight > 0:
         e, vg, hess = F._smoothness_rows(v, t, h, params)
         E = len(e)
         ecols = 10 * e[:, None, :, None] + np.arange(10)  # (E,1,2,10)

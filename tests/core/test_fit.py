@@ -279,6 +279,29 @@ def test_a_noisy_scan_is_averaged_not_interpolated():
     assert mean0 > 1.5 * mean and grad0 < 0.7, errors
 
 
+def test_no_kinks_where_the_surface_passes_near_a_vertex():
+    """∇C = Σ λ_k ∇C_k + Σ (C_k − C) ∇λ_k: where the corners' quadrics disagree, the
+    second sum jumps from tet to tet, and a vertex lying on the surface becomes a cone
+    point.  The continuity rows keep the zero set's normal within a few degrees of the
+    torus's everywhere; without them it is tens of degrees off at such points."""
+    from tetraquads.core.extract import extract_zero_set
+
+    p, n = torus_samples(8000, seed=3)
+    v, t = band(p, n=10)
+    worst = {}
+    for weight in (0.0, F.FitParams().continuity_weight):
+        res = F.fit(v, t, Samples(p, n), F.FitParams(continuity_weight=weight))
+        tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+        verts, _ = extract_zero_set(tq, subdivisions=3)
+        u = np.arctan2(verts[:, 1], verts[:, 0])
+        true = verts - 0.6 * np.stack([np.cos(u), np.sin(u), 0 * u], 1)
+        true /= np.linalg.norm(true, axis=1, keepdims=True)
+        g = tq.gradient(verts)
+        cos = np.einsum("ij,ij->i", g / np.linalg.norm(g, axis=1, keepdims=True), true)
+        worst[weight] = float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+    assert worst[F.FitParams().continuity_weight] < 12.0 < 20.0 < worst[0.0], worst
+
+
 def star_prism():
     """A five-pointed star prism (radii 1 and 0.45, height 0.6): sharp convex tips and
     concave creases; (vertices, faces) outward."""
