@@ -178,8 +178,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         if key in residual:
             residual[key + "_input_units"] = residual[key] / norm.scale
     residual["rms_value_rel"] = residual.get("rms_value", float("nan"))  # the normalised diagonal is 1
-    timings = {**timings, "tetrahedralize": t_band, "fit": fitted.timings.get("fit", 0.0),
-               "refine": fitted.timings.get("refine", 0.0)}
+    timings = {**timings, "tetrahedralize": t_band, **fitted.timings}
     seconds = before + time.perf_counter() - t_start
     metadata = {
         "build_params": params.as_dict(),
@@ -195,6 +194,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     # the band and its refinement are positively oriented, and a similarity keeps them so
     tq = TetraQuad(norm.inverse(fitted.vertices), fitted.tets, 0.5 * (quadrics + np.swapaxes(quadrics, 1, 2)),
                    metadata)
+    t_checks = time.perf_counter()
     check_precision(tq, fitted.vertices, fitted.quadrics, norm)
     # judged in the normalised frame, where the fitted values are exact (in the input's
     # coordinates far from the origin, rounding flips the signs of values near zero)
@@ -202,6 +202,9 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
     warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
     tq.metadata["warnings"] = list(warnings)
+    timings["checks"] = time.perf_counter() - t_checks
+    seconds += timings["checks"]
+    tq.metadata["seconds"] = seconds
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
 
@@ -297,9 +300,9 @@ def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagona
 
     c = _corner_values(tq)
     mixed = (c > 0).any(axis=1) & (c <= 0).any(axis=1)
-    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed) if mixed.any() else (None, np.zeros((0, 3)))
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed, tolerance=0.0) if mixed.any() else (None, np.zeros((0, 3)))
     if len(faces) == 0:
-        verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
+        verts, faces = extract_zero_set(tq, subdivisions=2, tolerance=0.0)  # a surface between the corners
     if len(faces) == 0:
         lo, hi = tq.bounds()
         diagonal = float(np.linalg.norm(hi - lo)) if diagonal is None else float(diagonal)

@@ -474,27 +474,37 @@ def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
     return np.flatnonzero(N.indices == np.repeat(np.arange(n), np.diff(N.indptr)))
 
 
+#: Tolerances from this one up are solved with single-precision matrix products.
+SINGLE_PRECISION_TOLERANCE = 1e-5
+
+
 def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: FitParams,
                   progress: Progress | None = None):
     """min |A c − b|² + ridge |c − c⁰|² from N = AᵀA, r = Aᵀb (:func:`_normal_equations`):
     conjugate gradients on (N + ridge I) c = r + ridge c⁰ (:func:`_conjugate_gradients`).
-    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs)."""
+    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs, the
+    operator N + ridge I as the products use it, its diagonal 10×10 blocks)."""
     on = _diagonal_positions(N)
     N.data[on] += ridge * np.eye(10)
+    diagonal = N.data[on].copy()
     rhs = r + ridge * c0.ravel()
-    return (*_conjugate_gradients(N, rhs, x0, params, progress), rhs)
+    # products in single precision where the tolerance allows (half the memory traffic
+    # of the matrix, which bounds their speed; their rounding, 1e-7, is then far below it)
+    if params.tolerance >= SINGLE_PRECISION_TOLERANCE:
+        N = N.astype(np.float32)
+    return (*_conjugate_gradients(N, diagonal, rhs, x0, params, progress), rhs, N, diagonal)
 
 
-def _conjugate_gradients(N: sp.bsr_matrix, rhs: NDArray, x0: NDArray, params: FitParams,
+def _conjugate_gradients(N: sp.bsr_matrix, diagonal: NDArray, rhs: NDArray, x0: NDArray, params: FitParams,
                          progress: Progress | None = None, extra: sp.spmatrix | None = None,
                          extra_diagonal: NDArray | None = None, reduction: float = 0.0):
     """Solve (N + extra) c = rhs by conjugate gradients from x0, preconditioned by the
-    inverses of the diagonal 10×10 blocks of N + extra (block Jacobi; ``extra_diagonal``
-    (n,10,10) holds those of ``extra``), until the residual is ``params.tolerance`` ×
-    |rhs| — or ``reduction`` × the starting residual, for a correction of a solution
-    x0 — or ``params.max_iterations``; (c (n,10), iterations, relative residual)."""
+    inverses of the diagonal 10×10 blocks of N + extra (block Jacobi; ``diagonal`` and
+    ``extra_diagonal`` (n,10,10) are those of N and of ``extra``), until the residual is
+    ``params.tolerance`` × |rhs| — or ``reduction`` × the starting residual, for a
+    correction of a solution x0 — or ``params.max_iterations``; (c (n,10), iterations,
+    relative residual)."""
     n = N.shape[0] // 10
-    diagonal = N.data[_diagonal_positions(N)]
     if extra_diagonal is not None:
         diagonal = diagonal + extra_diagonal
     inv = np.linalg.inv(diagonal)
@@ -503,7 +513,8 @@ def _conjugate_gradients(N: sp.bsr_matrix, rhs: NDArray, x0: NDArray, params: Fi
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
 
     def op(x):
-        return N @ x if extra is None else N @ x + extra @ x
+        y = (N @ x.astype(N.dtype)).astype(np.float64)
+        return y if extra is None else y + extra @ x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
@@ -569,13 +580,15 @@ def fit_global(
 class _System:
     """What a global fit keeps for refits on the same mesh: the scales, the located
     samples and their rows, the tangent-plane distances at the vertices, the normal
-    matrix with the ridge, its right-hand side and the solution."""
+    matrix with the ridge (as the products use it) and its diagonal blocks, its
+    right-hand side and the solution."""
 
     h: NDArray[np.float64]
     samples: _Samples
     rows: tuple
     dist: NDArray[np.float64]
     N: sp.bsr_matrix
+    diagonal: NDArray[np.float64]
     rhs: NDArray[np.float64]
     c: NDArray[np.float64]
 
@@ -602,9 +615,9 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel, rhs = _solve_global(N, r, ridge, c0, c, params, progress)
+        c, it, rel, rhs, N, diagonal = _solve_global(N, r, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
-        system = _System(h, s, rows, dist, N, rhs, c)
+        system = _System(h, s, rows, dist, N, diagonal, rhs, c)
     Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
     return Q, info, per_tet, system
 
@@ -666,7 +679,7 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
         B, diagonal = _smoothness_matrix(v, t, h, edges[new], params.repair_weight)
         extra = B if extra is None else extra + B
         extra_diagonal += diagonal
-        system.c, it, rel = _conjugate_gradients(system.N, system.rhs, system.c, params, extra=extra,
+        system.c, it, rel = _conjugate_gradients(system.N, system.diagonal, system.rhs, system.c, params, extra=extra,
                                                  extra_diagonal=extra_diagonal, reduction=REPAIR_REDUCTION)
         info["iterations"] = info.get("iterations", 0) + it
         info["relative_residual"] = rel
@@ -750,7 +763,7 @@ def fit(
     h0 = float(np.median(vertex_scales(v, tet_edges(t), len(v)))) if len(t) else 0.0
     params = noise_weights(params, noise, h0)
     history: list[dict[str, float]] = []
-    timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
+    timings: dict[str, float] = {"fit": 0.0, "repair": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
         t0 = time.perf_counter()
         Q, info, per_tet, system = _fit_once(v, t, p, nrm, params, params.method,
@@ -762,7 +775,7 @@ def fit(
             repaired = _repair(v, t, system, params, info)
             if repaired is not None:
                 Q, per_tet = repaired
-            timings["repair"] = timings.get("repair", 0.0) + time.perf_counter() - t0
+            timings["repair"] += time.perf_counter() - t0
         del system
         res = {k: float(x) for k, x in info.items()}
         res.update(tets=int(len(t)), vertices=int(len(v)), step=step, noise=float(noise),

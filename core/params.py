@@ -120,8 +120,13 @@ class FitParams:
     refine_fraction:    at most this share of the tets (the worst) is split per round.
     refine_threshold:   tets whose residual (rms |C|/h + rms normal error) is below this are
                         never split.
-    max_iterations:     conjugate-gradient iterations of the global fit.
-    tolerance:          relative residual at which conjugate gradients stop.
+    max_iterations:     most conjugate-gradient iterations of the global fit (a cap the
+                        fit should not reach).
+    tolerance:          relative residual |r| / |Aᵀb| of the normal equations at which
+                        conjugate gradients stop: at 3e-4 the field at the samples is
+                        within 1e-5 of the diagonal of the converged one and the zero
+                        set's Chamfer distance within 0.1 % of it (measured on the shared
+                        meshes); the iterations after it change nothing one can see.
     noise_tolerance:    noise of the samples (÷ the tetrahedron edge h) up to which the
                         value rows count as exact.  With ρ = σ / (noise_tolerance · h), σ
                         the noise measured in the data, the gradient weight is multiplied
@@ -150,8 +155,8 @@ class FitParams:
     refinement_steps: int = 0
     refine_fraction: float = 0.02
     refine_threshold: float = 0.3
-    max_iterations: int = 60
-    tolerance: float = 1e-6
+    max_iterations: int = 400
+    tolerance: float = 3e-4
     noise_tolerance: float = 0.012
     noise_smoothing: float = 0.001
     repair_rounds: int = 3

@@ -67,9 +67,11 @@ def test_metadata_residual_timings_and_progress(sphere_build):
     assert meta["build_params"]["resolution"] == FAST["resolution"]
     assert meta["build_params"]["method"] == "global"
     json.dumps(meta)  # storable as the npz's JSON metadata
-    assert set(result.timings) >= {"sampling", "tetrahedralize", "fit"}
+    assert set(result.timings) >= {"sampling", "tetrahedralize", "fit", "repair", "refine", "checks"}
     assert all(v >= 0 for v in result.timings.values())
-    assert result.seconds >= result.timings["tetrahedralize"] + result.timings["fit"]
+    # every stage is inside the build's seconds, and together they are nearly all of it
+    staged = sum(result.timings.values())
+    assert 0.8 * result.seconds <= staged <= result.seconds + 1e-6
     assert meta["seconds"] == pytest.approx(result.seconds)
     # residual: normalised (÷ diagonal) and in input units; independent recomputation agrees
     from tetraquads.core.fit import fit_residual

@@ -340,6 +340,21 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
     assert pieces[0] > 3 and pieces[3] == 1, pieces
 
 
+def test_the_solver_stops_at_its_tolerance_with_the_converged_surface():
+    """The global fit ends at its tolerance, not at its iteration cap, and its field at
+    the samples is that of the fit solved to machine precision (to 1e-3 of an edge)."""
+    p, n = torus_samples(6000, seed=6)
+    v, t = band(p, n=12)
+    params = F.FitParams()
+    res = F.fit(v, t, Samples(p, n), params)
+    assert res.residual["iterations"] < params.max_iterations
+    assert res.residual["relative_residual"] <= params.tolerance
+    exact = F.fit(v, t, Samples(p, n), F.FitParams(tolerance=1e-12, max_iterations=5000))
+    C = TetraQuad(res.vertices, res.tets, res.quadrics).field(p)
+    C_exact = TetraQuad(exact.vertices, exact.tets, exact.quadrics).field(p)
+    assert np.abs(C - C_exact).max() < 1e-3 * (2.0 / 12)
+
+
 def test_refinement_reduces_the_residual():
     """A torus on a too-coarse band: each round of refinement lowers the residual."""
     p, n = torus_samples(6000, seed=5)
