@@ -183,8 +183,7 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         if key in residual:
             residual[key + "_input_units"] = residual[key] / norm.scale
     residual["rms_value_rel"] = residual.get("rms_value", float("nan"))  # the normalised diagonal is 1
-    timings = {**timings, "tetrahedralize": t_band, "fit": fitted.timings.get("fit", 0.0),
-               "refine": fitted.timings.get("refine", 0.0)}
+    timings = {**timings, "tetrahedralize": t_band, **fitted.timings}
     seconds = before + time.perf_counter() - t_start
     metadata = {
         "build_params": params.as_dict(),
@@ -197,7 +196,9 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
         "samples": int(len(samples.points)),
         "noise": float(noise),
     }
-    # judged in the normalised frame, where the fitted values are exact
+    t_checks = time.perf_counter()
+    # judged in the normalised frame, where the fitted values are exact (in the input's
+    # coordinates far from the origin, rounding flips the signs of values near zero)
     unit_quadrics = np.asarray(fitted.quadrics, dtype=np.float64)
     unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
     warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
@@ -207,6 +208,9 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     if float(np.abs(norm.c).max()) * norm.scale <= FOLD_DISTANCE:
         tq = tq.rebased(np.zeros(3))
     tq.metadata["warnings"] = list(warnings)
+    timings["checks"] = time.perf_counter() - t_checks
+    seconds += timings["checks"]
+    tq.metadata["seconds"] = seconds
     _report(progress, "finish", 1.0)
     return BuildResult(tq, samples.points, samples.normals, residual, seconds, timings, warnings)
 
@@ -282,9 +286,9 @@ def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagona
 
     c = _corner_values(tq)
     mixed = (c > 0).any(axis=1) & (c <= 0).any(axis=1)
-    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed) if mixed.any() else (None, np.zeros((0, 3)))
+    verts, faces = extract_zero_set(tq, subdivisions=1, tets=mixed, tolerance=0.0) if mixed.any() else (None, np.zeros((0, 3)))
     if len(faces) == 0:
-        verts, faces = extract_zero_set(tq, subdivisions=2)  # a surface between the corners
+        verts, faces = extract_zero_set(tq, subdivisions=2, tolerance=0.0)  # a surface between the corners
     if len(faces) == 0:
         lo, hi = tq.bounds()
         diagonal = float(np.linalg.norm(hi - lo)) if diagonal is None else float(diagonal)

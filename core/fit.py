@@ -17,7 +17,12 @@ Rows (each with its weight from :class:`FitParams`):
 * value rows      C(p_s) / h_s = 0                       (the samples lie on C = 0)
 * gradient rows   ∇C(p_s) = n_s                           (C behaves like a signed distance)
 * smoothness rows per edge (i, j), at its midpoint m: value, gradient and Hessian of
-  C_i − C_j, scaled by the edge length (neighbouring quadrics describe the same field)
+  C_i − C_j, scaled by the edge length (neighbouring quadrics describe the same field);
+  the value and gradient rows alone (``continuity_weight``) keep ∇C from jumping across
+  tet faces where the surface passes: ∇C = Σ_k λ_k ∇C_k + Σ_k C_k ∇λ_k, and the second
+  sum, which differs from tet to tet, is Σ_k (C_k − C) ∇λ_k — the disagreement of the
+  corners' quadrics (without these rows a vertex lying on the surface made a visible
+  cone point, the quadrics around it disagreeing there by a tenth of an edge)
 * distance rows   C(v_i) = d_i, where d_i is the signed distance of v_i to the tangent planes
   of its nearest samples, weighted by how far v_i is from the data (kills spurious sheets
   in the band's empty parts)
@@ -345,22 +350,24 @@ def fit_local(
 
 def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edges: NDArray | None = None):
     """Per edge (i, j) (E,2) at its midpoint m: the value and gradient rows (E,4,2,10) of
-    C_i − C_j (side 0 = +c_i, side 1 = −c_j) and the Hessian rows (E,6,2) on the
-    coefficients a..f of each side, weighted by √smoothness_weight; over every edge of
-    the tets ``t``, or over ``edges`` when given."""
+    C_i − C_j (side 0 = +c_i, side 1 = −c_j), weighted by √(smoothness_weight +
+    continuity_weight), and the Hessian rows (E,6,2) on the coefficients a..f of each
+    side, weighted by √smoothness_weight; over every edge of the tets ``t``, or over
+    ``edges`` when given."""
     e = tet_edges(t) if edges is None else edges
     E = len(e)
     m = 0.5 * (v[e[:, 0]] + v[e[:, 1]])
     he = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    wc = np.sqrt(params.smoothness_weight + params.continuity_weight)
     ws = np.sqrt(params.smoothness_weight)
     vg = np.empty((E, 4, 2, 10))
     hess = np.empty((E, 6, 2))
-    for side, sign in ((0, ws), (1, -ws)):
+    for side, sign in ((0, 1.0), (1, -1.0)):
         hi = h[e[:, side]]
         u = (m - v[e[:, side]]) / hi[:, None]
-        vg[:, 0, side] = sign * (hi / he)[:, None] * basis(u)
-        vg[:, 1:4, side] = sign * basis_gradient(u)
-        hess[:, :, side] = sign * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
+        vg[:, 0, side] = (sign * wc) * (hi / he)[:, None] * basis(u)
+        vg[:, 1:4, side] = (sign * wc) * basis_gradient(u)
+        hess[:, :, side] = (sign * ws) * (he / hi)[:, None] * _HESSIAN.max(axis=1)[None, :]
     return e, vg, hess
 
 
@@ -423,7 +430,7 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     # samples in tet order: rows of one tet are summed before they are spread over pairs
     order = np.argsort(s.tet, kind="stable")
     tet_ids, sample_tet = np.unique(s.tet[order], return_inverse=True)
-    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight > 0 else None
+    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight + params.continuity_weight > 0 else None
     edges = smooth[0] if smooth is not None else np.zeros((0, 2), dtype=np.int64)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
     if k > 1:
@@ -467,27 +474,37 @@ def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
     return np.flatnonzero(N.indices == np.repeat(np.arange(n), np.diff(N.indptr)))
 
 
+#: Tolerances from this one up are solved with single-precision matrix products.
+SINGLE_PRECISION_TOLERANCE = 1e-5
+
+
 def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: FitParams,
                   progress: Progress | None = None):
     """min |A c − b|² + ridge |c − c⁰|² from N = AᵀA, r = Aᵀb (:func:`_normal_equations`):
     conjugate gradients on (N + ridge I) c = r + ridge c⁰ (:func:`_conjugate_gradients`).
-    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs)."""
+    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs, the
+    operator N + ridge I as the products use it, its diagonal 10×10 blocks)."""
     on = _diagonal_positions(N)
     N.data[on] += ridge * np.eye(10)
+    diagonal = N.data[on].copy()
     rhs = r + ridge * c0.ravel()
-    return (*_conjugate_gradients(N, rhs, x0, params, progress), rhs)
+    # products in single precision where the tolerance allows (half the memory traffic
+    # of the matrix, which bounds their speed; their rounding, 1e-7, is then far below it)
+    if params.tolerance >= SINGLE_PRECISION_TOLERANCE:
+        N = N.astype(np.float32)
+    return (*_conjugate_gradients(N, diagonal, rhs, x0, params, progress), rhs, N, diagonal)
 
 
-def _conjugate_gradients(N: sp.bsr_matrix, rhs: NDArray, x0: NDArray, params: FitParams,
+def _conjugate_gradients(N: sp.bsr_matrix, diagonal: NDArray, rhs: NDArray, x0: NDArray, params: FitParams,
                          progress: Progress | None = None, extra: sp.spmatrix | None = None,
                          extra_diagonal: NDArray | None = None, reduction: float = 0.0):
     """Solve (N + extra) c = rhs by conjugate gradients from x0, preconditioned by the
-    inverses of the diagonal 10×10 blocks of N + extra (block Jacobi; ``extra_diagonal``
-    (n,10,10) holds those of ``extra``), until the residual is ``params.tolerance`` ×
-    |rhs| — or ``reduction`` × the starting residual, for a correction of a solution
-    x0 — or ``params.max_iterations``; (c (n,10), iterations, relative residual)."""
+    inverses of the diagonal 10×10 blocks of N + extra (block Jacobi; ``diagonal`` and
+    ``extra_diagonal`` (n,10,10) are those of N and of ``extra``), until the residual is
+    ``params.tolerance`` × |rhs| — or ``reduction`` × the starting residual, for a
+    correction of a solution x0 — or ``params.max_iterations``; (c (n,10), iterations,
+    relative residual)."""
     n = N.shape[0] // 10
-    diagonal = N.data[_diagonal_positions(N)]
     if extra_diagonal is not None:
         diagonal = diagonal + extra_diagonal
     inv = np.linalg.inv(diagonal)
@@ -496,7 +513,8 @@ def _conjugate_gradients(N: sp.bsr_matrix, rhs: NDArray, x0: NDArray, params: Fi
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
 
     def op(x):
-        return N @ x if extra is None else N @ x + extra @ x
+        y = (N @ x.astype(N.dtype)).astype(np.float64)
+        return y if extra is None else y + extra @ x
 
     x = x0.ravel().copy()
     r = rhs - op(x)
@@ -531,7 +549,7 @@ def _smoothness_matrix(v: NDArray, t: NDArray, h: NDArray, edges: NDArray, weigh
     from dataclasses import replace
 
     n = len(v)
-    _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight), edges)
+    _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight, continuity_weight=0.0), edges)
     E = len(edges)
     rows = np.zeros((E, 10, 2, 10))
     rows[:, :4] = vg
@@ -562,13 +580,15 @@ def fit_global(
 class _System:
     """What a global fit keeps for refits on the same mesh: the scales, the located
     samples and their rows, the tangent-plane distances at the vertices, the normal
-    matrix with the ridge, its right-hand side and the solution."""
+    matrix with the ridge (as the products use it) and its diagonal blocks, its
+    right-hand side and the solution."""
 
     h: NDArray[np.float64]
     samples: _Samples
     rows: tuple
     dist: NDArray[np.float64]
     N: sp.bsr_matrix
+    diagonal: NDArray[np.float64]
     rhs: NDArray[np.float64]
     c: NDArray[np.float64]
 
@@ -595,9 +615,9 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel, rhs = _solve_global(N, r, ridge, c0, c, params, progress)
+        c, it, rel, rhs, N, diagonal = _solve_global(N, r, ridge, c0, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
-        system = _System(h, s, rows, dist, N, rhs, c)
+        system = _System(h, s, rows, dist, N, diagonal, rhs, c)
     Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
     return Q, info, per_tet, system
 
@@ -659,7 +679,7 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
         B, diagonal = _smoothness_matrix(v, t, h, edges[new], params.repair_weight)
         extra = B if extra is None else extra + B
         extra_diagonal += diagonal
-        system.c, it, rel = _conjugate_gradients(system.N, system.rhs, system.c, params, extra=extra,
+        system.c, it, rel = _conjugate_gradients(system.N, system.diagonal, system.rhs, system.c, params, extra=extra,
                                                  extra_diagonal=extra_diagonal, reduction=REPAIR_REDUCTION)
         info["iterations"] = info.get("iterations", 0) + it
         info["relative_residual"] = rel
@@ -743,7 +763,7 @@ def fit(
     h0 = float(np.median(vertex_scales(v, tet_edges(t), len(v)))) if len(t) else 0.0
     params = noise_weights(params, noise, h0)
     history: list[dict[str, float]] = []
-    timings: dict[str, float] = {"fit": 0.0, "refine": 0.0}
+    timings: dict[str, float] = {"fit": 0.0, "repair": 0.0, "refine": 0.0}
     for step in range(params.refinement_steps + 1):
         t0 = time.perf_counter()
         Q, info, per_tet, system = _fit_once(v, t, p, nrm, params, params.method,
@@ -755,7 +775,7 @@ def fit(
             repaired = _repair(v, t, system, params, info)
             if repaired is not None:
                 Q, per_tet = repaired
-            timings["repair"] = timings.get("repair", 0.0) + time.perf_counter() - t0
+            timings["repair"] += time.perf_counter() - t0
         del system
         res = {k: float(x) for k, x in info.items()}
         res.update(tets=int(len(t)), vertices=int(len(v)), step=step, noise=float(noise),

@@ -105,6 +105,10 @@ class FitParams:
                         k-th sample, weighted up by k; fewer rows, faster products).
     smoothness_weight:  weight of the per-edge rows making neighbouring quadrics agree
                         (value, gradient, Hessian at the edge midpoint); global fit only.
+    continuity_weight:  weight of the per-edge value and gradient rows alone (no
+                        Hessian): neighbouring quadrics agree where they meet, so ∇C does
+                        not jump across tet faces (a kink where the surface passes near a
+                        vertex); global fit only.
     distance_weight:    weight of the rows C(v_i) = signed distance to the nearest tangent
                         planes, for vertices ≥ ``far_distance`` edge lengths from the data
                         (ramped quadratically below that); 0 turns them off.
@@ -116,8 +120,13 @@ class FitParams:
     refine_fraction:    at most this share of the tets (the worst) is split per round.
     refine_threshold:   tets whose residual (rms |C|/h + rms normal error) is below this are
                         never split.
-    max_iterations:     conjugate-gradient iterations of the global fit.
-    tolerance:          relative residual at which conjugate gradients stop.
+    max_iterations:     most conjugate-gradient iterations of the global fit (a cap the
+                        fit should not reach).
+    tolerance:          relative residual |r| / |Aᵀb| of the normal equations at which
+                        conjugate gradients stop: at 3e-4 the field at the samples is
+                        within 1e-5 of the diagonal of the converged one and the zero
+                        set's Chamfer distance within 0.1 % of it (measured on the shared
+                        meshes); the iterations after it change nothing one can see.
     noise_tolerance:    noise of the samples (÷ the tetrahedron edge h) up to which the
                         value rows count as exact.  With ρ = σ / (noise_tolerance · h), σ
                         the noise measured in the data, the gradient weight is multiplied
@@ -138,6 +147,7 @@ class FitParams:
     gradient_weight: float = 0.003
     gradient_fraction: float = 1.0
     smoothness_weight: float = 0.0
+    continuity_weight: float = 3e-4
     distance_weight: float = 0.1
     far_distance: float = 1.5
     ridge: float = 1e-3
@@ -145,8 +155,8 @@ class FitParams:
     refinement_steps: int = 0
     refine_fraction: float = 0.02
     refine_threshold: float = 0.3
-    max_iterations: int = 60
-    tolerance: float = 1e-6
+    max_iterations: int = 400
+    tolerance: float = 3e-4
     noise_tolerance: float = 0.012
     noise_smoothing: float = 0.001
     repair_rounds: int = 3
@@ -155,7 +165,7 @@ class FitParams:
     def validate(self) -> None:
         if self.method not in ("local", "global"):
             raise BuildError(f"fit method must be 'local' or 'global', got {self.method!r}")
-        for name in ("value_weight", "gradient_weight", "smoothness_weight", "distance_weight", "ridge",
+        for name in ("value_weight", "gradient_weight", "smoothness_weight", "continuity_weight", "distance_weight", "ridge",
                      "noise_smoothing", "repair_weight"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:

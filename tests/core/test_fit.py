@@ -279,6 +279,29 @@ def test_a_noisy_scan_is_averaged_not_interpolated():
     assert mean0 > 1.5 * mean and grad0 < 0.7, errors
 
 
+def test_no_kinks_where_the_surface_passes_near_a_vertex():
+    """∇C = Σ λ_k ∇C_k + Σ (C_k − C) ∇λ_k: where the corners' quadrics disagree, the
+    second sum jumps from tet to tet, and a vertex lying on the surface becomes a cone
+    point.  The continuity rows keep the zero set's normal within a few degrees of the
+    torus's everywhere; without them it is tens of degrees off at such points."""
+    from tetraquads.core.extract import extract_zero_set
+
+    p, n = torus_samples(8000, seed=3)
+    v, t = band(p, n=10)
+    worst = {}
+    for weight in (0.0, F.FitParams().continuity_weight):
+        res = F.fit(v, t, Samples(p, n), F.FitParams(continuity_weight=weight))
+        tq = TetraQuad(res.vertices, res.tets, res.quadrics)
+        verts, _ = extract_zero_set(tq, subdivisions=3)
+        u = np.arctan2(verts[:, 1], verts[:, 0])
+        true = verts - 0.6 * np.stack([np.cos(u), np.sin(u), 0 * u], 1)
+        true /= np.linalg.norm(true, axis=1, keepdims=True)
+        g = tq.gradient(verts)
+        cos = np.einsum("ij,ij->i", g / np.linalg.norm(g, axis=1, keepdims=True), true)
+        worst[weight] = float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+    assert worst[F.FitParams().continuity_weight] < 12.0 < 20.0 < worst[0.0], worst
+
+
 def star_prism():
     """A five-pointed star prism (radii 1 and 0.45, height 0.6): sharp convex tips and
     concave creases; (vertices, faces) outward."""
@@ -315,6 +338,21 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
             assert res.residual["repair_rounds"] >= 1 and res.residual["zero_set_components"] == 1
             assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
     assert pieces[0] > 3 and pieces[3] == 1, pieces
+
+
+def test_the_solver_stops_at_its_tolerance_with_the_converged_surface():
+    """The global fit ends at its tolerance, not at its iteration cap, and its field at
+    the samples is that of the fit solved to machine precision (to 1e-3 of an edge)."""
+    p, n = torus_samples(6000, seed=6)
+    v, t = band(p, n=12)
+    params = F.FitParams()
+    res = F.fit(v, t, Samples(p, n), params)
+    assert res.residual["iterations"] < params.max_iterations
+    assert res.residual["relative_residual"] <= params.tolerance
+    exact = F.fit(v, t, Samples(p, n), F.FitParams(tolerance=1e-12, max_iterations=5000))
+    C = TetraQuad(res.vertices, res.tets, res.quadrics).field(p)
+    C_exact = TetraQuad(exact.vertices, exact.tets, exact.quadrics).field(p)
+    assert np.abs(C - C_exact).max() < 1e-3 * (2.0 / 12)
 
 
 def test_refinement_reduces_the_residual():
