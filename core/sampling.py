@@ -214,6 +214,9 @@ GRAPH_NEIGHBOURS = 12
 NOISE_RADII = 8.0
 #: Most neighbours of the PCA normals of a noisy scan.
 MAX_NORMAL_NEIGHBOURS = 128
+#: Neighbourhoods of more than this many points are computed at every (k / it)-th point
+#: only and shared with the points nearest to it.
+PCA_NEIGHBOURS_PER_POINT = 32
 
 
 #: A point is an outlier when its k-th neighbour is this many times farther than the
@@ -389,17 +392,25 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
         raise BuildError(f"need at least 3 points to estimate normals, got {n}")
     k = int(max(3, min(k, n)))
     tree = cKDTree(p)
-    _, nbr = tree.query(p, k=k, workers=-1)
-    nbr = nbr.reshape(n, k)
-    normals = np.empty((n, 3))
-    for lo in range(0, n, 8192):  # in chunks: k × 3 coordinates per point
+    # a wide neighbourhood (a noisy scan's) is shared by nearby points: PCA at every
+    # stride-th point, each point taking the normal of its nearest such centre (about
+    # √stride spacings away, against a neighbourhood radius of √k spacings)
+    stride = max(1, k // PCA_NEIGHBOURS_PER_POINT)
+    centres = np.arange(0, n, stride)
+    _, nbr = tree.query(p[centres], k=k, workers=-1)
+    nbr = nbr.reshape(len(centres), k)
+    normals = np.empty((len(centres), 3))
+    for lo in range(0, len(centres), 8192):  # in chunks: k × 3 coordinates per point
         nb = p[nbr[lo : lo + 8192]]
         local = nb - nb.mean(axis=1, keepdims=True)
         _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
         normals[lo : lo + 8192] = vecs[:, :, 0]  # eigenvalues ascending
+    g = int(max(2, min(graph_neighbours, k)))
+    if stride > 1:
+        normals = normals[cKDTree(p[centres]).query(p, workers=-1)[1]]
+        nbr = tree.query(p, k=g, workers=-1)[1].reshape(n, g)
 
     # MST over the kNN graph, weight 1 − |cos| (+ tiny term so weights are > 0)
-    g = int(max(2, min(graph_neighbours, k)))
     rows = np.repeat(np.arange(n), g - 1)
     cols = nbr[:, 1:g].ravel()
     cosang = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
