@@ -33,8 +33,11 @@ Rows (each with its weight from :class:`FitParams`):
 λ_i, batched); ``fit_global`` solves the coupled sparse system of the blended field by
 block-Jacobi preconditioned conjugate gradients on the normal equations, started from
 the local fit; the normal matrix is assembled block by block (one 10×10 block per pair of
-vertices sharing a tet) from per-tet Gram matrices of the rows, never from the rows.  ``fit`` adds adaptive refinement: tetrahedra whose residual stays high
-are split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
+vertices sharing a tet) from per-tet Gram matrices of the rows, never from the rows.
+``fit`` sets the weights from the samples' measured noise (:func:`noise_weights`),
+repairs the pieces of the zero set that no sample supports (smoothness rows around them,
+core.support) and adds adaptive refinement: tetrahedra whose residual stays high are
+split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
 """
 
 from __future__ import annotations
