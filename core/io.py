@@ -49,6 +49,16 @@ NPZ_OPTIONAL = ("origin", "samples", "normals", "metadata")
 MAX_UNPACKED_BYTES = 8 * 1024**3
 
 
+def existing_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path; FormatError (one line, the file's name) unless it is a file."""
+    path = Path(path)
+    if not path.exists():
+        raise FormatError(f"{path.name}: file not found")
+    if not path.is_file():
+        raise FormatError(f"{path.name}: not a file")
+    return path
+
+
 def npz_arrays(
     tq: TetraQuad, samples: NDArray | None = None, normals: NDArray | None = None
 ) -> dict[str, Any]:
@@ -111,12 +121,8 @@ def read_npz(
     bytes the member holds (a header may claim any shape), object dtypes are refused
     (they would need pickle) and the whole archive must unpack to at most
     MAX_UNPACKED_BYTES with good CRCs."""
-    path = Path(path)
+    path = existing_file(path)
     name = path.name
-    if not path.exists():
-        raise FormatError(f"{name}: file not found")
-    if not path.is_file():
-        raise FormatError(f"{name}: not a file")
     try:
         is_zip = zipfile.is_zipfile(path)
         if not is_zip:
@@ -401,12 +407,8 @@ def load_geometry(path: str | os.PathLike) -> Geometry:
     scale and offset keeps its vertices; NaN, infinite or out-of-range coordinates and
     PLY files whose data does not match their header are rejected.  Raises FormatError
     with a one-line message."""
-    path = Path(path)
+    path = existing_file(path)
     name = path.name
-    if not path.exists():
-        raise FormatError(f"{name}: file not found")
-    if not path.is_file():
-        raise FormatError(f"{name}: not a file")
     ext = path.suffix.lower()
     try:
         if ext in POINT_EXTENSIONS:
