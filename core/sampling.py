@@ -357,7 +357,9 @@ def _noise(p: NDArray[np.float64], tree, probe: NDArray[np.float64], k: int) -> 
     scale = np.maximum(np.sqrt(np.mean(s * s + t * t, axis=1, keepdims=True)), 1e-300)
     s, t = s / scale, t / scale
     A = np.stack([s * s, s * t, t * t, s, t, np.ones_like(s)], axis=-1)  # (n, k, 6)
-    coef = np.linalg.solve(np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(6), np.einsum("nki,nk->ni", A, w))
+    # b as a stack of (6, 1) matrices: numpy 2 reads a 2-D b as one matrix, not a stack of vectors
+    normal = np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(normal, np.einsum("nki,nk->ni", A, w)[..., None])[..., 0]
     residual = w - np.einsum("nki,ni->nk", A, coef)
     return float(np.median(np.sqrt(np.mean(residual**2, axis=1) * k / (k - 6))))
 

@@ -48,7 +48,8 @@ root_suite() {
 
 root_packages() {
   case "$1" in
-    trixie) echo "${COMMON[*]} ${BPY_LIBS[*]}" ;;
+    # mount: the full-disk tests of the suite mount a tmpfs.
+    trixie) echo "${COMMON[*]} ${BPY_LIBS[*]} mount" ;;
     # Blender 5.2's own extensions add-on needs cattrs and requests to register.
     sid) echo "${COMMON[*]} python3-cattr python3-requests" ;;
   esac
