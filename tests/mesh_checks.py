@@ -3,6 +3,8 @@ where samples lie in a mesh."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -83,3 +85,12 @@ def locate_samples(
     if ok.any():
         lam[ok] = tq.barycentric(p[ok], ids[ok]).min(axis=1)
     return ids, lam
+
+
+def write_obj(path: Path, vertices: ArrayLike, faces: ArrayLike) -> Path:
+    """An OBJ of ``vertices`` and triangles ``faces``, coordinates as Python float reprs
+    (exact round trip; numpy 2's repr of a numpy scalar is not a number)."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=float).tolist()]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces).tolist()]
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -45,6 +45,8 @@ from tetraquads.core.camera import frame_bounds, save_camera
 from tetraquads.core.io import save_npz
 from tetraquads.core.tetraquad import constant_tetraquad
 
+from mesh_checks import write_obj
+
 ROOT = Path(__file__).resolve().parents[2]
 FAST = ["--samples", "3000", "--resolution", "0.12", "--seed", "1"]
 MESH_EXTENSIONS = ("obj", "ply", "stl", "off", "glb", "gltf")
@@ -79,13 +81,6 @@ def _npz(path: Path, **arrays) -> Path:
     return path
 
 
-def _obj(path: Path, vertices, faces) -> Path:
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(vertices, dtype=float)]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces)]
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def _ascii_ply(path: Path, vertices, faces, claim_vertices=None, claim_faces=None) -> Path:
     v, f = np.asarray(vertices, float), np.asarray(faces)
     head = [
@@ -94,7 +89,7 @@ def _ascii_ply(path: Path, vertices, faces, claim_vertices=None, claim_faces=Non
         f"element face {len(f) if claim_faces is None else claim_faces}", "property list uchar int vertex_indices",
         "end_header",
     ]
-    body = [f"{x!r} {y!r} {z!r}" for x, y, z in v] + [f"3 {a} {b} {c}" for a, b, c in f]
+    body = [f"{x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"3 {a} {b} {c}" for a, b, c in f]
     path.write_text("\n".join(head + body) + "\n")
     return path
 
@@ -157,7 +152,7 @@ def make_inputs(folder: Path, marker: Path) -> dict[str, Path]:
         return path
 
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.7)
-    files["ball.obj"] = _obj(folder / "ball.obj", ball.vertices, ball.faces)
+    files["ball.obj"] = write_obj(folder / "ball.obj", ball.vertices, ball.faces)
     sphere = _sphere_tq()
     good = _arrays(sphere)
     files["sphere.npz"] = folder / "sphere.npz"
@@ -210,14 +205,14 @@ def make_inputs(folder: Path, marker: Path) -> dict[str, Path]:
     v, f = ball.vertices.copy(), ball.faces
     bad = v.copy()
     bad[5] = np.nan
-    files["nan.obj"] = _obj(folder / "nan.obj", bad, f)
+    files["nan.obj"] = write_obj(folder / "nan.obj", bad, f)
     bad[5] = np.inf
-    files["inf.obj"] = _obj(folder / "inf.obj", bad, f)
-    files["e308.obj"] = _obj(folder / "e308.obj", v * 1e308, f)
-    files["flat.obj"] = _obj(folder / "flat.obj", [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]])
-    files["triangle.obj"] = _obj(folder / "triangle.obj", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
-    files["collinear.obj"] = _obj(folder / "collinear.obj", [[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]])
-    files["coincident.obj"] = _obj(folder / "coincident.obj", np.ones((4, 3)), [[0, 1, 2], [0, 2, 3]])
+    files["inf.obj"] = write_obj(folder / "inf.obj", bad, f)
+    files["e308.obj"] = write_obj(folder / "e308.obj", v * 1e308, f)
+    files["flat.obj"] = write_obj(folder / "flat.obj", [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]])
+    files["triangle.obj"] = write_obj(folder / "triangle.obj", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    files["collinear.obj"] = write_obj(folder / "collinear.obj", [[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]])
+    files["coincident.obj"] = write_obj(folder / "coincident.obj", np.ones((4, 3)), [[0, 1, 2], [0, 2, 3]])
     put("faces_out_of_range.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 99\n")
     files["claims_more.ply"] = _ascii_ply(folder / "claims_more.ply", v, f, claim_vertices=len(v) + 40)
     files["claims_fewer.ply"] = _ascii_ply(folder / "claims_fewer.ply", v, f, claim_faces=len(f) - 30)
@@ -235,13 +230,13 @@ def make_inputs(folder: Path, marker: Path) -> dict[str, Path]:
     put("short_rows.xyz", "1 2\n3 4\n" * 20)
     # a unit ball 1e11 from the origin builds (in its local frame), but STL's float32 would
     # round it to steps of 8192; one 2e15 away is beyond the coordinates read
-    files["far.obj"] = _obj(folder / "far.obj", ball.vertices + 1e11, f)
-    files["beyond.obj"] = _obj(folder / "beyond.obj", ball.vertices + 2e15, f)
+    files["far.obj"] = write_obj(folder / "far.obj", ball.vertices + 1e11, f)
+    files["beyond.obj"] = write_obj(folder / "beyond.obj", ball.vertices + 2e15, f)
     a = trimesh.creation.icosphere(subdivisions=2, radius=1e-3)
     b = a.copy()
     b.apply_translation([1e3, 0, 0])
     two = trimesh.util.concatenate([a, b])
-    files["tiny_parts.obj"] = _obj(folder / "tiny_parts.obj", two.vertices, two.faces)
+    files["tiny_parts.obj"] = write_obj(folder / "tiny_parts.obj", two.vertices, two.faces)
     # broken camera files
     files["nan_camera.npz"] = _npz(folder / "nan_camera.npz", view_matrix=np.full((4, 4), np.nan), projection_matrix=projection)
     files["e300_camera.npz"] = _npz(folder / "e300_camera.npz", view_matrix=view * 1e300, projection_matrix=projection)
@@ -621,7 +616,7 @@ def test_zero_scale_camera_and_objects_in_the_screenshot(gpu_ready, tmp_path, ca
 @pytest.mark.parametrize("scale", [1e-9, 1e12])
 def test_import_keeps_the_vertices_at_any_scale(tmp_path, scale):
     sphere = trimesh.creation.icosphere(subdivisions=3)
-    path = _obj(tmp_path / "s.obj", sphere.vertices * scale, sphere.faces)
+    path = write_obj(tmp_path / "s.obj", sphere.vertices * scale, sphere.faces)
     assert bpy.ops.tetraquad.import_file(filepath=str(path)) == {"FINISHED"}
     mesh = bpy.data.objects["s"].data
     assert len(mesh.vertices) == len(sphere.vertices) and len(mesh.polygons) == len(sphere.faces)

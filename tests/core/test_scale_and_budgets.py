@@ -25,12 +25,9 @@ from tetraquads.core.extract import extract_zero_set
 from tetraquads.core.io import load_geometry, merge_coincident_vertices
 from tetraquads.core.params import BuildParams
 
+from mesh_checks import write_obj
+
 FAST = dict(samples=3000, resolution=0.12, seed=1)
-
-
-def _obj(path, v, f):
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
-    path.write_text("\n".join(lines) + "\n")
 
 
 def _ply(path, v, f):
@@ -42,14 +39,14 @@ def _ply(path, v, f):
 
 
 @pytest.mark.parametrize("scale, offset", [(1e-9, 0.0), (1e12, 0.0), (1.0, 1e11), (1.0, 1e12), (1e3, 1e12), (1e-9, 1.0)])
-@pytest.mark.parametrize("writer", [_obj, _ply])
+@pytest.mark.parametrize("writer", [write_obj, _ply])
 def test_files_keep_their_vertices_at_any_scale_and_offset(tmp_path, scale, offset, writer):
     sphere = trimesh.creation.icosphere(subdivisions=3)
     seams = np.concatenate([sphere.vertices, sphere.vertices[:50]])  # duplicated positions, as UV seams give
     faces = sphere.faces.copy()
     faces[:40] = np.where(faces[:40] < 50, faces[:40] + len(sphere.vertices), faces[:40])
     v = seams * scale + offset
-    path = tmp_path / ("s.obj" if writer is _obj else "s.ply")
+    path = tmp_path / ("s.obj" if writer is write_obj else "s.ply")
     writer(path, v, faces)
     g = load_geometry(path)
     assert len(g.vertices) == len(sphere.vertices)  # the duplicates merged, nothing else
@@ -109,7 +106,7 @@ def test_a_unit_sphere_keeps_its_precision_at_every_offset():
 
 def test_coordinates_beyond_the_limit_are_refused(tmp_path):
     sphere = trimesh.creation.icosphere(subdivisions=1)
-    _obj(tmp_path / "big.obj", sphere.vertices * 1e200, sphere.faces)
+    write_obj(tmp_path / "big.obj", sphere.vertices * 1e200, sphere.faces)
     with pytest.raises(FormatError, match=r"big\.obj: vertex coordinates reach .*1e\+15"):
         load_geometry(tmp_path / "big.obj")
 
