@@ -3,8 +3,10 @@
 * :func:`sample_surface` — area-uniform points on a triangle mesh with their unit face
   normals (seedable, deterministic).
 * :func:`estimate_normals` — normals for bare point clouds: PCA over the k nearest
-  neighbours, oriented consistently by propagation along a minimum spanning tree of the
-  kNN graph (Hoppe et al. 1992) and flipped outward per connected component.
+  neighbours (over one sheet where a neighbourhood reaches across a thin plate, shifted
+  off creases), oriented consistently by propagation along a minimum spanning tree of
+  the kNN graph of the points flattened onto their sheets (Hoppe et al. 1992) and
+  flipped outward per connected component.
 * :class:`Normalization` — the similarity p' = s (p − c) that maps the input into a box
   of unit diagonal, so every tolerance of the pipeline is relative to the diagonal, and
   its inverse for vertices and quadrics, so results come back in the input's units.
@@ -217,6 +219,89 @@ MAX_NORMAL_NEIGHBOURS = 128
 #: Neighbourhoods of more than this many points are computed at every (k / it)-th point
 #: only and shared with the points nearest to it.
 PCA_NEIGHBOURS_PER_POINT = 32
+#: Neighbourhoods (of the nearest PCA centres) a point chooses its normal from.
+SHIFTED_CANDIDATES = 8
+#: A point keeps the nearest of them unless its surface variation is more than this many
+#: times the least: noise alone moves a variation over k ≥ 16 points by its sampling
+#: error (relative standard deviation √(2/k) ≤ 0.35), while a neighbourhood reaching over
+#: a crease or across a plate adds the other side's offset² to λ₀, several times the noise's.
+SHIFT_VARIATION = 2.0
+#: A neighbourhood holds two sheets (the two sides of a plate thinner than its radius)
+#: when its offsets along the PCA normal split into two groups whose means are this many
+#: pooled standard deviations apart (Ashman's D of the 2-means split): the halves of one
+#: Gaussian give about 2.7, of a uniform spread (a clean curved patch) about 3.5.
+SHEET_SEPARATION = 4.0
+#: ... and both groups hold at least this many points (the few points of the other sheet
+#: that a neighbourhood just reaching it holds are far off its own sheet: they matter most).
+SHEET_POINTS = 3
+#: The centre's own sheet is fitted alone when it holds this many points (a quadric
+#: height field has six coefficients).
+OWN_SHEET_POINTS = 7
+
+
+def _pca(nb: NDArray[np.float64], weight: NDArray[np.float64] | None = None) -> tuple[NDArray, NDArray, NDArray]:
+    """(weighted mean (n, 3), eigenvalues (n, 3) ascending and eigenvectors (n, 3, 3),
+    as columns, of the weighted scatter) of the neighbourhoods ``nb`` (n, k, 3); the first
+    column is the PCA normal."""
+    if weight is None:
+        mean = nb.mean(axis=1)
+        local = nb - mean[:, None]
+        return (mean, *np.linalg.eigh(np.einsum("nki,nkj->nij", local, local)))
+    mean = _weighted_mean(nb, weight)
+    local = nb - mean[:, None]
+    return (mean, *np.linalg.eigh(np.einsum("nk,nki,nkj->nij", weight, local, local)))
+
+
+def _weighted_mean(nb: NDArray[np.float64], weight: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.einsum("nk,nki->ni", weight, nb) / weight.sum(axis=1)[:, None]
+
+
+def _sheet_split(offsets: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """(split (n,), boundary (n,)) of neighbourhoods by their offsets (n, k) along the PCA
+    normal: the 2-means split (Otsu's, maximal between-group variance
+    k₁k₂/k² (μ₁ − μ₂)², over the sorted offsets) counts as two sheets when its groups
+    are SHEET_SEPARATION pooled standard deviations apart and each holds SHEET_POINTS
+    points; boundary = (μ₁ + μ₂) / 2."""
+    n, k = offsets.shape
+    if k < SHEET_POINTS + OWN_SHEET_POINTS:
+        return np.zeros(n, dtype=bool), np.zeros(n)
+    w = np.sort(offsets, axis=1)
+    c, c2 = np.cumsum(w, axis=1), np.cumsum(w * w, axis=1)
+    left = np.arange(1, k)
+    m1 = c[:, :-1] / left
+    m2 = (c[:, -1:] - c[:, :-1]) / (k - left)
+    j = np.argmax(left * (k - left) * (m1 - m2) ** 2, axis=1)
+    rows = np.arange(n)
+    k1, mu1, mu2 = left[j], m1[rows, j], m2[rows, j]
+    within = (c2[:, -1] - k1 * mu1**2 - (k - k1) * mu2**2) / k
+    separation = (mu2 - mu1) / np.sqrt(np.maximum(within, 1e-300))
+    split = (separation > SHEET_SEPARATION) & (np.minimum(k1, k - k1) >= SHEET_POINTS)
+    return split, 0.5 * (mu1 + mu2)
+
+
+def _own_sheet(nb: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """PCA of neighbourhoods ``nb`` (n, k, 3) whose first point is their centre, over the
+    centre's own sheet where they hold two (:func:`_sheet_split`): (mean (n, 3),
+    eigenvalues (n, 3) and eigenvectors (n, 3, 3) of the own sheet (:func:`_pca`), its
+    mask (n, k), the other sheet's offset from the own one along the normal (n,), 0
+    where there is one sheet)."""
+    mean, values, vecs = _pca(nb)
+    offsets = np.einsum("nki,ni->nk", nb - mean[:, None], vecs[:, :, 0])
+    split, boundary = _sheet_split(offsets)
+    own = np.ones(offsets.shape, dtype=bool)
+    other = np.zeros(len(nb))
+    if split.any():
+        side = offsets[split] > boundary[split, None]
+        mine = side == side[:, :1]
+        keep = mine.sum(axis=1) >= OWN_SHEET_POINTS  # else the centre is a stray: no split
+        split[split] = keep
+        mine = mine[keep]
+        own[split] = mine
+        m_own, l_own, v_own = _pca(nb[split], mine.astype(np.float64))
+        m_other = _weighted_mean(nb[split], (~mine).astype(np.float64))
+        mean[split], values[split], vecs[split] = m_own, l_own, v_own
+        other[split] = np.einsum("ni,ni->n", m_other - m_own, v_own[:, :, 0])
+    return mean, values, vecs, own, other
 
 
 #: A point is an outlier when its k-th neighbour is this many times farther than the
@@ -332,7 +417,10 @@ def noise_level(points: ArrayLike, k: int = 16, probes: int = NOISE_PROBES, seed
     field w = a s² + b st + c t² + d s + e t + f over their PCA plane (s, t, w the PCA
     frame), scaled by √(k / (k − 6)) for the six fitted coefficients.  The quadric takes
     up the surface's curvature, which a plane leaves in its residual (about r_k²κ/4), so
-    a clean sampling of a smooth surface gives almost nothing, however sparse."""
+    a clean sampling of a smooth surface gives almost nothing, however sparse.  Where
+    the neighbourhood reaches across a thin plate (its offsets fall into two groups,
+    :func:`_sheet_split`), only the probe's own side is fitted: the other side's
+    distance is no noise."""
     from scipy.spatial import cKDTree
 
     p = _as_points(points)
@@ -349,19 +437,23 @@ def _noise(p: NDArray[np.float64], tree, probe: NDArray[np.float64], k: int) -> 
     k = int(max(10, min(k, len(p))))
     if len(p) < k:
         return 0.0
-    _, nbr = tree.query(probe, k=k, workers=-1)
-    local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
-    frame = np.einsum("nki,nij->nkj", local, vecs)  # columns: w (normal), then t, s
+    _, nbr = tree.query(probe, k=k, workers=-1)  # the probe itself first
+    nb = p[nbr]
+    # over the probe's own sheet where the neighbourhood spans two (a thin plate): the
+    # other sheet's offset is no noise
+    mean, _, vecs, own, _ = _own_sheet(nb)
+    weight = own.astype(np.float64)
+    frame = np.einsum("nki,nij->nkj", nb - mean[:, None], vecs)  # columns: w (normal), then t, s
     w, t, s = frame[..., 0], frame[..., 1], frame[..., 2]
-    scale = np.maximum(np.sqrt(np.mean(s * s + t * t, axis=1, keepdims=True)), 1e-300)
+    count = weight.sum(axis=1)
+    scale = np.maximum(np.sqrt(np.sum(weight * (s * s + t * t), axis=1) / count), 1e-300)[:, None]
     s, t = s / scale, t / scale
     A = np.stack([s * s, s * t, t * t, s, t, np.ones_like(s)], axis=-1)  # (n, k, 6)
     # b as a stack of (6, 1) matrices: numpy 2 reads a 2-D b as one matrix, not a stack of vectors
-    normal = np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(6)
-    coef = np.linalg.solve(normal, np.einsum("nki,nk->ni", A, w)[..., None])[..., 0]
+    normal = np.einsum("nk,nki,nkj->nij", weight, A, A) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(normal, np.einsum("nk,nki,nk->ni", weight, A, w)[..., None])[..., 0]
     residual = w - np.einsum("nki,ni->nk", A, coef)
-    return float(np.median(np.sqrt(np.mean(residual**2, axis=1) * k / (k - 6))))
+    return float(np.median(np.sqrt(np.sum(weight * residual**2, axis=1) / (count - 6))))
 
 
 # ---------------------------------------------------------------------------------------
@@ -373,9 +465,16 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
 
     1. PCA: the normal at p is the eigenvector of the smallest eigenvalue of the
        covariance of its k nearest neighbours (scipy cKDTree); a noisy scan needs a k
-       whose neighbourhood is wide against the noise (:func:`normal_neighbours`).
+       whose neighbourhood is wide against the noise (:func:`normal_neighbours`), wide
+       enough to reach the other side of a thin plate: where the offsets along the
+       normal fall into two groups (:func:`_sheet_split`) the PCA is redone over the
+       centre's own group.  A point takes the neighbourhood of the nearest of
+       SHIFTED_CANDIDATES centres that holds it on its own sheet, or a flatter one
+       (SHIFT_VARIATION) where the nearest straddles a crease or the plate.
     2. Consistent orientation: propagate signs along a minimum spanning tree of the
-       symmetric graph of the ``graph_neighbours`` nearest neighbours with weights
+       symmetric graph of the ``graph_neighbours`` nearest neighbours of the points
+       moved onto their sheet's PCA plane (no noise across it, so the sides of a plate
+       a few noise levels thick are not neighbours) with weights
        1 − |n_i · n_j| (Hoppe 1992), so the sign travels across nearly parallel
        neighbours first.  The product of the edge signs along each tree path is
        computed by pointer jumping (vectorised).
@@ -399,18 +498,42 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
     # √stride spacings away, against a neighbourhood radius of √k spacings)
     stride = max(1, k // PCA_NEIGHBOURS_PER_POINT)
     centres = np.arange(0, n, stride)
-    _, nbr = tree.query(p[centres], k=k, workers=-1)
+    _, nbr = tree.query(p[centres], k=k, workers=-1)  # each centre first
     nbr = nbr.reshape(len(centres), k)
     normals = np.empty((len(centres), 3))
+    means = np.empty((len(centres), 3))
+    other = np.empty(len(centres))
+    variation = np.empty(len(centres))
     for lo in range(0, len(centres), 8192):  # in chunks: k × 3 coordinates per point
-        nb = p[nbr[lo : lo + 8192]]
-        local = nb - nb.mean(axis=1, keepdims=True)
-        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
-        normals[lo : lo + 8192] = vecs[:, :, 0]  # eigenvalues ascending
+        chunk = slice(lo, lo + 8192)
+        means[chunk], values, vecs, _, other[chunk] = _own_sheet(p[nbr[chunk]])
+        normals[chunk] = vecs[:, :, 0]  # eigenvalues ascending
+        variation[chunk] = values[:, 0] / np.maximum(values.sum(axis=1), 1e-300)
     g = int(max(2, min(graph_neighbours, k)))
-    if stride > 1:
-        normals = normals[cKDTree(p[centres]).query(p, workers=-1)[1]]
-        nbr = tree.query(p, k=g, workers=-1)[1].reshape(n, g)
+    # each point takes the flattest (least surface variation λ₀ / (λ₀ + λ₁ + λ₂), Pauly
+    # et al. 2002) of its nearest centres' neighbourhoods, all of which hold it, among
+    # those whose own sheet it is on (offset w = (p − m) · n on the own side of the
+    # midpoint to the other sheet): a point whose own neighbourhood straddles a crease
+    # or both sides of a plate takes one shifted onto one side (after the shifted
+    # neighbourhoods of robust normal estimation); with none on its side, the nearest
+    c = int(min(SHIFTED_CANDIDATES, len(centres)))
+    cand = cKDTree(p[centres]).query(p, k=c, workers=-1)[1].reshape(n, c)
+    w = np.empty(cand.shape)
+    for j in range(c):  # column by column: no (n, c, 3) temporaries
+        w[:, j] = np.einsum("ni,ni->n", p - means[cand[:, j]], normals[cand[:, j]])
+    beyond = w * other[cand] > 0.5 * other[cand] ** 2  # never where there is one sheet
+    score = np.where(beyond, np.inf, variation[cand])
+    # the nearest within SHIFT_VARIATION × the least variation: smooth parts keep their own
+    near = score <= score.min(axis=1, keepdims=True) * SHIFT_VARIATION
+    pick = np.argmax(near, axis=1)
+    rows = np.arange(n)
+    normals, w = normals[cand[rows, pick]], w[rows, pick]
+    # the orientation graph joins the points moved along their normal onto the mean plane
+    # of their sheet, p̃ = p − w n: the noise along the normal is gone from p̃, so the
+    # two sides of a plate thinner than a few noise levels stay apart in it and the
+    # sign does not hop between them
+    flat = p - w[:, None] * normals
+    nbr = cKDTree(flat).query(flat, k=g, workers=-1)[1].reshape(n, g)
 
     # MST over the kNN graph, weight 1 − |cos| (+ tiny term so weights are > 0)
     rows = np.repeat(np.arange(n), g - 1)

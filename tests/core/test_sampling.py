@@ -211,6 +211,33 @@ def test_noise_level_and_normals_of_a_noisy_scan(rng):
     assert normal_neighbours(clean)[0] == 16  # a clean sampling keeps the default
 
 
+@pytest.mark.parametrize(
+    "mesh, sides",
+    [
+        # a plate 6 σ thick, its sides ~8 spacings apart: the wide neighbourhood the noise
+        # asks for (radius ~0.05) reaches across it from a point the noise moved inwards
+        (trimesh.creation.box(extents=(1.0, 0.7, 0.06)), lambda p, n: (n[:, 2] > 0.9, n[:, 2] < -0.9)),
+        # a tube with a wall 6 σ thick: two curved sides, one concave, facing each other
+        (trimesh.creation.annulus(0.44, 0.5, 0.6, sections=128),
+         lambda p, n: ((np.abs(n[:, 2]) < 0.1) & (np.hypot(p[:, 0], p[:, 1]) > 0.47),
+                       (np.abs(n[:, 2]) < 0.1) & (np.hypot(p[:, 0], p[:, 1]) < 0.47))),
+    ],
+    ids=["plate", "tube"],
+)
+def test_normals_of_a_noisy_thin_wall_point_out_of_both_sides(mesh, sides):
+    sigma = 0.01
+    p, n_true = sample_surface(mesh.vertices, mesh.faces, 30_000, seed=4)
+    noisy = p + np.random.default_rng(5).normal(scale=sigma, size=p.shape)
+    k, noise = normal_neighbours(noisy)
+    assert 0.8 * sigma < noise < 1.25 * sigma  # the other side's points are no noise
+    dot = np.einsum("ij,ij->i", estimate_normals(noisy, k=k), n_true)
+    # the orientation does not hop across the wall: both sides point outward
+    outward = [float((dot[side] > 0).mean()) for side in sides(p, n_true)]
+    assert min(outward) > 0.98, outward
+    assert (dot > 0).mean() > 0.98
+    assert np.median(dot) > 0.98
+
+
 def test_normals_of_a_mesh_sample_agree_with_its_face_normals():
     m = trimesh.creation.torus(1.0, 0.35, major_sections=64, minor_sections=32)
     p, n_face = sample_surface(m.vertices, m.faces, 20_000, seed=2)
