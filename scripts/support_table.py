@@ -60,7 +60,7 @@ def suite_cell(version: str, c: dict, python: str) -> str:
         text += f", {bad} failed"
     if c["skipped"]:
         text += f", {c['skipped']} skipped"
-    return text + " — registration, operators, offscreen GPU renders vs CPU reference, zip install"
+    return text
 
 
 def window_cell(folder: Path) -> str | None:
@@ -80,15 +80,13 @@ def window_cell(folder: Path) -> str | None:
         times = f"; panel Build {sorted(gui)[len(gui) // 2]:.1f} s vs batch {sorted(batch)[len(batch) // 2]:.1f} s (medians)"
     failed = [k for k, v in report.get("checks", {}).items() if not v["ok"]]
     mark = "✅" if ok else "❌"
-    text = (f"{mark} real window (Xvfb, Python {driver.get('python', '?')}): zip installed with "
-            f"`extension install-file`, import drawn (coverage vs CPU: {agreement}), panel Build clicked{times}; "
-            f"`-b -P batch.py` exit codes")
+    text = f"{mark} real window (Python {driver.get('python', '?')}): coverage vs CPU {agreement}{times}"
     if failed:
         text += f" — failed: {', '.join(failed)}"
     return text
 
 
-PACKAGE_ONLY = "📦 zip checked only: Blender's compatibility and wheel filters admit it (not run here)"
+PACKAGE_ONLY = "📦 zip checked"
 NO_BUILD = "— no Blender build"
 
 
