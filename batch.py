@@ -251,9 +251,7 @@ def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None,
 def _save_blend(path: Path, tq, name: str) -> None:
     """Save a .blend holding ``tq`` as object ``name`` and read it back: Blender reports
     success even when the disk filled up mid-write (OSError then, as for any writer)."""
-    import errno
-
-    from tetraquads.core.outputs import check_written
+    from tetraquads.core.outputs import check_written, writer_failure
 
     bpy = _empty_scene()
     from tetraquads import storage
@@ -265,7 +263,7 @@ def _save_blend(path: Path, tq, name: str) -> None:
         with _quiet(1):
             bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False, copy=True, compress=True)
     except RuntimeError as exc:
-        raise OSError(errno.EIO, f"Blender could not save it ({' '.join(str(exc).split())})") from None
+        raise writer_failure(path, f"Blender could not save it ({' '.join(str(exc).split())})") from None
     check_written(path, _blend_problem(bpy, path, obj.name))
 
 

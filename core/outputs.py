@@ -72,9 +72,16 @@ def check_written(path: str | os.PathLike, problem: str | None) -> None:
     """Raise OSError for a written file that does not read back (``problem``: why):
     ENOSPC when its folder is full (the writer hid a short write), else EIO."""
     if problem:
-        if folder_is_full(Path(path).parent):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        raise OSError(errno.EIO, problem)
+        raise writer_failure(path, problem)
+
+
+def writer_failure(path: str | os.PathLike, detail: str) -> OSError:
+    """The OSError of a writer that failed at ``path`` without saying why in errno terms
+    (Blender's savers raise RuntimeError, "Failed to write blendfile" on a full disk from
+    5.1 on): ENOSPC when its folder is full, else EIO with ``detail``."""
+    if folder_is_full(Path(path).parent):
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    return OSError(errno.EIO, detail)
 
 
 def folder_is_full(folder: str | os.PathLike) -> bool:

@@ -251,11 +251,9 @@ def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
     """Write an (H, W, 4) float image (row 0 = top, values in [0, 1]) as an 8-bit RGBA PNG,
     read back to check it is complete (``Image.save`` does not report a short write):
     OSError (ENOSPC on a full disk) when it is not."""
-    import errno
-
     import bpy
 
-    from ..core.outputs import check_written, verify_png
+    from ..core.outputs import check_written, verify_png, writer_failure
 
     rgba = np.clip(np.asarray(rgba, dtype=np.float32), 0.0, 1.0)
     height, width = rgba.shape[:2]
@@ -268,7 +266,7 @@ def write_png(path: str | os.PathLike, rgba: NDArray) -> None:
         try:
             image.save()
         except RuntimeError as exc:
-            raise OSError(errno.EIO, f"Blender could not save it ({' '.join(str(exc).split())})") from None
+            raise writer_failure(path, f"Blender could not save it ({' '.join(str(exc).split())})") from None
     finally:
         bpy.data.images.remove(image)
     check_written(path, verify_png(path, width, height))

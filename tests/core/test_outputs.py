@@ -29,6 +29,7 @@ from tetraquads.core.outputs import (
     temporary_name,
     verify_png,
     write_failure,
+    writer_failure,
 )
 
 
@@ -54,6 +55,13 @@ def test_verify_png_tells_complete_from_cut_and_damaged(tmp_path):
     damaged[40] ^= 0xFF
     path.write_bytes(bytes(damaged))
     assert "CRC" in verify_png(path)
+
+
+def test_a_writer_failure_with_room_left_keeps_the_writers_words(tmp_path):
+    exc = writer_failure(tmp_path / "scene.blend", "Blender could not save it (Failed to write blendfile)")
+    assert exc.errno == errno.EIO
+    message = str(write_failure(tmp_path / "scene.blend", exc, "blend"))
+    assert message == "cannot write blend file scene.blend: Blender could not save it (Failed to write blendfile)"
 
 
 def test_staging_refuses_what_it_must(tmp_path):
