@@ -2,10 +2,10 @@
 
 :class:`GPUTetraQuad` uploads a :class:`shaders.prepare.PreparedTetraQuad` once —
 RGBA32F textures ``positions`` (16 bytes per vertex), ``quadrics`` (48 bytes per
-vertex), ``tets`` (16 bytes per drawn tet), ``bernstein`` (80 bytes per drawn tet),
-``lambda_map`` (48 bytes per drawn tet), ``tet_edges`` (32 bytes per drawn tet) and
-``gradient_nodes`` (16 bytes per drawn vertex and per drawn edge), laid out as
-shaders/layout.py says, and the
+vertex; these two also hold the vertex's smooth-gradient node), ``tets`` (16 bytes per
+drawn tet), ``bernstein`` (80 bytes per drawn tet), ``lambda_map`` (48 bytes per drawn
+tet), ``tet_edges`` (24 bytes per drawn tet) and ``gradient_nodes`` (16 bytes per drawn
+edge), laid out as shaders/layout.py says, and the
 cover batch of the full-screen passes (a few hundred triangles) — and holds nothing that
 depends on a view: the draw order, the culling of an eye and the near-plane list are
 per view (shaders/views.py), so every viewport, linked duplicate and screenshot draws

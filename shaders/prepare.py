@@ -9,14 +9,16 @@ CPU once per upload, as plain numpy arrays (no ``gpu``: testable without a GPU).
 - only the tetrahedra that may hold a piece of the surface (core.bernstein: all
   Bernstein coefficients of one strict sign means no zero there; drawn or not, the image
   is the same) and the vertices they use;
-- the texels of the data textures (shaders/layout.py): ``positions`` (x, y, z, 0) per
-  vertex, ``quadrics`` (the packed a..j, 0, 0 in three texels) per vertex, ``tets`` (4
-  vertex indices as floats, exact below 2²⁴ vertices), ``bernstein`` (the 20 entries of
-  C's Bernstein form, five texels), ``lambda_map`` (the barycentric map, three
-  texels) and ``tet_edges`` (the indices of its six edge nodes in ``gradient_nodes``
-  as floats, two texels) per drawn tetrahedron, ``gradient_nodes`` (x, y, z, 0) the
-  nodes of the smooth gradient (core.normals.SmoothGradient: the drawn vertices', then
-  the drawn tets' edges');
+- the texels of the data textures (shaders/layout.py): ``positions`` (x, y, z, G_x)
+  per vertex, ``quadrics`` (the packed a..j, G_y, G_z in three texels) per vertex, with
+  G the vertex's node of the smooth gradient (core.normals.SmoothGradient) in the slots
+  the position and the packing leave free; ``tets`` (4 vertex indices as floats, exact
+  below 2²⁴ vertices), ``bernstein`` (the 20 entries of C's Bernstein form, five
+  texels), ``lambda_map`` (the barycentric map, three texels) and ``tet_edges`` (the
+  indices of its six edge nodes in ``gradient_nodes`` as floats, three texels per two
+  tets: tet 2j in texel 3j and the xy of 3j + 1, tet 2j + 1 in the zw of 3j + 1 and in
+  3j + 2) per drawn tetrahedron, ``gradient_nodes`` (x, y, z, 0) the smooth gradient's
+  nodes on the drawn tets' edges;
 - the back-facing culling of the drawn tets (shaders/culling.py), the cover of the
   full-screen passes (core.hull.covering_hull), front-to-back orders and the tets that
   may cross a near plane, and the wireframe's edges.
@@ -125,18 +127,18 @@ class PreparedTetraQuad:
 
 
 def smooth_gradient_texels(smooth: SmoothGradient) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """The ``gradient_nodes`` texels (x, y, z, 0: the vertices' nodes, then the edges')
-    and the ``tet_edges`` texels (two per tet: its six edge nodes' indices in
-    ``gradient_nodes`` as floats, then two zeros) of a smooth gradient (the shaders'
-    ``smooth_gradient``, tetra_frag.glsl)."""
-    n_v, n_e = len(smooth.vertex_values), len(smooth.edge_values)
-    if n_v + n_e >= MAX_VERTICES:
-        raise TetraQuadError(f"too many vertices and edges for the GPU ray caster: {n_v + n_e} (at most {MAX_VERTICES - 1})")
-    nodes = np.zeros((n_v + n_e, 4), dtype=np.float32)
-    nodes[:n_v, :3] = smooth.vertex_values
-    nodes[n_v:, :3] = smooth.edge_values
-    edges = np.zeros((len(smooth.tet_edges), 8), dtype=np.float32)
-    edges[:, :6] = n_v + smooth.tet_edges
+    """The ``gradient_nodes`` texels (x, y, z, 0 per edge node) and the ``tet_edges``
+    texels (each tet's six edge nodes' indices in ``gradient_nodes`` as floats, three
+    texels per two tets, module doc) of a smooth gradient (the shaders'
+    ``smooth_gradient``, tetra_frag.glsl); the vertices' nodes go into ``positions`` and
+    ``quadrics`` (:func:`prepare`)."""
+    n_e, n_t = len(smooth.edge_values), len(smooth.tet_edges)
+    if n_e >= MAX_VERTICES:
+        raise TetraQuadError(f"too many edges for the GPU ray caster: {n_e} (at most {MAX_VERTICES - 1})")
+    nodes = np.zeros((n_e, 4), dtype=np.float32)
+    nodes[:, :3] = smooth.edge_values
+    edges = np.zeros((n_t + n_t % 2, 6), dtype=np.float32)
+    edges[:n_t] = smooth.tet_edges
     return nodes, edges.reshape(-1, 4)
 
 
@@ -167,13 +169,15 @@ def prepare(tq, cull: bool = True) -> PreparedTetraQuad:
     q[:, :10] = pack(quadrics[used])
     packed = packed_bernstein(vertices, tets, quadrics)
     inverse = inverse_edges(vertices, tets)
+    smooth = SmoothGradient.from_bernstein(local, len(used), packed, inverse, surface_weights(low[keep], high[keep]))
+    positions[:, 3] = smooth.vertex_values[:, 0]
+    q[:, 10:] = smooth.vertex_values[:, 1:]
     prepared.positions = positions
     prepared.quadrics = q.reshape(-1, 4)
     prepared.tet_texels = local.astype(np.float32)
     prepared.bernstein = packed.reshape(-1, 4).astype(np.float32)
     prepared.lambda_map = lambda_map(vertices, tets, inverse).reshape(-1, 4)
-    prepared.gradient_nodes, prepared.tet_edges = smooth_gradient_texels(
-        SmoothGradient.from_bernstein(local, len(used), packed, inverse, surface_weights(low[keep], high[keep])))
+    prepared.gradient_nodes, prepared.tet_edges = smooth_gradient_texels(smooth)
     lo, hi = bounds
     prepared.cover = covering_hull(drawn_vertices, COVER_MARGIN * max(float((hi - lo).max()), 1e-30))
     sound = first_entries_positive(vertices, tq.tets, quadrics)

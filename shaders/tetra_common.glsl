@@ -2,8 +2,9 @@
  * algebra.
  *
  * Receives (declared in shaders/program.py, laid out as shaders/layout.py says):
- * samplers `positions` (one RGBA32F texel per vertex: x, y, z, 0), `quadrics` (three
- * texels per vertex: the packed coefficients a..j of core/quadric.py, then two zeros),
+ * samplers `positions` (one RGBA32F texel per vertex: x, y, z, then G_x), `quadrics`
+ * (three texels per vertex: the packed coefficients a..j of core/quadric.py, then G_y,
+ * G_z; G is the vertex's node of the smooth gradient, tetra_frag.glsl),
  * `tets` (one texel per tetrahedron: its four vertex indices stored as floats, in upload
  * order), `order` (R32F: the upload id of the m-th tetrahedron of the view's draw
  * order), `bernstein` (tetra_bernstein.glsl), `lambda_map` (three texels per

@@ -2,9 +2,10 @@
  * the surface at this pixel, in the tetrahedron the root pass kept for it.
  *
  * Receives: sampler `ids` (the root pass's upload id per pixel, -1 for none), samplers
- * `gradient_nodes` (RGBA32F: x, y, z, 0 per node of the smooth gradient) and
- * `tet_edges` (RGBA32F, two texels per tet: the indices of its six edge nodes as
- * floats, then two zeros; shaders/prepare.py), the data textures of tetra_common.glsl
+ * `gradient_nodes` (RGBA32F: x, y, z, 0 per edge node of the smooth gradient; the
+ * vertices' nodes are in `positions` and `quadrics`, tetra_common.glsl) and
+ * `tet_edges` (RGBA32F, three texels per two tets: the indices of each tet's six edge
+ * nodes as floats; shaders/prepare.py), the data textures of tetra_common.glsl
  * and tetra_bernstein.glsl, `params` and `mvp`.
  * The chord is the pixel's ray from the near plane (params.inv_mvp, params.ray_dir)
  * clipped against the tetrahedron's barycentric coordinates (at λ >= -CLIP_EPS, so
@@ -27,7 +28,14 @@
 #define NORMAL_BLENDED 1
 #define NORMAL_SMOOTH 2
 
-vec3 gradient_node(int i)
+/* The smooth gradient's node at vertex v: the slots its position and packed quadric
+ * leave free (shaders/prepare.py). */
+vec3 vertex_node(int v)
+{
+  return vec3(texelFetch(positions, texel_of(v), 0).w, texelFetch(quadrics, texel_of(3 * v + 2), 0).zw);
+}
+
+vec3 edge_node(int i)
 {
   return texelFetch(gradient_nodes, texel_of(i), 0).xyz;
 }
@@ -39,13 +47,16 @@ vec3 gradient_node(int i)
 vec3 smooth_gradient(int id, vec4 l)
 {
   ivec4 vid = fetch_tet(id);
-  ivec4 e0 = ivec4(texelFetch(tet_edges, texel_of(2 * id), 0) + 0.5);
-  ivec2 e1 = ivec2(texelFetch(tet_edges, texel_of(2 * id + 1), 0).xy + 0.5);
+  /* tet 2j: texel 3j and the xy of 3j + 1; tet 2j + 1: the zw of 3j + 1 and 3j + 2 */
+  int odd = id & 1;
+  vec4 t0 = texelFetch(tet_edges, texel_of(3 * (id >> 1) + odd), 0);
+  vec4 t1 = texelFetch(tet_edges, texel_of(3 * (id >> 1) + odd + 1), 0);
+  ivec4 e0 = ivec4((odd != 0 ? vec4(t0.zw, t1.xy) : t0) + 0.5);
+  ivec2 e1 = ivec2((odd != 0 ? t1.zw : t1.xy) + 0.5);
   vec4 c = l * (2.0 * l - 1.0);
-  vec3 g = c.x * gradient_node(vid.x) + c.y * gradient_node(vid.y) + c.z * gradient_node(vid.z) +
-           c.w * gradient_node(vid.w);
-  vec3 e = l.x * l.y * gradient_node(e0.x) + l.x * l.z * gradient_node(e0.y) + l.x * l.w * gradient_node(e0.z) +
-           l.y * l.z * gradient_node(e0.w) + l.y * l.w * gradient_node(e1.x) + l.z * l.w * gradient_node(e1.y);
+  vec3 g = c.x * vertex_node(vid.x) + c.y * vertex_node(vid.y) + c.z * vertex_node(vid.z) + c.w * vertex_node(vid.w);
+  vec3 e = l.x * l.y * edge_node(e0.x) + l.x * l.z * edge_node(e0.y) + l.x * l.w * edge_node(e0.z) +
+           l.y * l.z * edge_node(e0.w) + l.y * l.w * edge_node(e1.x) + l.z * l.w * edge_node(e1.y);
   return g + 4.0 * e;
 }
 

@@ -426,13 +426,14 @@ def test_upload_bytes_per_tet(gpu_ready):
     full = upload(tq, cull=False)
     culled = upload(tq)
     # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map +
-    # 32 B of edge-node indices in the upload + 4 B of draw order in each view that
-    # draws it, per vertex 80 B (position + quadric + smooth-gradient node), per drawn
-    # edge 16 B (smooth-gradient node), padded to the texture rows
-    n_edges = len(full.prepared.gradient_nodes) - full.n_vertices
-    assert full.nbytes + TetView(full).nbytes >= 180 * tq.n_tets + 80 * tq.n_vertices + 16 * n_edges
+    # 24 B of edge-node indices in the upload + 4 B of draw order in each view that
+    # draws it, per vertex 64 B (position + quadric, with the smooth-gradient node in
+    # their free slots), per drawn edge 16 B (smooth-gradient node), padded to the
+    # texture rows
+    n_edges = len(full.prepared.gradient_nodes)
+    assert full.nbytes + TetView(full).nbytes >= 172 * tq.n_tets + 64 * tq.n_vertices + 16 * n_edges
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
-    assert culled.nbytes + TetView(culled).nbytes >= 180 * culled.n_drawn + 80 * culled.n_vertices
+    assert culled.nbytes + TetView(culled).nbytes >= 172 * culled.n_drawn + 64 * culled.n_vertices
     assert culled.bytes_per_tet <= 72
     culled.free()
     assert culled.nbytes == 0

@@ -75,12 +75,15 @@ def test_smooth_gradient_texels_are_the_cpu_twins(rng):
     reference = SmoothGradient.of(tq)
     for cull in (True, False):
         p = prepare(tq, cull=cull)
-        nodes = p.gradient_nodes[:, :3].astype(np.float64)
-        edges = (p.tet_edges.reshape(p.n_drawn, 8)[:, :6] + 0.5).astype(np.int64)
-        assert len(p.gradient_nodes) == edges.max() + 1 and edges.min() == p.n_vertices  # vertices, then edges
+        vertex_nodes = np.c_[p.positions[:, 3], p.quadrics.reshape(-1, 12)[:, 10:]].astype(np.float64)
+        edge_nodes = p.gradient_nodes[:, :3].astype(np.float64)
+        # three texels per two tets: the six indices of each tet in turn
+        edges = (p.tet_edges.reshape(-1, 6)[: p.n_drawn] + 0.5).astype(np.int64)
+        assert len(p.tet_edges) == 3 * ((p.n_drawn + 1) // 2)
+        assert edges.min() == 0 and edges.max() == len(p.gradient_nodes) - 1
         lam = rng.dirichlet(np.ones(4), p.n_drawn)
         basis = np.concatenate([lam * (2 * lam - 1), 4 * lam[:, TET_EDGES[:, 0]] * lam[:, TET_EDGES[:, 1]]], axis=1)
-        ten = np.concatenate([nodes[p.tets], nodes[edges]], axis=1)
+        ten = np.concatenate([vertex_nodes[p.tets], edge_nodes[edges]], axis=1)
         gpu_side = np.einsum("pn,pnd->pd", basis, ten)
         expected = reference.at(lam, p.uploaded_ids)
         holds = may_contain_surface(tq.vertices, tq.tets, tq.quadrics)[p.uploaded_ids]
