@@ -4,8 +4,9 @@
 #
 #   1. bpy 4.2.23 (the oldest supported API) and 4.5.18 wheels, Python 3.11 venvs on the
 #      host: the Blender API tests (API_TESTS below);
-#   2. bpy 5.3.1 (the newest), Python 3.13 and numpy 2 in a Debian 13 root: the whole
-#      Blender part of the suite and the readers;
+#   2. bpy 5.1.2 and 5.2.4, Python 3.13 and numpy 2 in a Debian 13 root: the Blender API
+#      tests; bpy 5.3.1 (the newest) there: the whole Blender part of the suite and the
+#      readers;
 #   3. real Blender windows under Xvfb: Debian 13's Blender 4.3.2 and Debian unstable's
 #      5.2.2 (tests/gui);
 #   4. the support table (out/ci-artifacts/support-matrix.md, and README.md's table) and
@@ -15,7 +16,7 @@
 # failed.  Stage times go to out/ci-artifacts/ci-times.json.  Downloads and roots are
 # cached under ~/.cache/tetraquads.
 #
-#   bash scripts/compat_matrix.sh [STAGE...]     (stages: bpy-4.2 bpy-4.5 bpy-5.3 window-trixie window-sid table)
+#   bash scripts/compat_matrix.sh [STAGE...]     (stages: bpy-4.2 bpy-4.5 bpy-5.1 bpy-5.2 bpy-5.3 window-trixie window-sid table)
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 mkdir -p out/ci-artifacts
@@ -50,12 +51,14 @@ API_TESTS=(tests/blender/test_register.py tests/blender/test_exit.py tests/blend
            tests/blender/test_build_operator.py tests/blender/test_workflow.py tests/shaders)
 NEWEST_TESTS=(tests/blender tests/shaders tests/core/test_io.py)
 
-all=(bpy-4.2 bpy-4.5 bpy-5.3 window-trixie window-sid table)
+all=(bpy-4.2 bpy-4.5 bpy-5.1 bpy-5.2 bpy-5.3 window-trixie window-sid table)
 [ $# -gt 0 ] && all=("$@")
 for s in "${all[@]}"; do
   case "$s" in
     bpy-4.2) stage "$s" bash scripts/bpy_suite.sh 4.2.23 -- "${API_TESTS[@]}" ;;
     bpy-4.5) stage "$s" bash scripts/bpy_suite.sh 4.5.18 -- "${API_TESTS[@]}" ;;
+    bpy-5.1) stage "$s" bash scripts/bpy_suite.sh 5.1.2 --root trixie -- "${API_TESTS[@]}" ;;
+    bpy-5.2) stage "$s" bash scripts/bpy_suite.sh 5.2.4 --root trixie -- "${API_TESTS[@]}" ;;
     bpy-5.3) stage "$s" bash scripts/bpy_suite.sh 5.3.1 --root trixie -- "${NEWEST_TESTS[@]}" ;;
     window-trixie) stage "$s" bash scripts/window_test.sh trixie --panel-image docs/images/sidebar-panel.png ;;
     window-sid) stage "$s" bash scripts/window_test.sh sid ;;
