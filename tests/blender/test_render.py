@@ -201,8 +201,9 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
     reference hits.  (With the pixel's ray taken from its far-plane point, whose float32
     unprojection cancels, the resolve lost 11-16 of ~39k pixels here.)  The build is not
     bit-reproducible (fTetWild's threads, the solver's BLAS), so the image differs from run
-    to run: at most one pixel in 10^4 may go either way; here 1.3M pixels of fresh builds
-    lost none, one CI machine's build lost one of ~40k."""
+    to run, and a ray entering a tetrahedron through a face seen edge-on can miss it (about
+    one pixel in 10^6, README Limits): at most one pixel in 10^4 may go either way; here
+    1.3M pixels of fresh builds lost none, one CI machine's build lost one of ~40k."""
     import trimesh
 
     from tetraquads.core.build import build_from_mesh
@@ -425,13 +426,14 @@ def test_upload_bytes_per_tet(gpu_ready):
     full = upload(tq, cull=False)
     culled = upload(tq)
     # per drawn tet 16 B of indices + 80 B of Bernstein form + 48 B of barycentric map +
-    # 32 B of edge-node indices in the upload + 4 B of draw order in each view that
-    # draws it, per vertex 80 B (position + quadric + smooth-gradient node), per drawn
-    # edge 16 B (smooth-gradient node), padded to the texture rows
-    n_edges = len(full.prepared.gradient_nodes) - full.n_vertices
-    assert full.nbytes + TetView(full).nbytes >= 180 * tq.n_tets + 80 * tq.n_vertices + 16 * n_edges
+    # 24 B of edge-node indices in the upload + 4 B of draw order in each view that
+    # draws it, per vertex 64 B (position + quadric, with the smooth-gradient node in
+    # their free slots), per drawn edge 16 B (smooth-gradient node), padded to the
+    # texture rows
+    n_edges = len(full.prepared.gradient_nodes)
+    assert full.nbytes + TetView(full).nbytes >= 172 * tq.n_tets + 64 * tq.n_vertices + 16 * n_edges
     assert culled.n_drawn < full.n_drawn and culled.nbytes < full.nbytes
-    assert culled.nbytes + TetView(culled).nbytes >= 180 * culled.n_drawn + 80 * culled.n_vertices
+    assert culled.nbytes + TetView(culled).nbytes >= 172 * culled.n_drawn + 64 * culled.n_vertices
     assert culled.bytes_per_tet <= 72
     culled.free()
     assert culled.nbytes == 0
