@@ -136,6 +136,16 @@ def _signals_held(function):
     return run_held
 
 
+def _finishing():
+    """From the commit of a command's outputs to its return: SIGINT/SIGTERM that arrive
+    then come too late to undo anything, so they are dropped and the command completes
+    with exit status 0 (an interrupted command writes nothing, one that exits 0 wrote
+    every output)."""
+    from tetraquads.core.signals import held
+
+    return held(deliver=False)
+
+
 _registered_here = False
 
 
@@ -155,11 +165,16 @@ def _blender():
 def _release_blender() -> None:
     """Unregister the add-on if this script registered it.  Blender frees the Python
     classes still registered with its space types in static destructors at process
-    exit, after Python is finalised, which crashes (bpy 4.2, Blender 5.2)."""
+    exit, after Python is finalised, which crashes (bpy 4.2, Blender 5.2).  The exit
+    status is decided by then, so SIGINT/SIGTERM are dropped while Blender's C code
+    unregisters (an exception cannot unwind it)."""
     global _registered_here
     if _registered_here:
         _registered_here = False
-        load_package().unregister()
+        from tetraquads.core.signals import held
+
+        with held(deliver=False):
+            load_package().unregister()
 
 
 @_signals_held
@@ -354,13 +369,14 @@ def cmd_build(args: argparse.Namespace) -> int:
         if image_path is not None:
             with outputs.writing(image_path):
                 _render_tetraquad_png(image_path, tq, *DEFAULT_RESOLUTION, up=args.up)
-        written = outputs.commit()
-    print(f"built {result.summary}")
-    for warning in result.warnings:
-        _say(f"warning: {warning}")
-    for path in written:
-        print(f"wrote {path}")
-    return EXIT_OK
+        with _finishing():
+            written = outputs.commit()
+            print(f"built {result.summary}")
+            for warning in result.warnings:
+                _say(f"warning: {warning}")
+            for path in written:
+                print(f"wrote {path}")
+            return EXIT_OK
 
 
 # ---------------------------------------------------------------------------------------
@@ -438,12 +454,13 @@ def cmd_render(args: argparse.Namespace) -> int:
                     "view_matrix": np.asarray(view, dtype=np.float64),
                     "projection_matrix": np.asarray(projection, dtype=np.float64),
                 })
-        written = outputs.commit()
-    covered = int((np.asarray(depth) < 1.0).sum())
-    print(f"rendered {width}x{height}, {covered} pixels on the surface")
-    for path in written:
-        print(f"wrote {path}")
-    return EXIT_OK
+        with _finishing():
+            written = outputs.commit()
+            covered = int((np.asarray(depth) < 1.0).sum())
+            print(f"rendered {width}x{height}, {covered} pixels on the surface")
+            for path in written:
+                print(f"wrote {path}")
+            return EXIT_OK
 
 
 # ---------------------------------------------------------------------------------------
@@ -524,7 +541,7 @@ def demo_shape():
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def _demo_outputs(outdir: Path):
+def _demo_outputs(outdir: Path) -> int:
     """Build the demo torus and write its four files into ``outdir``."""
     from tetraquads.core.params import BuildParams
 
@@ -548,7 +565,12 @@ def _demo_outputs(outdir: Path):
             _save_blend(paths["blend"], tq, "Demo_TetraQuad")
         with outputs.writing(paths["png"]):
             _render_tetraquad_png(paths["png"], tq, *DEFAULT_RESOLUTION)
-        return result, outputs.commit()
+        with _finishing():
+            written = outputs.commit()
+            print(f"demo: built {result.summary}")
+            for path in written:
+                print(f"wrote {path}")
+            return EXIT_OK
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -561,16 +583,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise BadInput(f"cannot create the folder {outdir}: {exc.strerror or exc}") from None
     try:
-        result, written = _demo_outputs(outdir)
+        return _demo_outputs(outdir)
     except BaseException:
         if created:  # leave no empty folder behind either
             with contextlib.suppress(OSError):
                 outdir.rmdir()
         raise
-    print(f"demo: built {result.summary}")
-    for path in written:
-        print(f"wrote {path}")
-    return EXIT_OK
 
 
 # ---------------------------------------------------------------------------------------

@@ -25,10 +25,13 @@ SIGNALS = tuple(s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SI
 
 
 @contextlib.contextmanager
-def held() -> Iterator[None]:
-    """Defer SIGINT/SIGTERM until the block is over (main thread only)."""
+def held(deliver: bool = True) -> Iterator[list[int]]:
+    """Defer SIGINT/SIGTERM until the block is over (main thread only); yields the list
+    of the signals that arrived in it.  With ``deliver=False`` they are dropped instead
+    of raised again: for the last steps of a job, which a signal would only cut short
+    after its results are in place."""
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield []
         return
     pending: list[int] = []
 
@@ -45,8 +48,10 @@ def held() -> Iterator[None]:
         signal.signal(signum, record)
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS) if hasattr(signal, "pthread_sigmask") else None
     try:
-        yield
+        yield pending
     finally:
+        if not deliver and mask is not None:
+            _drain(pending)
         # handlers first, then the mask: what the mask held back goes to them directly;
         # each step runs even if a handler raises in the one before
         try:
@@ -57,5 +62,17 @@ def held() -> Iterator[None]:
                 if mask is not None:
                     signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             finally:
-                for signum in pending:
+                for signum in pending if deliver else ():
                     signal.raise_signal(signum)
+
+
+def _drain(pending: list[int]) -> None:
+    """Take SIGINT/SIGTERM that the mask holds back out of the process's queue without
+    running a handler (``sigpending`` tells which are there, so ``sigwait`` returns at
+    once), recording them in ``pending``."""
+    if not hasattr(signal, "sigpending"):
+        return
+    for signum in sorted(set(signal.sigpending()) & set(SIGNALS)):
+        signal.sigwait({signum})
+        if signum not in pending:
+            pending.append(signum)

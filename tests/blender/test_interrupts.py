@@ -89,6 +89,47 @@ def test_an_interrupt_leaves_nothing_beside_the_outputs(mesh, tmp_path, signum, 
     assert left == [], left
 
 
+#: ``batch.py`` run as a script, with a signal sent to itself while the outputs are moved
+#: into place (from inside the commit) or right after the commit returned
+LATE_SIGNAL = """
+import importlib.util, os, signal, sys
+root, signum, when = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+sys.argv = [os.path.join(root, "batch.py"), *sys.argv[4:]]
+spec = importlib.util.spec_from_file_location("batch_late_signal", sys.argv[0])
+batch = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(batch)
+from tetraquads.core import outputs
+
+def send(function):
+    def sending(*args):
+        result = function(*args)
+        os.kill(os.getpid(), signum)
+        return result
+    return sending
+
+if when == "in the commit":
+    outputs._fsync_folder = send(outputs._fsync_folder)
+else:
+    outputs.StagedOutputs.commit = send(outputs.StagedOutputs.commit)
+batch.exit_program(batch.run_script())
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("when", ["in the commit", "after the commit"])
+def test_a_signal_once_the_outputs_are_in_place_lets_the_command_complete(mesh, tmp_path, signum, when):
+    """Moved into place, the outputs cannot be taken back: the command completes, prints
+    what it wrote and exits 0."""
+    outputs = OUTPUTS[:2]
+    args = [sys.executable, "-c", LATE_SIGNAL, str(ROOT), str(int(signum)), when, "build", str(mesh), *FAST,
+            "--tetraquad", str(tmp_path / outputs[0]), "--mesh", str(tmp_path / outputs[1])]
+    proc = subprocess.run(args, capture_output=True, text=True, cwd=str(tmp_path), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(outputs)
+    assert [ln for ln in proc.stdout.splitlines() if ln.startswith("wrote ")] == [f"wrote {tmp_path / n}" for n in outputs]
+    assert "Traceback" not in proc.stderr
+
+
 def _dead_pid() -> int:
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()

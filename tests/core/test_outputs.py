@@ -149,3 +149,24 @@ def test_signals_held_are_delivered_after_the_block():
         assert got == ["term"]
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+def test_signals_held_without_delivery_are_dropped():
+    got = []
+    previous = signal.signal(signal.SIGTERM, lambda *a: got.append("term"))
+    try:
+        with held(deliver=False) as arrived:
+            os.kill(os.getpid(), signal.SIGTERM)
+            np.zeros(10).sum()
+        assert signal.SIGTERM in arrived  # it came, and was taken out of the queue
+        time.sleep(0.2)  # nothing left for another thread's handler either
+        assert got == []
+        with held():  # the next block is not affected: its signal is delivered
+            os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got == ["term"]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
