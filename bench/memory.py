@@ -13,7 +13,7 @@ tets, and, as the baselines run in the same process in turns with the builds:
 - the same command line reading the mesh and stopping before the build (an over-small
   ``--max-memory``): what the interpreter, the libraries and the input take;
 - with ``--against DIR``, the same build by another checkout's ``batch.py`` (an
-  earlier commit), for before/after figures.
+  earlier commit), for before/after figures of peak memory and build seconds.
 
 Then the refusals: over-budget command lines (resolution 1e-3, 1e-9, 5e-324 and 0.005
 of the diagonal, 10M samples against a 4 GiB budget) are timed to their exit status 2,
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
         print(f"peak resident memory of `batch.py build MESH --tetraquad OUT.npz` (defaults), {args.repeats} runs, "
               f"median (range), MiB; estimate = core.budget's, beside peak − baseline")
         for mesh in meshes:
-            peaks, base, against, estimates, tets, seconds = [], [], [], [], [], []
+            peaks, base, against, against_seconds, estimates, tets, seconds = [], [], [], [], [], [], []
             for _ in range(args.repeats):
                 code, peak, wall, err = run(batch, ["build", str(mesh), "--tetraquad", str(out)])
                 if code != 0:
@@ -100,16 +100,18 @@ def main(argv=None) -> int:
                 code, peak, _wall, err = run(batch, ["build", str(mesh), "--tetraquad", str(out), "--max-memory", "1e-6"])
                 base.append(peak)
                 if other is not None:
-                    code, peak, _wall, err = run(other, ["build", str(mesh), "--tetraquad", str(out)])
+                    code, peak, wall, err = run(other, ["build", str(mesh), "--tetraquad", str(out)])
                     if code == 0:
                         against.append(peak)
+                        against_seconds.append(wall)
                         out.unlink()
             net = [p - b for p, b in zip(peaks, base)]
             line = (f"{mesh.name:20s} tets {spread(tets)}  peak {spread(peaks)}  baseline (read, refuse) {spread(base)}  "
                     f"peak/baseline {spread([p / b for p, b in zip(peaks, base)], '{:.2f}')}  "
                     f"estimate {spread(estimates)} vs peak − baseline {spread(net)}  build {spread(seconds, '{:.1f}')} s")
             if against:
-                line += f"  {args.against.name}: peak {spread(against)}, ratio {spread([p / a for p, a in zip(peaks, against)], '{:.2f}')}"
+                line += (f"  {args.against.name}: peak {spread(against)}, ratio {spread([p / a for p, a in zip(peaks, against)], '{:.2f}')}; "
+                         f"build {spread(against_seconds, '{:.1f}')} s, ratio {spread([s / a for s, a in zip(seconds, against_seconds)], '{:.2f}')}")
             print(line, flush=True)
 
         mesh = meshes[0]

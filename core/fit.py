@@ -52,6 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from . import quadric as _q
+from . import spd
 from .errors import BuildError
 from .params import FitParams
 from .sampling import Samples
@@ -308,7 +309,7 @@ def _local_coefficients(
     """Per-vertex fits: minimise Σ_{s∈star(i)} λ_i(s) [w_v (ψ c_i)² + w_g |∂ψ c_i − n_s|²]
     + ridge |c_i − c⁰_i|² with ψ, ∂ψ in vertex i's frame; one batched 10×10 solve."""
     N, r = _local_system(v, t, h, s, c0, params)
-    return np.linalg.solve(N, r[..., None])[..., 0]
+    return spd.solve(N, r)
 
 
 def _local_system(
@@ -510,7 +511,7 @@ def _conjugate_gradients(N: sp.bsr_matrix, diagonal: NDArray, rhs: NDArray, x0: 
     n = N.shape[0] // 10
     if extra_diagonal is not None:
         diagonal = diagonal + extra_diagonal
-    inv = np.linalg.inv(diagonal)
+    inv = spd.inverse(diagonal)
 
     def prec(r):
         return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
@@ -610,7 +611,7 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     rows = _sample_rows(v, t, h, s)
     t1 = clock()
     N_local, r_local = _local_system(v, t, h, s, c0, params)
-    c = np.linalg.solve(N_local, r_local[..., None])[..., 0]
+    c = spd.solve(N_local, r_local)
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     system = None

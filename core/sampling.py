@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import spd
 from .errors import BuildError
 from .tetraquad import MAX_COORDINATE
 
@@ -449,9 +450,8 @@ def _noise(p: NDArray[np.float64], tree, probe: NDArray[np.float64], k: int) -> 
     scale = np.maximum(np.sqrt(np.sum(weight * (s * s + t * t), axis=1) / count), 1e-300)[:, None]
     s, t = s / scale, t / scale
     A = np.stack([s * s, s * t, t * t, s, t, np.ones_like(s)], axis=-1)  # (n, k, 6)
-    # b as a stack of (6, 1) matrices: numpy 2 reads a 2-D b as one matrix, not a stack of vectors
     normal = np.einsum("nk,nki,nkj->nij", weight, A, A) + 1e-12 * np.eye(6)
-    coef = np.linalg.solve(normal, np.einsum("nk,nki,nk->ni", weight, A, w)[..., None])[..., 0]
+    coef = spd.solve(normal, np.einsum("nk,nki,nk->ni", weight, A, w))
     residual = w - np.einsum("nki,ni->nk", A, coef)
     return float(np.median(np.sqrt(np.sum(weight * residual**2, axis=1) / (count - 6))))
 

@@ -46,10 +46,11 @@ SYMMETRY_TOLERANCE = 1e-9
 
 
 def tet_volumes(vertices: NDArray, tets: NDArray) -> NDArray[np.float64]:
-    """Signed volumes det[v1−v0, v2−v0, v3−v0] / 6 (positive = consistently oriented)."""
+    """Signed volumes det[v1−v0, v2−v0, v3−v0] / 6 (positive = consistently oriented), as
+    the triple product e1 · (e2 × e3) (not numpy's batched LAPACK determinant)."""
     v = vertices[tets]
     e = v[:, 1:] - v[:, :1]
-    return np.linalg.det(e) / 6.0
+    return np.einsum("ni,ni->n", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0
 
 
 def inverse_edges(vertices: ArrayLike, tets: ArrayLike) -> NDArray[np.float64]:
