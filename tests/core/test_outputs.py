@@ -7,6 +7,7 @@ chunk, so a cut or damaged file is told from a complete one."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import signal
@@ -132,30 +133,39 @@ def test_partials_of_dead_runs_go_those_of_live_runs_stay(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, other.name])
 
 
-@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
-def test_signals_held_are_delivered_after_the_block():
-    got = []
+@contextlib.contextmanager
+def sigterm_recorded():
+    """SIGTERM recorded in the yielded list while the block runs."""
+    got: list[str] = []
     previous = signal.signal(signal.SIGTERM, lambda *a: got.append("term"))
     try:
-        with held():
-            os.kill(os.getpid(), signal.SIGTERM)
-            np.zeros(10).sum()  # Python code runs; the handler must not
-            assert got == []
-        # a process-directed signal may have gone to another thread, whose C-level
-        # handler runs asynchronously: wait for it (it must arrive, and only once)
-        deadline = time.monotonic() + 5.0
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert got == ["term"]
+        yield got
     finally:
         signal.signal(signal.SIGTERM, previous)
 
 
+def delivered(got: list[str]) -> list[str]:
+    """``got`` once the handler has run: a process-directed signal may have gone to
+    another thread, whose C-level handler runs asynchronously (it must arrive, once)."""
+    deadline = time.monotonic() + 5.0
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return got
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+def test_signals_held_are_delivered_after_the_block():
+    with sigterm_recorded() as got:
+        with held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            np.zeros(10).sum()  # Python code runs; the handler must not
+            assert got == []
+        assert delivered(got) == ["term"]
+
+
 @pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
 def test_signals_held_without_delivery_are_dropped():
-    got = []
-    previous = signal.signal(signal.SIGTERM, lambda *a: got.append("term"))
-    try:
+    with sigterm_recorded() as got:
         with held(deliver=False) as arrived:
             os.kill(os.getpid(), signal.SIGTERM)
             np.zeros(10).sum()
@@ -164,9 +174,4 @@ def test_signals_held_without_delivery_are_dropped():
         assert got == []
         with held():  # the next block is not affected: its signal is delivered
             os.kill(os.getpid(), signal.SIGTERM)
-        deadline = time.monotonic() + 5.0
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert got == ["term"]
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+        assert delivered(got) == ["term"]
