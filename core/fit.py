@@ -375,6 +375,17 @@ def _smoothness_rows(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
     return e, vg, hess
 
 
+def _edge_rows(vg: NDArray, hess: NDArray) -> NDArray[np.float64]:
+    """The smoothness rows of :func:`_smoothness_rows` as one array (E,10,2,10): rows 0–3
+    value and gradient, rows 4–9 the Hessian on the coefficients a..f of each side."""
+    rows = np.zeros((len(vg), 10, 2, 10))
+    rows[:, :4] = vg
+    i6 = np.arange(6)
+    rows[:, 4 + i6, 0, i6] = hess[:, :, 0]
+    rows[:, 4 + i6, 1, i6] = hess[:, :, 1]
+    return rows
+
+
 def _vertex_pairs(t: NDArray, tet_ids: NDArray, edges: NDArray, n: int) -> tuple[NDArray, NDArray, NDArray]:
     """Sorted unique keys i·n + j of the ordered vertex pairs (i, j) that share one of the
     tets ``tet_ids`` or an edge of ``edges`` (E,2), plus every (i, i); the index (T,16) of
@@ -387,16 +398,28 @@ def _vertex_pairs(t: NDArray, tet_ids: NDArray, edges: NDArray, n: int) -> tuple
     return unique, np.searchsorted(unique, keys), np.searchsorted(unique, ekeys)
 
 
-def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, n_pairs: int,
-                 chunk: int = 8192) -> NDArray[np.float64]:
-    """Σ_g of the 10×10 blocks (a, b) of R_gᵀR_g, summed per pair id.
+#: Bytes of the groups' Gram matrices formed at once by :func:`_gram_blocks` (with their
+#: sums and reordering, about four times that is held; the rows are made a chunk at a
+#: time too): bounds the normal equations' memory beyond the matrix itself.
+GRAM_CHUNK_BYTES = 32 * 1024**2
+
+
+def _chunk(K: int) -> int:
+    """Groups per chunk of :func:`_gram_blocks` for rows on K corners."""
+    return max(1, GRAM_CHUNK_BYTES // (8 * (10 * K) ** 2))
+
+
+def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, out: NDArray[np.float64]) -> None:
+    """Add to ``out`` (n_pairs, 10, 10) Σ_g of the 10×10 blocks (a, b) of R_gᵀR_g, summed
+    per pair id (in place: the normal matrix's blocks are held once).
 
     rows (G, r, K, 10): r rows of each group g on the unknowns of its K corners; group (G,):
     a sorted id of the set of corners g's rows live on (the sample's tet) — groups with the
     same id are summed first; pair (ids, K·K): pair id of corner pair (a, b) at a·K + b per
-    group id.  Returns (n_pairs, 10, 10)."""
+    group id."""
     G, r, K, _ = rows.shape
-    out = np.zeros((n_pairs, 100))
+    chunk = _chunk(K)
+    flat = out.reshape(len(out), 100)
     for lo in range(0, G, chunk):
         R = rows[lo : lo + chunk].reshape(-1, r, K * 10)
         m = len(R)
@@ -409,8 +432,7 @@ def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, n_pairs: int,
         gram = gram.reshape(u, K, 10, K, 10).transpose(0, 1, 3, 2, 4).reshape(u * K * K, 100)
         ids, inverse = np.unique(pair[g[start]].ravel(), return_inverse=True)
         S = sp.csr_matrix((np.ones(u * K * K), (inverse, np.arange(u * K * K))), shape=(len(ids), u * K * K))
-        out[ids] += S @ gram
-    return out.reshape(n_pairs, 10, 10)
+        flat[ids] += S @ gram
 
 
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
@@ -434,32 +456,31 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     # samples in tet order: rows of one tet are summed before they are spread over pairs
     order = np.argsort(s.tet, kind="stable")
     tet_ids, sample_tet = np.unique(s.tet[order], return_inverse=True)
-    smooth = _smoothness_rows(v, t, h, params) if params.smoothness_weight + params.continuity_weight > 0 else None
-    edges = smooth[0] if smooth is not None else np.zeros((0, 2), dtype=np.int64)
+    smooth = params.smoothness_weight + params.continuity_weight > 0
+    edges = tet_edges(t) if smooth else np.zeros((0, 2), dtype=np.int64)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
+    blocks = np.zeros((len(keys), 10, 10))
     if k > 1:
-        blocks = _gram_blocks(wv * value[order][:, None], sample_tet, pair, len(keys))
+        _gram_blocks(wv * value[order][:, None], sample_tet, pair, blocks)
         sub = np.arange(0, P, k)
         sub_order = np.argsort(s.tet[sub], kind="stable")
         sub_tet = np.searchsorted(tet_ids, s.tet[sub][sub_order])
-        blocks += _gram_blocks(wg * grad[sub][sub_order], sub_tet, pair, len(keys))
+        _gram_blocks(wg * grad[sub][sub_order], sub_tet, pair, blocks)
     else:
-        rows = np.empty((P, 4, 4, 10))
-        rows[:, 0] = wv * value[order]
-        rows[:, 1:] = wg * grad[order]
-        blocks = _gram_blocks(rows, sample_tet, pair, len(keys))
+        step = _chunk(4)
+        for lo in range(0, P, step):
+            chunk = order[lo : lo + step]
+            rows = np.empty((len(chunk), 4, 4, 10))
+            rows[:, 0] = wv * value[chunk]
+            rows[:, 1:] = wg * grad[chunk]
+            _gram_blocks(rows, sample_tet[lo : lo + step], pair, blocks)
     # r = Aᵀb: the gradient rows ∇C(p_s) = n_s
     gsum = np.einsum("sdkc,sd->skc", grad[::k], (wg * wg) * s.normals[::k])  # (Pg,4,10)
     r = _block_accumulate(corners[::k].ravel(), gsum.reshape(-1, 10), n).ravel()
-    if smooth is not None:
-        e, vg, hess = smooth
-        E = len(e)
-        rows = np.zeros((E, 10, 2, 10))
-        rows[:, :4] = vg
-        i6 = np.arange(6)
-        rows[:, 4 + i6, 0, i6] = hess[:, :, 0]
-        rows[:, 4 + i6, 1, i6] = hess[:, :, 1]
-        blocks += _gram_blocks(rows, np.arange(E), epair, len(keys))
+    step = _chunk(2)
+    for lo in range(0, len(edges), step):  # each edge its own group
+        _, vg, hess = _smoothness_rows(v, t, h, params, edges[lo : lo + step])
+        _gram_blocks(_edge_rows(vg, hess), np.arange(lo, lo + len(vg)), epair, blocks)
     on = np.flatnonzero(keys // n == keys % n)  # the diagonal blocks, in vertex order
     if params.distance_weight > 0:
         ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
@@ -555,11 +576,7 @@ def _smoothness_matrix(v: NDArray, t: NDArray, h: NDArray, edges: NDArray, weigh
     n = len(v)
     _, vg, hess = _smoothness_rows(v, t, h, replace(FitParams(), smoothness_weight=weight, continuity_weight=0.0), edges)
     E = len(edges)
-    rows = np.zeros((E, 10, 2, 10))
-    rows[:, :4] = vg
-    i6 = np.arange(6)
-    rows[:, 4 + i6, 0, i6] = hess[:, :, 0]
-    rows[:, 4 + i6, 1, i6] = hess[:, :, 1]
+    rows = _edge_rows(vg, hess)
     R = rows.reshape(E * 10, 20)
     cols = np.repeat(10 * edges[:, None, :, None] + np.arange(10), 10, axis=1).reshape(E * 10, 20)
     B = sp.csr_matrix((R.ravel(), cols.ravel(), np.arange(0, R.size + 1, 20)), shape=(E * 10, 10 * n))
