@@ -19,6 +19,8 @@ Then the refusals: over-budget command lines (resolution 1e-3, 1e-9, 5e-324 and 
 of the diagonal, 10M samples against a 4 GiB budget) are timed to their exit status 2,
 beside a command line that fails at once (missing input) as the baseline: the start-up
 cost every refusal pays.  Medians and ranges over the repeats; ratios to the baselines.
+The exit status is 1 when a build's peak above the baseline exceeds its estimate (the
+memory budget would not hold) or a refusal does not exit with 2.
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     batch = ROOT / "batch.py"
     other = args.against / "batch.py" if args.against else None
+    status = 0
     with tempfile.TemporaryDirectory(prefix="tetraquads_bench_memory_") as scratch:
         scratch = Path(scratch)
         meshes = args.meshes or [DATA / n for n in SHARED if (DATA / n).is_file()] or [torus(scratch)]
@@ -113,6 +116,9 @@ def main(argv=None) -> int:
                 line += (f"  {args.against.name}: peak {spread(against)}, ratio {spread([p / a for p, a in zip(peaks, against)], '{:.2f}')}; "
                          f"build {spread(against_seconds, '{:.1f}')} s, ratio {spread([s / a for s, a in zip(seconds, against_seconds)], '{:.2f}')}")
             print(line, flush=True)
+            if max(net) > min(estimates):
+                print(f"  {mesh.name}: the peak above the baseline, {max(net):.0f} MiB, exceeds the estimate", flush=True)
+                status = 1
 
         mesh = meshes[0]
         refusals = {
@@ -141,7 +147,7 @@ def main(argv=None) -> int:
         for name in refusals:
             print(f"  {name:28s} {spread(times[name], '{:.2f}')} s, ratio {spread([t / b for t, b in zip(times[name], base)], '{:.1f}')}, "
                   f"peak {spread(peaks[name])} MiB")
-    return 0
+    return status
 
 
 if __name__ == "__main__":
