@@ -503,21 +503,19 @@ def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
 SINGLE_PRECISION_TOLERANCE = 1e-5
 
 
-def _solve_global(N: sp.bsr_matrix, r: NDArray, ridge: float, c0, x0, params: FitParams,
-                  progress: Progress | None = None):
-    """min |A c − b|² + ridge |c − c⁰|² from N = AᵀA, r = Aᵀb (:func:`_normal_equations`):
-    conjugate gradients on (N + ridge I) c = r + ridge c⁰ (:func:`_conjugate_gradients`).
-    N is modified (ridge); returns (c (n,10), iterations, relative residual, rhs, the
-    operator N + ridge I as the products use it, its diagonal 10×10 blocks)."""
+def _ridge_operator(N: sp.bsr_matrix, ridge: float, params: FitParams) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
+    """The operator N + ridge I of the conjugate gradients (:func:`_conjugate_gradients`)
+    for min |A c − b|² + ridge |c − c⁰|², from N = AᵀA (:func:`_normal_equations`, modified:
+    the ridge is added), and its diagonal 10×10 blocks in float64.  The products run in
+    single precision where the tolerance allows (half the memory traffic of the matrix,
+    which bounds their speed; their rounding, 1e-7, is then far below it): the caller
+    rebinds its N to the result, so the float64 matrix is freed before the solve."""
     on = _diagonal_positions(N)
     N.data[on] += ridge * np.eye(10)
     diagonal = N.data[on].copy()
-    rhs = r + ridge * c0.ravel()
-    # products in single precision where the tolerance allows (half the memory traffic
-    # of the matrix, which bounds their speed; their rounding, 1e-7, is then far below it)
     if params.tolerance >= SINGLE_PRECISION_TOLERANCE:
         N = N.astype(np.float32)
-    return (*_conjugate_gradients(N, diagonal, rhs, x0, params, progress), rhs, N, diagonal)
+    return N, diagonal
 
 
 def _conjugate_gradients(N: sp.bsr_matrix, diagonal: NDArray, rhs: NDArray, x0: NDArray, params: FitParams,
@@ -629,6 +627,7 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     t1 = clock()
     N_local, r_local = _local_system(v, t, h, s, c0, params)
     c = spd.solve(N_local, r_local)
+    del N_local, r_local
     t2 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
     system = None
@@ -636,7 +635,9 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        c, it, rel, rhs, N, diagonal = _solve_global(N, r, ridge, c0, c, params, progress)
+        N, diagonal = _ridge_operator(N, ridge, params)
+        rhs = r + ridge * c0.ravel()  # (N + ridge I) c = r + ridge c⁰
+        c, it, rel = _conjugate_gradients(N, diagonal, rhs, c, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
         system = _System(h, s, rows, dist, N, diagonal, rhs, c)
     Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
