@@ -137,10 +137,10 @@ def _signals_held(function):
 
 
 def _finishing():
-    """From the commit of a command's outputs to its return: SIGINT/SIGTERM that arrive
-    then come too late to undo anything, so they are dropped and the command completes
-    with exit status 0 (an interrupted command writes nothing, one that exits 0 wrote
-    every output)."""
+    """SIGINT/SIGTERM dropped for a block that runs once the outcome is decided: from the
+    commit of a command's outputs to its return (a signal then comes too late to undo
+    anything, so the command completes with exit status 0: an interrupted command writes
+    nothing, one that exits 0 wrote every output), and the clean-up on the way out."""
     from tetraquads.core.signals import held
 
     return held(deliver=False)
@@ -171,9 +171,7 @@ def _release_blender() -> None:
     global _registered_here
     if _registered_here:
         _registered_here = False
-        from tetraquads.core.signals import held
-
-        with held(deliver=False):
+        with _finishing():
             load_package().unregister()
 
 
