@@ -8,7 +8,8 @@ swapped for ones that only record the signal (another thread of the process that
 not block them may still take one, and Python would then run the handler in the main
 thread, in the middle of the block).  Leaving the block restores the handlers — which
 also reinstalls their C-level entry, should C code in the block have reset it — and
-raises the recorded signals again.
+raises the recorded signals again; a block that drops them lifts the mask while the
+recording handlers are still in place, so nothing held back reaches the others.
 
 Outside the main thread, and where the platform lacks signal masks, the block runs as
 it is (there Python runs no handler in the block but the main thread's anyway).
@@ -50,29 +51,37 @@ def held(deliver: bool = True) -> Iterator[list[int]]:
     try:
         yield pending
     finally:
-        if not deliver and mask is not None:
-            _drain(pending)
-        # handlers first, then the mask: what the mask held back goes to them directly;
-        # each step runs even if a handler raises in the one before
-        try:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
-        finally:
+        if deliver:
+            # handlers first, then the mask: what the mask held back goes to them
+            # directly, and what was recorded is raised again; each step runs even if
+            # a handler raises in the one before
             try:
-                if mask is not None:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+                _restore(previous)
             finally:
-                for signum in pending if deliver else ():
-                    signal.raise_signal(signum)
+                try:
+                    _unmask(mask)
+                finally:
+                    for signum in pending:
+                        signal.raise_signal(signum)
+        else:
+            # the mask first, while the recording handlers are still in place: lifting
+            # it delivers what it held back to this thread, and ``pthread_sigmask`` runs
+            # the Python handlers before it returns, so they only record
+            try:
+                _unmask(mask)
+            finally:
+                _restore(previous)
 
 
-def _drain(pending: list[int]) -> None:
-    """Take SIGINT/SIGTERM that the mask holds back out of the process's queue without
-    running a handler (``sigpending`` tells which are there, so ``sigwait`` returns at
-    once), recording them in ``pending``."""
-    if not hasattr(signal, "sigpending"):
-        return
-    for signum in sorted(set(signal.sigpending()) & set(SIGNALS)):
-        signal.sigwait({signum})
-        if signum not in pending:
-            pending.append(signum)
+def _restore(previous: dict) -> None:
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
+
+
+def _unmask(mask) -> None:
+    """Set the thread's signal mask back to ``mask`` (None: it was never changed).
+    Nothing here waits for a held-back signal (``sigwait``): a signal sent to the
+    process is pending for every thread until one that does not block it takes it, and
+    such a wait would then never return."""
+    if mask is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)

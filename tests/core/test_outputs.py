@@ -175,3 +175,31 @@ def test_signals_held_without_delivery_are_dropped():
         with held():  # the next block is not affected: its signal is delivered
             os.kill(os.getpid(), signal.SIGTERM)
         assert delivered(got) == ["term"]
+
+
+#: many dropped signals while another thread, started before the blocks and not blocking
+#: them, may take each one (the process on one CPU, so that thread takes its turn late)
+DROPPED_WITH_ANOTHER_THREAD = """
+import os, signal, sys, threading
+from tetraquads.core.signals import held
+if hasattr(os, "sched_setaffinity"):
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+threading.Thread(target=threading.Event().wait, daemon=True).start()
+arrived = 0
+for _ in range(200):
+    with held(deliver=False) as got:
+        os.kill(os.getpid(), signal.SIGTERM)
+    arrived += signal.SIGTERM in got
+print("dropped", arrived)
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+def test_signals_dropped_while_another_thread_may_take_them_never_hang():
+    """A signal sent to the process stays pending for every thread until one that does not
+    block it takes it: dropping must not wait for it, and no handler may run late."""
+    proc = subprocess.run([sys.executable, "-c", DROPPED_WITH_ANOTHER_THREAD], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["dropped", "200"], proc.stdout
+    assert proc.stderr == ""
