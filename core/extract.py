@@ -19,6 +19,14 @@ Marching tetrahedra over a regular subdivision of every tetrahedron:
    ``chord_cubic(p_a, p_b, Q_a, Q_b)``; its sign-change root (bisection + Newton,
    :func:`core.quadric.nearest_root`) places the vertex on C = 0, not just the linear
    interpolation of the end values.  Each edge is solved once, shared by all its faces.
+5. **Adaptive refinement.**  Red–green splitting of the triangles' edges whose midpoint
+   lies farther from C = 0 than the allowed error, the new vertex moved onto C = 0,
+   until none does.  The allowed error is ``tolerance`` × the mean edge of the edge's
+   tetrahedron — and no more than the TetraQuad's own rms distance from the samples it
+   was fitted to (:func:`fitted_accuracy`), so that the mesh does not add more error
+   than the fit has, but never below 1 / MAX_ERROR_FLOOR of the former (chordal error
+   grows as the square of the edge, so that bounds the triangles to about
+   MAX_ERROR_FLOOR times those of the tet-relative rule).
 
 The result is watertight wherever the surface stays inside the processed tets (it is cut
 open where it leaves the tet mesh or the ``tets`` subset).
@@ -46,6 +54,9 @@ DEFAULT_SUBDIVISIONS = 2
 DEFAULT_TOLERANCE = 3e-3
 #: Most rounds of adaptive edge splitting.
 MAX_ROUNDS = 5
+#: The fit's accuracy lowers the allowed error at most this many times below
+#: ``tolerance`` × the tet's mean edge (module docstring, step 5).
+MAX_ERROR_FLOOR = 4.0
 
 
 def reference_subdivision(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -122,7 +133,7 @@ _TABLE, _TABLE_COUNT = _marching_table()
 
 def extract_zero_set(
     tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: ArrayLike | None = None,
-    tolerance: float = DEFAULT_TOLERANCE, max_rounds: int = MAX_ROUNDS,
+    tolerance: float = DEFAULT_TOLERANCE, max_rounds: int = MAX_ROUNDS, max_error: float | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Triangle mesh (vertices (V, 3) float64, faces (F, 3) int64) of C = 0.
 
@@ -130,8 +141,10 @@ def extract_zero_set(
     tetrahedra; ``tets`` optionally restricts the extraction to those tet indices (or a
     boolean mask).  ``tolerance`` > 0 then refines the triangles adaptively where the
     cubic curves (module docstring, step 5): an edge is split while its midpoint lies
-    farther than ``tolerance`` × (the mean edge of its tetrahedron) from C = 0, at most
-    ``max_rounds`` times; 0 keeps the uniform marching triangles.  Faces are oriented
+    farther than ``tolerance`` × (the mean edge of its tetrahedron) from C = 0, or than
+    ``max_error`` (in the TetraQuad's units; default :func:`fitted_accuracy`, 0 for
+    none) if that is smaller, but not below 1 / MAX_ERROR_FLOOR of the former, at most
+    ``max_rounds`` times; ``tolerance`` 0 keeps the uniform marching triangles.  Faces are oriented
     with normals towards C > 0 (outwards); empty arrays when there is no surface.
     Vertices are in the TetraQuad's coordinates: found in its local frame, then moved by
     its origin (one rounding, in float64).
@@ -143,6 +156,9 @@ def extract_zero_set(
     tolerance = float(tolerance)
     if not (np.isfinite(tolerance) and tolerance >= 0.0):
         raise TetraQuadError(f"tolerance must be a finite number ≥ 0, got {tolerance}")
+    max_error = fitted_accuracy(tq) if max_error is None else float(max_error)
+    if not (np.isfinite(max_error) and max_error >= 0.0):
+        raise TetraQuadError(f"max_error must be a finite number ≥ 0, got {max_error}")
     empty = (np.zeros((0, 3), dtype=np.float64), np.zeros((0, 3), dtype=np.int64))
     sel = np.arange(tq.n_tets)
     if tets is not None:
@@ -158,8 +174,21 @@ def extract_zero_set(
         return empty
     vertices, faces, face_tet, sel = marching_zero_set(tq, n, sel)
     if len(faces) and tolerance > 0.0 and max_rounds > 0:
-        vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel)
+        vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel, max_error)
     return (vertices + origin if origin.any() else vertices), faces
+
+
+def fitted_accuracy(tq: TetraQuad) -> float:
+    """The rms distance of the samples a TetraQuad was fitted to from its zero set, in its
+    units (``metadata["residual"]["rms_value_input_units"]``, written by the build: the
+    rms of |C| at the samples, whose gradient is about 1 there); 0 when its metadata
+    holds no positive finite number there (a TetraQuad made some other way)."""
+    residual = tq.metadata.get("residual") if isinstance(tq.metadata, dict) else None
+    value = residual.get("rms_value_input_units") if isinstance(residual, dict) else None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return 0.0
+    value = float(value)
+    return value if np.isfinite(value) and value > 0.0 else 0.0
 
 
 def marching_zero_set(tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: NDArray[np.int64] | None = None):
@@ -375,13 +404,18 @@ def _split_faces(faces: NDArray[np.int64], marked_mid: NDArray[np.int64],
     return np.concatenate(out), np.concatenate(parent)
 
 
-def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_rounds: int, sel):
-    """Step 5: split the edges whose midpoint is farther than tolerance × (mean edge of
-    the face's tet) from C = 0, the new vertex on C = 0, until none is or ``max_rounds``.
-    An edge that passed the test keeps its two vertices, so it is never tested again."""
-    tet_edge = np.linalg.norm(
+def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_rounds: int, sel,
+            max_error: float = 0.0):
+    """Step 5: split the edges whose midpoint is farther than the allowed error of the
+    face's tet (tolerance × its mean edge, lowered to ``max_error`` down to 1 /
+    MAX_ERROR_FLOOR of it) from C = 0, the new vertex on C = 0, until none is or
+    ``max_rounds``.  An edge that passed the test keeps its two vertices, so it is never
+    tested again."""
+    allowed = tolerance * np.linalg.norm(
         tq.vertices[tq.tets[:, TET_EDGES[:, 0]]] - tq.vertices[tq.tets[:, TET_EDGES[:, 1]]], axis=2
     ).mean(axis=1)
+    if max_error > 0.0:
+        allowed = np.clip(max_error, allowed / MAX_ERROR_FLOOR, allowed)
     neighbours = face_neighbours(tq.tets, sel, tq.n_tets)
     passed = np.zeros(0, dtype=np.int64)  # sorted keys lo·2³² + hi of edges found flat enough
     for _ in range(max_rounds):
@@ -396,7 +430,7 @@ def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_roun
         mid = 0.5 * (vertices[a] + vertices[b])
         length = np.linalg.norm(vertices[a] - vertices[b], axis=1)
         target, ok = _project_inside(tq, mid, owner, 0.5 * length, neighbours)
-        split = ok & (np.linalg.norm(target - mid, axis=1) > tolerance * tet_edge[owner])
+        split = ok & (np.linalg.norm(target - mid, axis=1) > allowed[owner])
         passed = np.union1d(passed, ukey[todo[~split]])
         if not split.any():
             break

@@ -8,9 +8,11 @@ import pytest
 from tetraquads.core import quadric as q
 from tetraquads.core.errors import TetraQuadError
 from tetraquads.core.extract import (
+    MAX_ERROR_FLOOR,
     crop_distance,
     crop_to_samples,
     extract_zero_set,
+    fitted_accuracy,
     project_to_zero_set,
     reference_subdivision,
 )
@@ -259,3 +261,59 @@ def test_bad_tolerance():
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=2)
     with pytest.raises(TetraQuadError, match="tolerance must be a finite number"):
         extract_zero_set(tq, tolerance=-1.0)
+
+
+def _midpoint_deviation(v, f):
+    tri = v[f]
+    mids = 0.5 * (tri + np.roll(tri, 1, axis=1)).reshape(-1, 3)
+    return np.abs(np.linalg.norm(mids - CENTER, axis=1) - RADIUS)
+
+
+def _sphere_with_residual(rms):
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=4, jitter=0.15, seed=8)
+    tq.metadata = {"residual": {"rms_value_input_units": rms}}
+    edge = np.linalg.norm(tq.vertices[tq.tets[:, [0, 0, 0, 1, 1, 2]]] - tq.vertices[tq.tets[:, [1, 2, 3, 2, 3, 3]]],
+                          axis=2).mean(axis=1)
+    return tq, edge
+
+
+def test_refinement_goes_down_to_the_fitted_accuracy():
+    """A TetraQuad fitted more closely than the tet-relative tolerance gets a mesh whose
+    edge midpoints are within its rms residual of C = 0."""
+    tol = 3e-3
+    tq, edge = _sphere_with_residual(1.0)
+    rms = 0.5 * tol * edge.min()  # below every tet's tet-relative error, above its floor
+    tq.metadata["residual"]["rms_value_input_units"] = rms
+    plain_v, plain_f = extract_zero_set(tq, tolerance=tol, max_error=0.0)
+    v, f = extract_zero_set(tq, tolerance=tol, max_rounds=8)
+    check_closed_surface(v, f)
+    assert _midpoint_deviation(plain_v, plain_f).max() > rms  # the tet-relative rule alone stops short of it
+    assert _midpoint_deviation(v, f).max() <= rms
+    assert len(f) > len(plain_f)
+
+
+def test_a_tiny_residual_refines_no_further_than_the_floor():
+    tq, _ = _sphere_with_residual(1e-15)
+    v, f = extract_zero_set(tq, tolerance=3e-3, max_rounds=8)
+    v4, f4 = extract_zero_set(tq, tolerance=3e-3 / MAX_ERROR_FLOOR, max_rounds=8, max_error=0.0)
+    assert len(f) == len(f4)
+    np.testing.assert_array_equal(v, v4)
+
+
+@pytest.mark.parametrize("residual", [None, "1e-4", [1e-4], {"rms_value_input_units": "x"},
+                                      {"rms_value_input_units": float("nan")}, {"rms_value_input_units": -1e-4},
+                                      {"rms_value_input_units": True}, {"rms_value_input_units": {"a": 1}}])
+def test_metadata_without_a_usable_residual_keeps_the_tet_relative_rule(residual):
+    tq, _ = _sphere_with_residual(1.0)
+    tq.metadata = {} if residual is None else {"residual": residual}
+    assert fitted_accuracy(tq) == 0.0
+    v, f = extract_zero_set(tq)
+    v0, f0 = extract_zero_set(tq, max_error=0.0)
+    np.testing.assert_array_equal(f, f0)
+
+
+@pytest.mark.parametrize("bad", [-1e-3, float("nan"), float("inf")])
+def test_bad_max_error(bad):
+    tq, _ = _sphere_with_residual(1e-4)
+    with pytest.raises(TetraQuadError, match="max_error must be a finite number"):
+        extract_zero_set(tq, max_error=bad)
