@@ -27,6 +27,10 @@ Marching tetrahedra over a regular subdivision of every tetrahedron:
    than the fit has, but never below 1 / MAX_ERROR_FLOOR of the former (chordal error
    grows as the square of the edge, so that bounds the triangles to about
    MAX_ERROR_FLOOR times those of the tet-relative rule).
+6. **Sliver flips.**  Where C = 0 passes close to a lattice point, marching leaves faces
+   with a vertex next to the opposite edge, whose normal is far from ∇C although their
+   vertices lie on C = 0; the edge they share with a neighbour is flipped where that
+   turns the worse of the two faces towards ∇C (:func:`flip_slivers`).
 
 The result is watertight wherever the surface stays inside the processed tets (it is cut
 open where it leaves the tet mesh or the ``tets`` subset).
@@ -54,6 +58,10 @@ DEFAULT_SUBDIVISIONS = 2
 DEFAULT_TOLERANCE = 3e-3
 #: Most rounds of adaptive edge splitting.
 MAX_ROUNDS = 5
+#: A face is a sliver to flip away when its normal is more than 15° from ∇C at its centroid.
+FLIP_COS = float(np.cos(np.radians(15.0)))
+#: Rounds of sliver flips (each face takes part in one flip per round).
+FLIP_ROUNDS = 8
 #: The fit's accuracy lowers the allowed error at most this many times below
 #: ``tolerance`` × the tet's mean edge (module docstring, step 5).
 MAX_ERROR_FLOOR = 4.0
@@ -144,7 +152,8 @@ def extract_zero_set(
     farther than ``tolerance`` × (the mean edge of its tetrahedron) from C = 0, or than
     ``max_error`` (in the TetraQuad's units; default :func:`fitted_accuracy`, 0 for
     none) if that is smaller, but not below 1 / MAX_ERROR_FLOOR of the former, at most
-    ``max_rounds`` times; ``tolerance`` 0 keeps the uniform marching triangles.  Faces are oriented
+    ``max_rounds`` times, and its slivers flipped (module docstring, step 6);
+    ``tolerance`` 0 keeps the uniform marching triangles.  Faces are oriented
     with normals towards C > 0 (outwards); empty arrays when there is no surface.
     Vertices are in the TetraQuad's coordinates: found in its local frame, then moved by
     its origin (one rounding, in float64).
@@ -174,7 +183,8 @@ def extract_zero_set(
         return empty
     vertices, faces, face_tet, sel = marching_zero_set(tq, n, sel)
     if len(faces) and tolerance > 0.0 and max_rounds > 0:
-        vertices, faces = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel, max_error)
+        vertices, faces, face_tet = _refine(tq, vertices, faces, face_tet, tolerance, int(max_rounds), sel, max_error)
+        faces = flip_slivers(tq, vertices, faces, face_tet)
     return (vertices + origin if origin.any() else vertices), faces
 
 
@@ -439,7 +449,79 @@ def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_roun
         vertices = np.concatenate([vertices, target[split]])
         faces, parent = _split_faces(faces, new_id[inverse.reshape(-1, 3)], vertices)
         face_tet = face_tet[parent]
-    return vertices, faces
+    return vertices, faces, face_tet
+
+
+def _facing(tq: TetraQuad, vertices: NDArray, faces: NDArray, face_tet: NDArray) -> NDArray[np.float64]:
+    """cos of the angle between each face's normal and ∇C at its centroid (in its tet)."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    g = tq.gradient(tri.mean(axis=1), face_tet)
+    norm = np.linalg.norm(n, axis=1) * np.linalg.norm(g, axis=1)
+    return np.where(norm > 0, np.einsum("ij,ij->i", n, g) / np.maximum(norm, 1e-300), -1.0)
+
+
+def flip_slivers(tq: TetraQuad, vertices: NDArray, faces: NDArray, face_tet: NDArray,
+                 rounds: int = FLIP_ROUNDS) -> NDArray[np.int64]:
+    """Step 6: flip the shared edge of two faces where one of them faces away from ∇C.
+
+    Marching tetrahedra leave slivers where C = 0 passes close to a lattice point: a vertex
+    next to the opposite edge, so the face's normal is far from the surface's although its
+    vertices lie on C = 0.  Faces (a, b, c) and (b, a, d) become (a, d, c) and (d, b, c)
+    when the worse of the two cosines between face normal and ∇C at the face's centroid
+    improves and no edge c–d exists yet (the mesh stays closed, manifold and oriented);
+    each face takes part in one flip per round, the largest gains first; ``rounds``
+    rounds."""
+    faces = faces.copy()
+    facing = _facing(tq, vertices, faces, face_tet)
+    for _ in range(rounds):
+        bad = facing < FLIP_COS
+        if not bad.any():
+            break
+        ends = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)  # directed edge j of face f at 3f + j
+        key = (np.minimum(ends[:, 0], ends[:, 1]) << np.int64(32)) | np.maximum(ends[:, 0], ends[:, 1])
+        order = np.argsort(key, kind="stable")
+        sk = key[order]
+        pair = np.flatnonzero(sk[1:] == sk[:-1])  # the two sides of an edge (closed parts)
+        lone = np.ones(len(sk), dtype=bool)
+        if len(pair):
+            triple = np.flatnonzero(sk[2:] == sk[:-2])
+            lone[triple] = lone[triple + 1] = lone[triple + 2] = False
+        pair = pair[lone[pair] & lone[pair + 1]]
+        e1, e2 = order[pair], order[pair + 1]
+        f1, f2 = e1 // 3, e2 // 3
+        want = (bad[f1] | bad[f2]) & (f1 != f2)
+        e1, e2, f1, f2 = e1[want], e2[want], f1[want], f2[want]
+        if len(f1) == 0:
+            break
+        j1 = e1 % 3
+        a, b = faces[f1, j1], faces[f1, (j1 + 1) % 3]
+        c = faces[f1, (j1 + 2) % 3]
+        d = faces[f2, (e2 % 3 + 2) % 3]
+        new_key = (np.minimum(c, d) << np.int64(32)) | np.maximum(c, d)
+        free = (c != d) & ~np.isin(new_key, sk)
+        t1 = np.stack([a, d, c], axis=1)
+        t2 = np.stack([d, b, c], axis=1)
+        old = np.minimum(facing[f1], facing[f2])
+        new1, new2 = _facing(tq, vertices, t1, face_tet[f1]), _facing(tq, vertices, t2, face_tet[f2])
+        new = np.minimum(new1, new2)
+        gain = np.where(free & (new > old), new - old, 0.0)
+        take = np.flatnonzero(gain > 0)
+        if len(take) == 0:
+            break
+        take = take[np.argsort(-gain[take], kind="stable")]
+        # one flip per face and per new edge: keep a flip when it is the first to claim each
+        claimed = np.concatenate([f1[take], f2[take]])
+        first = np.zeros(len(claimed), dtype=bool)
+        first[np.unique(claimed, return_index=True)[1]] = True
+        ok = first[: len(take)] & first[len(take):]
+        _, first_key = np.unique(new_key[take], return_index=True)
+        once = np.zeros(len(take), dtype=bool)
+        once[first_key] = True
+        take = take[ok & once]
+        faces[f1[take]], facing[f1[take]] = t1[take], new1[take]
+        faces[f2[take]], facing[f2[take]] = t2[take], new2[take]
+    return faces
 
 
 # ---------------------------------------------------------------------------------------

@@ -8,11 +8,15 @@ import pytest
 from tetraquads.core import quadric as q
 from tetraquads.core.errors import TetraQuadError
 from tetraquads.core.extract import (
+    FLIP_COS,
     MAX_ERROR_FLOOR,
+    _facing,
     crop_distance,
     crop_to_samples,
     extract_zero_set,
     fitted_accuracy,
+    flip_slivers,
+    marching_zero_set,
     project_to_zero_set,
     reference_subdivision,
 )
@@ -317,3 +321,28 @@ def test_bad_max_error(bad):
     tq, _ = _sphere_with_residual(1e-4)
     with pytest.raises(TetraQuadError, match="max_error must be a finite number"):
         extract_zero_set(tq, max_error=bad)
+
+
+def test_sliver_flips_turn_faces_towards_the_gradient_and_keep_the_surface_closed():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=6, jitter=0.25, seed=3)
+    v, f, face_tet, _ = marching_zero_set(tq, 2)
+    flipped = flip_slivers(tq, v, f, face_tet)
+    before, after = _facing(tq, v, f, face_tet), None
+    # the flipped faces' tets: each flip keeps a face's index, so its tet stays a neighbour
+    after = _facing(tq, v, flipped, face_tet)
+    assert (before < FLIP_COS).sum() >= 5  # the jittered grid leaves slivers to flip
+    assert (after < FLIP_COS).sum() <= 0.5 * (before < FLIP_COS).sum()
+    assert after.min() >= before.min() - 1e-12  # a flip only raises the worse of its two faces
+    check_closed_surface(v, flipped)
+    np.testing.assert_array_equal(np.unique(flipped), np.unique(f))  # same vertices, all on C = 0
+    area = lambda faces: trimesh.Trimesh(v, faces, process=False).area  # noqa: E731
+    assert abs(area(flipped) - area(f)) < 1e-2 * area(f)  # no folds: the area stays
+
+
+def test_sliver_flips_leave_a_good_mesh_alone():
+    plane = np.zeros((4, 4))
+    plane[0, 3] = plane[3, 0] = 0.5  # C = x - 0.13
+    plane[3, 3] = -0.13
+    tq = constant_tetraquad(plane, n=4, jitter=0.2, seed=9)
+    v, f, face_tet, _ = marching_zero_set(tq, 2)
+    np.testing.assert_array_equal(flip_slivers(tq, v, f, face_tet), f)
