@@ -414,6 +414,16 @@ def _split_faces(faces: NDArray[np.int64], marked_mid: NDArray[np.int64],
     return np.concatenate(out), np.concatenate(parent)
 
 
+def _edge_key(a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 per undirected edge {a, b}: min · 2³² + max."""
+    return (np.minimum(a, b) << np.int64(32)) | np.maximum(a, b)
+
+
+def _face_edge_keys(faces: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(F, 3) keys of the faces' edges v0v1, v1v2, v2v0 (:func:`_edge_key`)."""
+    return _edge_key(faces, np.roll(faces, -1, axis=1))
+
+
 def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_rounds: int, sel,
             max_error: float = 0.0):
     """Step 5: split the edges whose midpoint is farther than the allowed error of the
@@ -429,8 +439,7 @@ def _refine(tq: TetraQuad, vertices, faces, face_tet, tolerance: float, max_roun
     neighbours = face_neighbours(tq.tets, sel, tq.n_tets)
     passed = np.zeros(0, dtype=np.int64)  # sorted keys lo·2³² + hi of edges found flat enough
     for _ in range(max_rounds):
-        ends = faces[:, [[0, 1], [1, 2], [2, 0]]]  # (F,3,2)
-        key = (ends.min(axis=2) << np.int64(32)) | ends.max(axis=2)
+        key = _face_edge_keys(faces)
         ukey, index, inverse = np.unique(key.ravel(), return_index=True, return_inverse=True)
         todo = np.flatnonzero(~np.isin(ukey, passed, assume_unique=True))
         if len(todo) == 0:
@@ -478,16 +487,11 @@ def flip_slivers(tq: TetraQuad, vertices: NDArray, faces: NDArray, face_tet: NDA
         bad = facing < FLIP_COS
         if not bad.any():
             break
-        ends = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)  # directed edge j of face f at 3f + j
-        key = (np.minimum(ends[:, 0], ends[:, 1]) << np.int64(32)) | np.maximum(ends[:, 0], ends[:, 1])
+        key = _face_edge_keys(faces).ravel()  # edge j of face f at 3f + j
         order = np.argsort(key, kind="stable")
         sk = key[order]
-        pair = np.flatnonzero(sk[1:] == sk[:-1])  # the two sides of an edge (closed parts)
-        lone = np.ones(len(sk), dtype=bool)
-        if len(pair):
-            triple = np.flatnonzero(sk[2:] == sk[:-2])
-            lone[triple] = lone[triple + 1] = lone[triple + 2] = False
-        pair = pair[lone[pair] & lone[pair + 1]]
+        _, start, count = np.unique(sk, return_index=True, return_counts=True)
+        pair = start[count == 2]  # the two sides of an edge (closed parts)
         e1, e2 = order[pair], order[pair + 1]
         f1, f2 = e1 // 3, e2 // 3
         want = (bad[f1] | bad[f2]) & (f1 != f2)
@@ -498,8 +502,9 @@ def flip_slivers(tq: TetraQuad, vertices: NDArray, faces: NDArray, face_tet: NDA
         a, b = faces[f1, j1], faces[f1, (j1 + 1) % 3]
         c = faces[f1, (j1 + 2) % 3]
         d = faces[f2, (e2 % 3 + 2) % 3]
-        new_key = (np.minimum(c, d) << np.int64(32)) | np.maximum(c, d)
-        free = (c != d) & ~np.isin(new_key, sk)
+        new_key = _edge_key(c, d)
+        at = np.minimum(np.searchsorted(sk, new_key), len(sk) - 1)
+        free = (c != d) & (sk[at] != new_key)  # no edge c–d yet
         t1 = np.stack([a, d, c], axis=1)
         t2 = np.stack([d, b, c], axis=1)
         old = np.minimum(facing[f1], facing[f2])

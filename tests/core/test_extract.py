@@ -20,7 +20,7 @@ from tetraquads.core.extract import (
     project_to_zero_set,
     reference_subdivision,
 )
-from tetraquads.core.tetraquad import TetraQuad, constant_tetraquad, tet_grid, tet_volumes
+from tetraquads.core.tetraquad import TET_EDGES, TetraQuad, constant_tetraquad, tet_grid, tet_volumes
 
 trimesh = pytest.importorskip("trimesh")
 
@@ -276,7 +276,7 @@ def _midpoint_deviation(v, f):
 def _sphere_with_residual(rms):
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=4, jitter=0.15, seed=8)
     tq.metadata = {"residual": {"rms_value_input_units": rms}}
-    edge = np.linalg.norm(tq.vertices[tq.tets[:, [0, 0, 0, 1, 1, 2]]] - tq.vertices[tq.tets[:, [1, 2, 3, 2, 3, 3]]],
+    edge = np.linalg.norm(tq.vertices[tq.tets[:, TET_EDGES[:, 0]]] - tq.vertices[tq.tets[:, TET_EDGES[:, 1]]],
                           axis=2).mean(axis=1)
     return tq, edge
 
@@ -327,8 +327,8 @@ def test_sliver_flips_turn_faces_towards_the_gradient_and_keep_the_surface_close
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=6, jitter=0.25, seed=3)
     v, f, face_tet, _ = marching_zero_set(tq, 2)
     flipped = flip_slivers(tq, v, f, face_tet)
-    before, after = _facing(tq, v, f, face_tet), None
-    # the flipped faces' tets: each flip keeps a face's index, so its tet stays a neighbour
+    before = _facing(tq, v, f, face_tet)
+    # a flip keeps each face's index, and its tet stays the one the face came from
     after = _facing(tq, v, flipped, face_tet)
     assert (before < FLIP_COS).sum() >= 5  # the jittered grid leaves slivers to flip
     assert (after < FLIP_COS).sum() <= 0.5 * (before < FLIP_COS).sum()
