@@ -1,7 +1,7 @@
 """Benchmark: peak memory of the command line's default build, and how long a refusal
 takes.
 
-    .venv/bin/python bench/memory.py [--repeats 3] [--against OTHER_CHECKOUT] [MESH ...]
+    .venv/bin/python bench/memory.py [--repeats 3] [--against OTHER_CHECKOUT] [--procedural NAMES] [MESH ...]
 
 For each mesh (default: the shared meshes of ``../shared/data``, else a torus made
 here) ``batch.py build MESH --tetraquad OUT.npz`` runs with its defaults in a child
@@ -13,7 +13,10 @@ tets, and, as the baselines run in the same process in turns with the builds:
 - the same command line reading the mesh and stopping before the build (an over-small
   ``--max-memory``): what the interpreter, the libraries and the input take;
 - with ``--against DIR``, the same build by another checkout's ``batch.py`` (an
-  earlier commit), for before/after figures of peak memory and build seconds.
+  earlier commit), for before/after figures of peak memory and build seconds (the
+  command's wall time, and the ``seconds`` the build records in its metadata).
+
+``--procedural disk,knot,...`` adds shapes of ``bench/reconstruction.py``.
 
 Then the refusals: over-budget command lines (resolution 1e-3, 1e-9, 5e-324 and 0.005
 of the diagonal, 10M samples against a 4 GiB budget) are timed to their exit status 2,
@@ -64,6 +67,18 @@ def spread(values: list[float], fmt: str = "{:.0f}") -> str:
     return f"{fmt.format(statistics.median(values))} ({fmt.format(min(values))}–{fmt.format(max(values))})"
 
 
+def procedural(name: str, folder: Path) -> Path:
+    """One of bench/reconstruction.py's procedural shapes, written as a PLY."""
+    import trimesh
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reconstruction import procedural as shape
+
+    path = folder / f"{name}.ply"
+    trimesh.Trimesh(*shape(name), process=False).export(path)
+    return path
+
+
 def torus(folder: Path) -> Path:
     import trimesh
 
@@ -77,24 +92,30 @@ def main(argv=None) -> int:
     parser.add_argument("meshes", nargs="*", type=Path, help="meshes to build (default: the shared meshes)")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each measurement (median and range printed)")
     parser.add_argument("--against", type=Path, help="another checkout whose batch.py builds the same meshes in turn")
+    parser.add_argument("--procedural", default="", help="comma-separated shapes of bench/reconstruction.py to add "
+                        "(disk, knot, facets, creased, critter)")
     args = parser.parse_args(argv)
     batch = ROOT / "batch.py"
     other = args.against / "batch.py" if args.against else None
     status = 0
     with tempfile.TemporaryDirectory(prefix="tetraquads_bench_memory_") as scratch:
         scratch = Path(scratch)
+        shapes = [n for n in args.procedural.split(",") if n]
         meshes = args.meshes or [DATA / n for n in SHARED if (DATA / n).is_file()] or [torus(scratch)]
+        meshes = list(meshes) + [procedural(name, scratch) for name in shapes]
         out = scratch / "out.npz"
         print(f"peak resident memory of `batch.py build MESH --tetraquad OUT.npz` (defaults), {args.repeats} runs, "
               f"median (range), MiB; estimate = core.budget's, beside peak − baseline")
         for mesh in meshes:
             peaks, base, against, against_seconds, estimates, tets, seconds = [], [], [], [], [], [], []
+            build, against_build = [], []
             for _ in range(args.repeats):
                 code, peak, wall, err = run(batch, ["build", str(mesh), "--tetraquad", str(out)])
                 if code != 0:
                     print(f"{mesh.name}: the build failed: {err}")
                     return 1
                 meta = metadata(out)
+                build.append(meta["seconds"])
                 peaks.append(peak)
                 seconds.append(wall)
                 estimates.append(meta["band"]["memory_estimate"] / 1024**2)
@@ -107,14 +128,17 @@ def main(argv=None) -> int:
                     if code == 0:
                         against.append(peak)
                         against_seconds.append(wall)
+                        against_build.append(metadata(out)["seconds"])
                         out.unlink()
             net = [p - b for p, b in zip(peaks, base)]
             line = (f"{mesh.name:20s} tets {spread(tets)}  peak {spread(peaks)}  baseline (read, refuse) {spread(base)}  "
                     f"peak/baseline {spread([p / b for p, b in zip(peaks, base)], '{:.2f}')}  "
-                    f"estimate {spread(estimates)} vs peak − baseline {spread(net)}  build {spread(seconds, '{:.1f}')} s")
+                    f"estimate {spread(estimates)} vs peak − baseline {spread(net)}  command {spread(seconds, '{:.1f}')} s, "
+                    f"build (metadata) {spread(build, '{:.2f}')} s")
             if against:
                 line += (f"  {args.against.name}: peak {spread(against)}, ratio {spread([p / a for p, a in zip(peaks, against)], '{:.2f}')}; "
-                         f"build {spread(against_seconds, '{:.1f}')} s, ratio {spread([s / a for s, a in zip(seconds, against_seconds)], '{:.2f}')}")
+                         f"command {spread(against_seconds, '{:.1f}')} s, ratio {spread([s / a for s, a in zip(seconds, against_seconds)], '{:.2f}')}; "
+                         f"build (metadata) {spread(against_build, '{:.2f}')} s, ratio {spread([s / a for s, a in zip(build, against_build)], '{:.2f}')}")
             print(line, flush=True)
             if max(net) > min(estimates):
                 print(f"  {mesh.name}: the peak above the baseline, {max(net):.0f} MiB, exceeds the estimate", flush=True)

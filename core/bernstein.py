@@ -7,39 +7,22 @@ symmetric (:func:`bernstein_coefficients`; its 20 distinct entries,
 C lies between the smallest and the largest coefficient over the whole tetrahedron
 (:func:`bernstein_range`, :func:`may_contain_surface`), and ∇C is a non-negative
 combination of 10 vectors built from S (:func:`gradient_hull`).  Long arrays are
-processed in chunks on a few threads (numpy releases the GIL in the batched products).
+processed in chunks on a few threads (:func:`core.threads.over_chunks`).
 """
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from math import factorial
-from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import quadric as _q
 from .tetraquad import inverse_edges
+from .threads import over_chunks
 
 #: Tets per chunk (temporaries of a few MB, near the cache).
 CHUNK = 16384
-
-
-def _over_chunks(n: int, chunk: int, job: Callable[[slice], None]) -> None:
-    """Run ``job(part)`` on the consecutive slices of range(n) of ``chunk`` items, on up
-    to 8 threads when there are several (numpy releases the GIL in the batched products
-    and reductions).  The jobs write disjoint slices."""
-    parts = [slice(s, min(s + chunk, n)) for s in range(0, n, max(int(chunk), 1))]
-    workers = min(len(parts), os.cpu_count() or 1, 8)
-    if workers <= 1:
-        for part in parts:
-            job(part)
-        return
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(job, parts):  # re-raises a job's exception
-            pass
 
 
 def bernstein_coefficients(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike) -> NDArray[np.float64]:
@@ -91,7 +74,7 @@ def packed_bernstein(vertices: ArrayLike, tets: ArrayLike, quadrics: ArrayLike, 
     def job(part: slice) -> None:
         out[part] = _packed_bernstein_chunk(vertices, t[part], quadrics)
 
-    _over_chunks(len(t), chunk, job)
+    over_chunks(len(t), chunk, job)
     return out
 
 
@@ -136,7 +119,7 @@ def bernstein_range(
         low[part] = S.min(axis=1)
         high[part] = S.max(axis=1)
 
-    _over_chunks(len(t), chunk, job)
+    over_chunks(len(t), chunk, job)
     return low, high
 
 
@@ -160,7 +143,7 @@ def gradient_hull(
         tt = t[part]
         out[part] = gradient_hull_of(_packed_bernstein_chunk(v, tt, quadrics), inverse_edges(v, tt))
 
-    _over_chunks(len(t), chunk, job)
+    over_chunks(len(t), chunk, job)
     return out
 
 

@@ -253,9 +253,13 @@ def mesh_surface(vertices: ArrayLike, faces: ArrayLike) -> Surface | None:
     if not (np.isfinite(diag) and diag > 0):
         return None
     areas, _ = face_areas_normals((v - used.min(axis=0)) / diag, f)
-    edges = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    return Surface(float(areas.sum()), bool((counts == 2).all()))
+    return Surface(float(areas.sum()), bool((edge_face_counts(f, len(v)) == 2).all()))
+
+
+def edge_face_counts(faces: NDArray[np.int64], n_vertices: int) -> NDArray[np.int64]:
+    """How many faces of a triangle mesh hold each of its distinct edges."""
+    edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    return np.unique(edges[:, 0] * np.int64(n_vertices) + edges[:, 1], return_counts=True)[1]
 
 
 def cloud_surface(points: NDArray) -> Surface:
@@ -307,9 +311,7 @@ def check_zero_set(tq: TetraQuad, surface: Surface | None, scale: float, diagona
                 "sparse for the resolution (check the result)"
             )
     if surface is not None and surface.closed:
-        edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-        _, counts = np.unique(edges, axis=0, return_counts=True)
-        open_edges = int((counts == 1).sum())
+        open_edges = int((edge_face_counts(faces, len(verts)) == 1).sum())
         if open_edges:
             warnings.append(
                 f"the fitted surface is open ({open_edges} boundary edges) although the input mesh is closed: "

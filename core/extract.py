@@ -201,15 +201,18 @@ def fitted_accuracy(tq: TetraQuad) -> float:
     return value if np.isfinite(value) and value > 0.0 else 0.0
 
 
-def marching_zero_set(tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: NDArray[np.int64] | None = None):
+def marching_zero_set(tq: TetraQuad, subdivisions: int = DEFAULT_SUBDIVISIONS, tets: NDArray[np.int64] | None = None,
+                      positions: bool = True):
     """Steps 1–4 (no adaptive refinement) on the tets ``tets`` (indices, default all)
-    whose Bernstein range holds 0: (vertices, faces, the tet of each face, those tets)."""
+    whose Bernstein range holds 0: (vertices, faces, the tet of each face, those tets).
+    ``positions=False`` leaves step 4 out: vertices is then None and only the faces'
+    connectivity (one vertex per crossed sub-tet edge) is made."""
     sel = np.arange(tq.n_tets) if tets is None else np.asarray(tets, dtype=np.int64)
     # tets where C has one strict sign (Bernstein bound) hold no surface: skip them
     sel = sel[may_contain_surface(tq.vertices, tq.tets[sel], tq.quadrics)]
     if len(sel) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64), sel
-    return (*_marching(tq, sel, int(subdivisions)), sel)
+    return (*_marching(tq, sel, int(subdivisions), positions), sel)
 
 
 def _lattice_ids(names: NDArray[np.int64], base: int) -> NDArray[np.int64]:
@@ -223,8 +226,9 @@ def _lattice_ids(names: NDArray[np.int64], base: int) -> NDArray[np.int64]:
     return key.reshape(-1).astype(np.int64)
 
 
-def _marching(tq: TetraQuad, sel: NDArray[np.int64], n: int):
-    """Steps 1–4 on the tets ``sel``: (vertices, faces, the tet (index into tq) of each face)."""
+def _marching(tq: TetraQuad, sel: NDArray[np.int64], n: int, positions: bool = True):
+    """Steps 1–4 on the tets ``sel``: (vertices, faces, the tet (index into tq) of each
+    face); without ``positions`` step 4 is left out and vertices is None."""
     empty = (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64))
     T = tq.tets[sel]
     mult, sub = reference_subdivision(n)
@@ -266,6 +270,9 @@ def _marching(tq: TetraQuad, sel: NDArray[np.int64], n: int):
     edge_key = lo * np.int64(len(points)) + hi
     ukey, faces = np.unique(edge_key.ravel(), return_inverse=True)
     faces = faces.reshape(-1, 3).astype(np.int64)
+    face_tet = sel[mixed[owner] // len(sub)]
+    if not positions:
+        return None, faces, face_tet
 
     # 4. one vertex per crossed edge, on the cubic C along the edge
     a, b = ukey // len(points), ukey % len(points)
@@ -275,7 +282,6 @@ def _marching(tq: TetraQuad, sel: NDArray[np.int64], n: int):
         t_lin = np.clip(C[b] / (C[b] - C[a]), 0.0, 1.0)
     t = np.where(np.isfinite(t), t, np.nan_to_num(t_lin, nan=0.5))
     vertices = t[:, None] * points[a] + (1.0 - t[:, None]) * points[b]
-    face_tet = sel[mixed[owner] // len(sub)]
     return vertices, faces, face_tet
 
 

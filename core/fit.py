@@ -32,8 +32,10 @@ Rows (each with its weight from :class:`FitParams`):
 ``fit_local`` solves one 10×10 system per vertex (samples of the vertex star weighted by
 λ_i, batched); ``fit_global`` solves the coupled sparse system of the blended field by
 block-Jacobi preconditioned conjugate gradients on the normal equations, started from
-the local fit; the normal matrix is assembled block by block (one 10×10 block per pair of
-vertices sharing a tet) from per-tet Gram matrices of the rows, never from the rows.
+the tangent-plane prior c⁰ (as few iterations as from the local fit, whose solves it
+saves), the matrix products on a few threads; the normal matrix is assembled block by
+block (one 10×10 block per pair of vertices sharing a tet) from per-tet Gram matrices of
+the rows, never from the rows, in single precision where the tolerance allows.
 ``fit`` sets the weights from the samples' measured noise (:func:`noise_weights`),
 repairs the pieces of the zero set that no sample supports (smoothness rows around them,
 core.support) and adds adaptive refinement: tetrahedra whose residual stays high are
@@ -95,15 +97,18 @@ def basis(u: NDArray) -> NDArray[np.float64]:
     return out
 
 
+#: The nonzero entries of ∂ψ/∂u_d, per direction d, as (column, axis a): 2·u_a, or 2
+#: where a = −1.
+_DPSI_ENTRIES = (((0, 0), (3, 1), (4, 2), (6, -1)), ((1, 1), (3, 0), (5, 2), (7, -1)), ((2, 2), (4, 0), (5, 1), (8, -1)))
+
+
 def basis_gradient(u: NDArray) -> NDArray[np.float64]:
     """∂ψ/∂u (..., 3, 10)."""
-    x, y, z = 2 * u[..., 0], 2 * u[..., 1], 2 * u[..., 2]
     out = np.zeros(u.shape[:-1] + (3, 10))
-    out[..., 0, 0], out[..., 0, 3], out[..., 0, 4], out[..., 0, 6] = x, y, z, 2.0
-    out[..., 1, 1], out[..., 1, 3], out[..., 1, 5], out[..., 1, 7] = y, x, z, 2.0
-    out[..., 2, 2], out[..., 2, 4], out[..., 2, 5], out[..., 2, 8] = z, x, y, 2.0
+    for d, entries in enumerate(_DPSI_ENTRIES):
+        for col, axis in entries:
+            out[..., d, col] = 2.0 * u[..., axis] if axis >= 0 else 2.0
     return out
-
 
 #: ψ_k = coefficient · u^exponent (packing order a..j).
 _PSI_EXP = np.array([[2, 0, 0], [0, 2, 0], [0, 0, 2], [1, 1, 0], [1, 0, 1], [0, 1, 1],
@@ -282,20 +287,24 @@ def _sample_rows(v: NDArray, t: NDArray, h: NDArray, s: _Samples):
     hk = h[corners]  # (P,4)
     u = (s.points[:, None, :] - v[corners]) / hk[..., None]  # (P,4,3)
     psi = basis(u)  # (P,4,10)
-    dpsi = basis_gradient(u)  # (P,4,3,10)
     hs = hk.mean(axis=1)
     value = (s.lam * hk / hs[:, None])[..., None] * psi
-    grad = s.lam[:, None, :, None] * np.swapaxes(dpsi, 1, 2) + (
-        s.dlam.transpose(0, 2, 1) * hk[:, None, :]
-    )[..., None] * psi[:, None]
+    grad = (s.dlam.transpose(0, 2, 1) * hk[:, None, :])[..., None] * psi[:, None]  # (P,3,4,10)
+    # + λ_k ∂_d ψ(u_k): four entries per direction d (_DPSI_ENTRIES)
+    lam2 = 2.0 * s.lam
+    for d, entries in enumerate(_DPSI_ENTRIES):
+        for col, axis in entries:
+            grad[:, d, :, col] += lam2 * u[..., axis] if axis >= 0 else lam2
     return corners, value, grad
 
 
 def _block_accumulate(index: NDArray, blocks: NDArray, n: int) -> NDArray:
-    """Σ of blocks (K, ...) into n bins given by index (K,) (a sparse incidence product)."""
+    """Σ of blocks (K, ...) into n bins given by index (K,) (a sparse incidence product,
+    made column by column: no sort; in the blocks' precision)."""
     shape = blocks.shape[1:]
     flat = blocks.reshape(len(blocks), -1)
-    S = sp.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
+    K = len(index)
+    S = sp.csc_matrix((np.ones(K, dtype=flat.dtype), np.asarray(index, dtype=np.int64), np.arange(K + 1)), shape=(n, K))
     return np.asarray(S @ flat).reshape((n,) + shape)
 
 
@@ -416,27 +425,29 @@ def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, out: NDArray[np.f
     rows (G, r, K, 10): r rows of each group g on the unknowns of its K corners; group (G,):
     a sorted id of the set of corners g's rows live on (the sample's tet) — groups with the
     same id are summed first; pair (ids, K·K): pair id of corner pair (a, b) at a·K + b per
-    group id."""
+    group id.  The products run in ``out``'s precision (:func:`matrix_dtype`: in single
+    precision the Gram blocks are as close to the exact ones as their rounding to it)."""
     G, r, K, _ = rows.shape
     chunk = _chunk(K)
     flat = out.reshape(len(out), 100)
+    dtype = out.dtype
     for lo in range(0, G, chunk):
-        R = rows[lo : lo + chunk].reshape(-1, r, K * 10)
+        R = rows[lo : lo + chunk].reshape(-1, r, K * 10).astype(dtype, copy=False)
         m = len(R)
         gram = np.matmul(np.ascontiguousarray(np.swapaxes(R, 1, 2)), R).reshape(m, -1)  # (m, 100K²)
         g = group[lo : lo + chunk]
         start = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
         u = len(start)
-        seg = sp.csr_matrix((np.ones(m), np.arange(m), np.r_[start, m]), shape=(u, m))
+        seg = sp.csr_matrix((np.ones(m, dtype), np.arange(m), np.r_[start, m]), shape=(u, m))
         gram = seg @ gram  # one Gram per group id
         gram = gram.reshape(u, K, 10, K, 10).transpose(0, 1, 3, 2, 4).reshape(u * K * K, 100)
         ids, inverse = np.unique(pair[g[start]].ravel(), return_inverse=True)
-        S = sp.csr_matrix((np.ones(u * K * K), (inverse, np.arange(u * K * K))), shape=(len(ids), u * K * K))
+        S = sp.csr_matrix((np.ones(u * K * K, dtype), (inverse, np.arange(u * K * K))), shape=(len(ids), u * K * K))
         flat[ids] += S @ gram
 
 
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
-                      near: NDArray, params: FitParams, rows: tuple | None = None
+                      near: NDArray, params: FitParams, rows: tuple | None = None, dtype: type = np.float64
                       ) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
     """N = AᵀA and r = Aᵀb of the fit's weighted rows A (module doc), assembled without A.
 
@@ -444,7 +455,9 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     on the 40 unknowns of its tet's corners) add the blocks (a, b) of R_sᵀR_s to the pair
     (corner a, corner b); each edge's smoothness rows likewise on its 2 vertices; the
     distance rows only touch the diagonal entry (9, 9).  N is block sparse (10×10 blocks,
-    every diagonal block present, indices sorted), one block per ordered vertex pair.
+    every diagonal block present, indices sorted), one block per ordered vertex pair,
+    held in ``dtype`` and its Gram products formed in it (:func:`matrix_dtype`); r in
+    float64.
     ``rows``: :func:`_sample_rows` of these samples when already computed."""
     n = len(v)
     P = len(s.points)
@@ -459,7 +472,7 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     smooth = params.smoothness_weight + params.continuity_weight > 0
     edges = tet_edges(t) if smooth else np.zeros((0, 2), dtype=np.int64)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
-    blocks = np.zeros((len(keys), 10, 10))
+    blocks = np.zeros((len(keys), 10, 10), dtype=dtype)
     if k > 1:
         _gram_blocks(wv * value[order][:, None], sample_tet, pair, blocks)
         sub = np.arange(0, P, k)
@@ -477,11 +490,8 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     # r = Aᵀb: the gradient rows ∇C(p_s) = n_s
     gsum = np.einsum("sdkc,sd->skc", grad[::k], (wg * wg) * s.normals[::k])  # (Pg,4,10)
     r = _block_accumulate(corners[::k].ravel(), gsum.reshape(-1, 10), n).ravel()
-    step = _chunk(2)
-    for lo in range(0, len(edges), step):  # each edge its own group
-        _, vg, hess = _smoothness_rows(v, t, h, params, edges[lo : lo + step])
-        _gram_blocks(_edge_rows(vg, hess), np.arange(lo, lo + len(vg)), epair, blocks)
     on = np.flatnonzero(keys // n == keys % n)  # the diagonal blocks, in vertex order
+    _add_edge_blocks(v, t, h, params, edges, epair, on, blocks)
     if params.distance_weight > 0:
         ramp = np.clip(near / (params.far_distance * h), 0.0, 1.0) ** 2
         wd = np.sqrt(params.distance_weight) * ramp
@@ -490,6 +500,34 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     indptr = np.concatenate([[0], np.cumsum(np.bincount(keys // n, minlength=n))])
     N = sp.bsr_matrix((blocks, (keys % n).astype(np.int32), indptr), shape=(10 * n, 10 * n))
     return N, r
+
+
+def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edges: NDArray, epair: NDArray,
+                     on: NDArray, blocks: NDArray[np.float64]) -> None:
+    """Add the Gram blocks of every edge's smoothness rows (:func:`_smoothness_rows`) to
+    ``blocks``: the value and gradient rows by one 20×20 product per edge, the Hessian
+    rows (one coefficient each) on the diagonals of the 10×10 blocks a..f.  Each edge is
+    its own pair (i, j) and (j, i) — added without a search — and its two diagonal
+    blocks are summed per vertex (``on``: the positions of the diagonal blocks); the
+    products in ``blocks``' precision (:func:`_gram_blocks`)."""
+    n = len(v)
+    flat = blocks.reshape(len(blocks), 100)
+    diagonal = np.zeros((n, 100), dtype=blocks.dtype)
+    i6 = np.arange(6)
+    step = _chunk(2)
+    for lo in range(0, len(edges), step):
+        e = edges[lo : lo + step]
+        m = len(e)
+        _, vg, hess = _smoothness_rows(v, t, h, params, e)
+        R = vg.reshape(m, 4, 20).astype(blocks.dtype)
+        gram = np.matmul(np.ascontiguousarray(np.swapaxes(R, 1, 2)), R).reshape(m, 2, 10, 2, 10)
+        gram = gram.transpose(0, 1, 3, 2, 4).reshape(m, 4, 100)  # (0,0), (0,1), (1,0), (1,1)
+        # the Hessian rows: entry (i, i), i < 6, of each block
+        gram[:, :, 11 * i6] += (hess[:, :, :, None] * hess[:, :, None, :]).reshape(m, 6, 4).transpose(0, 2, 1)
+        flat[epair[lo : lo + step, 1]] += gram[:, 1]
+        flat[epair[lo : lo + step, 2]] += gram[:, 2]
+        diagonal += _block_accumulate(e[:, 0], gram[:, 0], n) + _block_accumulate(e[:, 1], gram[:, 3], n)
+    flat[on] += diagonal
 
 
 def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
@@ -503,18 +541,22 @@ def _diagonal_positions(N: sp.bsr_matrix) -> NDArray[np.int64]:
 SINGLE_PRECISION_TOLERANCE = 1e-5
 
 
-def _ridge_operator(N: sp.bsr_matrix, ridge: float, params: FitParams) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
+def matrix_dtype(params: FitParams) -> type:
+    """The precision the normal matrix is held and multiplied in: single where the
+    solve's tolerance allows (half the memory and memory traffic of the matrix, which
+    bound the assembly's and the products' speed; the rounding, about 1e-7 relative per
+    block, is then far below the tolerance), else double."""
+    return np.float32 if params.tolerance >= SINGLE_PRECISION_TOLERANCE else np.float64
+
+
+def _ridge_operator(N: sp.bsr_matrix, ridge: float) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
     """The operator N + ridge I of the conjugate gradients (:func:`_conjugate_gradients`)
-    for min |A c − b|² + ridge |c − c⁰|², from N = AᵀA (:func:`_normal_equations`, modified:
-    the ridge is added), and its diagonal 10×10 blocks in float64.  The products run in
-    single precision where the tolerance allows (half the memory traffic of the matrix,
-    which bounds their speed; their rounding, 1e-7, is then far below it): the caller
-    rebinds its N to the result, so the float64 matrix is freed before the solve."""
+    for min |A c − b|² + ridge |c − c⁰|², from N = AᵀA (:func:`_normal_equations`, modified
+    in place: the ridge is added), and its diagonal 10×10 blocks in float64 (the ridge
+    added there in float64 too, whatever the matrix's precision)."""
     on = _diagonal_positions(N)
-    N.data[on] += ridge * np.eye(10)
-    diagonal = N.data[on].copy()
-    if params.tolerance >= SINGLE_PRECISION_TOLERANCE:
-        N = N.astype(np.float32)
+    diagonal = N.data[on].astype(np.float64) + ridge * np.eye(10)
+    N.data[on] += (ridge * np.eye(10)).astype(N.dtype)
     return N, diagonal
 
 
@@ -531,14 +573,62 @@ def _conjugate_gradients(N: sp.bsr_matrix, diagonal: NDArray, rhs: NDArray, x0: 
     if extra_diagonal is not None:
         diagonal = diagonal + extra_diagonal
     inv = spd.inverse(diagonal)
+    P = sp.bsr_matrix((inv, np.arange(n, dtype=np.int32), np.arange(n + 1, dtype=np.int32)), shape=N.shape)
+    with _RowParts(N) as product:
 
-    def prec(r):
-        return np.matmul(inv, r.reshape(n, 10, 1)).ravel()
+        def prec(r):
+            return P @ r
 
-    def op(x):
-        y = (N @ x.astype(N.dtype)).astype(np.float64)
-        return y if extra is None else y + extra @ x
+        def op(x):
+            y = product(x.astype(N.dtype)).astype(np.float64)
+            return y if extra is None else y + extra @ x
 
+        return _cg_iterations(op, prec, rhs, x0, params, progress, reduction)
+
+
+class _RowParts:
+    """N @ x on :func:`core.threads.worker_count` threads: N (block sparse) split into
+    consecutive block rows of about equal numbers of blocks, each part's product on its
+    own thread (scipy's sparse products release the GIL; the product is bound by memory
+    traffic, which one core does not saturate).  A context manager holding the threads."""
+
+    def __init__(self, N: sp.bsr_matrix):
+        from .threads import worker_count
+
+        R, C = N.blocksize
+        rows = len(N.indptr) - 1
+        k = max(1, min(worker_count(), rows))
+        cuts = np.searchsorted(N.indptr, np.linspace(0, N.indptr[-1], k + 1)[1:-1])
+        cuts = np.unique(np.r_[0, cuts, rows])
+        ip = N.indptr
+        self.parts = [
+            sp.bsr_matrix((N.data[ip[a] : ip[b]], N.indices[ip[a] : ip[b]], ip[a : b + 1] - ip[a]),
+                          shape=(R * (b - a), N.shape[1]), blocksize=(R, C))
+            for a, b in zip(cuts[:-1], cuts[1:])
+        ]
+        self.pool = None
+
+    def __enter__(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if len(self.parts) > 1:
+            self.pool = ThreadPoolExecutor(len(self.parts))
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown()
+
+    def __call__(self, x: NDArray) -> NDArray:
+        if self.pool is None:
+            return self.parts[0] @ x
+        return np.concatenate(list(self.pool.map(lambda part: part @ x, self.parts)))
+
+
+def _cg_iterations(op, prec, rhs: NDArray, x0: NDArray, params: FitParams, progress: Progress | None,
+                   reduction: float):
+    """Preconditioned conjugate gradients for op(x) = rhs from x0 (:func:`_conjugate_gradients`)."""
+    n = len(rhs) // 10
     x = x0.ravel().copy()
     r = rhs - op(x)
     norm0 = float(np.linalg.norm(rhs)) or 1.0
@@ -625,20 +715,20 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours)
     rows = _sample_rows(v, t, h, s)
     t1 = clock()
-    N_local, r_local = _local_system(v, t, h, s, c0, params)
-    c = spd.solve(N_local, r_local)
-    del N_local, r_local
-    t2 = clock()
-    info: dict[str, float] = {"seconds_locate": t1 - t0, "seconds_local": t2 - t1}
+    info: dict[str, float] = {"seconds_locate": t1 - t0}
     system = None
-    if method == "global":
-        N, r = _normal_equations(v, t, h, s, dist, near, params, rows)
+    if method == "local":
+        c = _local_coefficients(v, t, h, s, c0, params)
+        info["seconds_local"] = clock() - t1
+    else:
+        N, r = _normal_equations(v, t, h, s, dist, near, params, rows, matrix_dtype(params))
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
-        N, diagonal = _ridge_operator(N, ridge, params)
+        N, diagonal = _ridge_operator(N, ridge)
         rhs = r + ridge * c0.ravel()  # (N + ridge I) c = r + ridge c⁰
-        c, it, rel = _conjugate_gradients(N, diagonal, rhs, c, params, progress)
-        info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t2, seconds_solve=clock() - t3)
+        # from the prior: as few iterations as from the per-vertex fits, without their solve
+        c, it, rel = _conjugate_gradients(N, diagonal, rhs, c0, params, progress)
+        info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t1, seconds_solve=clock() - t3)
         system = _System(h, s, rows, dist, N, diagonal, rhs, c)
     Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
     return Q, info, per_tet, system
@@ -681,7 +771,9 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
     from .support import sample_groups, unsupported_tets
 
     h, s = system.h, system.samples
-    groups = sample_groups(s.points)
+    from functools import cache
+
+    groups = cache(lambda: sample_groups(s.points))  # only where the zero set is in pieces
     n = len(v)
     edges = tet_edges(t)
     smoothed = np.zeros(len(edges), dtype=bool)

@@ -18,6 +18,8 @@ in the empty interior of a thin part, in a gap the band closes.  Those pieces ar
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -56,24 +58,28 @@ def zero_set_components(faces: NDArray[np.int64], n_vertices: int) -> NDArray[np
     return connected_components(g, directed=False)[1].astype(np.int64)
 
 
-def unsupported_tets(tq: TetraQuad, sample_tets: NDArray[np.int64], groups: NDArray[np.int64]
+def unsupported_tets(tq: TetraQuad, sample_tets: NDArray[np.int64],
+                     groups: NDArray[np.int64] | Callable[[], NDArray[np.int64]]
                      ) -> tuple[NDArray[np.bool_], int]:
     """(M,) True for the tets an unsupported zero-set component crosses (module doc),
     and the number of zero-set components.  ``sample_tets`` is the tet holding each
-    sample, ``groups`` the samples' :func:`sample_groups` labels; a sample belongs to
+    sample, ``groups`` the samples' :func:`sample_groups` labels, or a function giving
+    them (called only when the zero set has several components); a sample belongs to
     the component that crosses its tet (samples in tets the zero set does not cross
     vote for none)."""
     from .extract import marching_zero_set
 
     mask = np.zeros(tq.n_tets, dtype=bool)
-    verts, faces, face_tet, _ = marching_zero_set(tq, 2)
+    _, faces, face_tet, _ = marching_zero_set(tq, 2, positions=False)
     if len(faces) == 0:
         return mask, 0
-    label = zero_set_components(faces, len(verts))
+    label = zero_set_components(faces, int(faces.max()) + 1)
     comps, face_comp = np.unique(label[faces[:, 0]], return_inverse=True)
     if len(comps) == 1:
         return mask, 1
     # the component crossing each tet (the largest id where several do: any one of them)
+    if callable(groups):
+        groups = groups()
     comp_of_tet = np.full(tq.n_tets, -1, dtype=np.int64)
     comp_of_tet[face_tet] = face_comp
     owner = np.where(sample_tets >= 0, comp_of_tet[np.maximum(sample_tets, 0)], -1)

@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import BuildError
 from .params import BandParams
 from .sampling import Normalization, Samples, _as_points
-from .tetraquad import TET_EDGES, orient_tets
+from .tetraquad import TET_EDGES, orient_tets, tet_volumes
 
 Progress = Callable[[str, float], None]
 #: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
@@ -68,6 +68,12 @@ BALL_THICKNESS = 1.5
 SURVIVING_CHILDREN = 0.5
 #: Threads for fTetWild (0 = all cores).
 NUM_THREADS = 0
+#: fTetWild's envelope (× the box's diagonal): how far its boundary may stray from the
+#: box's faces — its default.  Looser ones mesh the box several times faster (3e-3:
+#: 0.2–0.5 s against 0.6–3.5 s) with tets as good by their radius ratios, but the bands
+#: refined from those meshes let the critter's thin tail pinch off its tip (a second
+#: zero-set piece in 5 of 6 boxes against 0 of 6), so the band keeps this one.
+ENVELOPE = 1e-3
 
 
 
@@ -153,13 +159,8 @@ def red_refine(
         1,
     )
     choice = np.argmin(diag_len, axis=1)
-    options = [
-        (m01, m23, [m02, m03, m13, m12]),
-        (m02, m13, [m01, m03, m23, m12]),
-        (m03, m12, [m01, m02, m23, m13]),
-    ]
     inner = np.empty((4, m, 4), dtype=np.int64)
-    for c, (a, b, ring) in enumerate(options):
+    for c, (a, b, ring) in enumerate(_octahedron_tets(m01, m02, m03, m12, m13, m23)):
         sel = choice == c
         if not sel.any():
             continue
@@ -167,7 +168,38 @@ def red_refine(
             inner[k, sel] = np.stack([a[sel], b[sel], ring[k][sel], ring[(k + 1) % 4][sel]], 1)
     children = np.concatenate(corners + [inner[k] for k in range(4)])
     parent = np.tile(np.arange(m, dtype=np.int64), 8)
-    return v2, orient_tets(v2, children), parent
+    # each child is the image of the same child of the reference tet under its parent's
+    # affine map, so its orientation is the parent's times the reference child's (the
+    # corner children's is the parent's: they are homotheties of it)
+    flip = np.tile(tet_volumes(v, t) < 0, 8)
+    flip[4 * m :] ^= _INNER_NEGATIVE[choice].T.ravel()
+    children[flip, 2], children[flip, 3] = children[flip, 3].copy(), children[flip, 2].copy()
+    return v2, children, parent
+
+
+def _octahedron_tets(m01, m02, m03, m12, m13, m23):
+    """The three ways of cutting the inner octahedron of :func:`red_refine` into four tets
+    around a diagonal: (a, b, ring) per diagonal (a, b) — the tets (a, b, ring[k], ring[k+1])."""
+    return [
+        (m01, m23, [m02, m03, m13, m12]),
+        (m02, m13, [m01, m03, m23, m12]),
+        (m03, m12, [m01, m02, m23, m13]),
+    ]
+
+
+def _inner_negative() -> NDArray[np.bool_]:
+    """(3, 4): whether inner tet k of each way of cutting the octahedron
+    (:func:`_octahedron_tets`) is negatively oriented in a positively oriented tet."""
+    ref = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    points = np.array([0.5 * (ref[i] + ref[j]) for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))])
+    negative = np.zeros((3, 4), dtype=bool)
+    for c, (a, b, ring) in enumerate(_octahedron_tets(*range(6))):
+        tets = np.array([[a, b, ring[k], ring[(k + 1) % 4]] for k in range(4)])
+        negative[c] = tet_volumes(points, tets) < 0
+    return negative
+
+
+_INNER_NEGATIVE = _inner_negative()
 
 
 def refine_tets(
@@ -279,7 +311,8 @@ _TETWILD_CHILD = """\
 import numpy as np, pytetwild
 box = np.load("box.npz")
 v, t = pytetwild.tetrahedralize(box["corners"], box["faces"], edge_length_abs=float(box["edge_length"]),
-                                optimize=True, num_threads=int(box["num_threads"]), quiet=True)
+                                epsilon=float(box["envelope"]), optimize=True, num_threads=int(box["num_threads"]),
+                                quiet=True)
 np.savez("tets.npz", vertices=v, tets=t)
 """
 
@@ -297,7 +330,7 @@ class _BoxTets:
         self._scratch = tempfile.TemporaryDirectory(prefix="tetraquads_")
         folder = self._scratch.name
         np.savez(os.path.join(folder, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
-                 num_threads=NUM_THREADS if num_threads is None else int(num_threads))
+                 envelope=ENVELOPE, num_threads=NUM_THREADS if num_threads is None else int(num_threads))
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
         self._child = subprocess.Popen([sys.executable, "-c", _TETWILD_CHILD], cwd=folder, env=env,
                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -383,10 +416,21 @@ def _tet_spheres(v: NDArray[np.float64], t: NDArray[np.int64]):
     return c, rho
 
 
+def _cell_keys(cells: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 per row of integer cell coordinates (N,3), in the rows' lexicographic
+    order (a 1-D unique of them is many times faster than a row unique): the cell's
+    number in the cells' box, or its rank among the rows where the box has too many
+    cells to number in int64."""
+    cells = cells - cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+        return np.unique(cells, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+
 def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     """Number of distinct cubes of edge ``size`` that hold at least one point."""
-    cells = np.floor(points / size).astype(np.int64)
-    return int(len(np.unique(cells, axis=0)))
+    return int(len(np.unique(_cell_keys(np.floor(points / size).astype(np.int64)))))
 
 
 def estimate_band_tets(points: ArrayLike, params: BandParams, area: float | None = None) -> float:
@@ -485,8 +529,7 @@ class _NearestSamples:
 
         self.q = q
         self.delta = float(delta)
-        cells = np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)
-        _, first = np.unique(cells, axis=0, return_index=True)
+        _, first = np.unique(_cell_keys(np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)), return_index=True)
         self.representatives = first
         self.exact = cKDTree(q, balanced_tree=False, compact_nodes=False)
         self.coarse = cKDTree(q[first], balanced_tree=False, compact_nodes=False)
@@ -623,13 +666,13 @@ def unit_band_tets(
             extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
             estimate += closure_tets(max(extra, 0.0), h)
             budget.check(samples, estimate, voxels, what="the band and its closure")
+        nearest = _NearestSamples(q, h)  # while the child still meshes
         report("band: tetrahedralizing the box (pytetwild)", 0.1)
         v, t = coarse_box_tets(lo, hi, coarse, first=first)
     finally:
         first.cancel()
     t_tetwild = time.perf_counter() - t0
 
-    nearest = _NearestSamples(q, h)
     t_refine = time.perf_counter()
     for level in range(levels + 1):
         c, rho = _tet_spheres(v, t)

@@ -305,11 +305,11 @@ class TetraQuad:
         tree = self._cache["kdtree"]
         result = np.full(len(p), -1, dtype=np.int64)
         todo = np.arange(len(p))
-        for k in (8, 32, 128):
+        for k in (1, 8, 32, 128):  # most points lie in the tet of the nearest centroid
             if len(todo) == 0:
                 break
             k = min(k, self.n_tets)
-            _, cand = tree.query(p[todo], k=k)
+            _, cand = tree.query(p[todo], k=k, workers=-1)
             cand = cand.reshape(len(todo), k)
             found = np.full(len(todo), -1, dtype=np.int64)
             for j in range(k):

@@ -84,22 +84,12 @@ def test_gradient_hull_holds_the_gradient(rng):
 
 def test_chunked_culling_on_threads_matches_one_chunk(rng):
     """The culling computations over many small chunks (run on threads) give the same
-    bits as one chunk on the calling thread; a failing chunk raises."""
+    bits as one chunk on the calling thread."""
     v, t = tet_grid((-1, -1, -1), (1, 1, 1), 3, jitter=0.2, seed=2)
     Q = rng.normal(size=(len(v), 4, 4))
     Q = Q + np.swapaxes(Q, 1, 2)
     for fn in (bz.may_contain_surface, bz.packed_bernstein, bz.gradient_hull):
         np.testing.assert_array_equal(fn(v, t, Q, chunk=7), fn(v, t, Q, chunk=10**9))
-    seen = []
-    bz._over_chunks(45, 10, seen.append)
-    assert sorted((p.start, p.stop) for p in seen) == [(0, 10), (10, 20), (20, 30), (30, 40), (40, 45)]
-
-    def job(part):
-        if part.start == 20:
-            raise ValueError("chunk 20")
-
-    with pytest.raises(ValueError, match="chunk 20"):
-        bz._over_chunks(45, 10, job)
 
 
 def test_bernstein_range_bounds_the_field(rng):

@@ -269,3 +269,11 @@ def test_bad_point_clouds_and_parameters():
         assert message in _one_line(exc)
     with pytest.raises(BuildError, match="unknown build parameters: colour"):
         B.BuildParams.from_dict({"colour": 1})
+
+
+def test_edge_face_counts_tell_closed_from_open():
+    from tetraquads.core.build import edge_face_counts
+
+    tet = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    assert sorted(edge_face_counts(tet, 4)) == [2] * 6
+    assert sorted(edge_face_counts(tet[:3], 4)) == [1, 1, 1, 2, 2, 2]

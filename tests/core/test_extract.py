@@ -346,3 +346,13 @@ def test_sliver_flips_leave_a_good_mesh_alone():
     tq = constant_tetraquad(plane, n=4, jitter=0.2, seed=9)
     v, f, face_tet, _ = marching_zero_set(tq, 2)
     np.testing.assert_array_equal(flip_slivers(tq, v, f, face_tet), f)
+
+
+def test_the_connectivity_alone_is_the_full_marching_without_its_vertices():
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=5, jitter=0.2, seed=4)
+    v, f, face_tet, sel = marching_zero_set(tq, 2)
+    none, f2, face_tet2, sel2 = marching_zero_set(tq, 2, positions=False)
+    assert none is None and len(v) == f2.max() + 1
+    np.testing.assert_array_equal(f2, f)
+    np.testing.assert_array_equal(face_tet2, face_tet)
+    np.testing.assert_array_equal(sel2, sel)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import fit_reference
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -103,8 +106,6 @@ def test_moment_kernels_reproduce_the_direct_normal_matrix(rng):
 @pytest.mark.parametrize("extra", [{}, {"gradient_fraction": 0.34, "smoothness_weight": 0.05}])
 def test_normal_equations_equal_those_of_the_stacked_rows(extra):
     """N and r assembled per vertex pair equal AᵀA and Aᵀb of the explicit rows."""
-    import dataclasses
-
     p, nrm = sphere_samples(3000, radius=0.5, seed=3)
     v, t = band(p, n=8)
     params = dataclasses.replace(F.FitParams(), distance_weight=0.3, **extra)
@@ -121,6 +122,36 @@ def test_normal_equations_equal_those_of_the_stacked_rows(extra):
     assert len(on) == len(v)
     blocks = np.stack([AtA[10 * i : 10 * i + 10, 10 * i : 10 * i + 10] for i in range(len(v))])
     np.testing.assert_allclose(N.data[on], blocks, rtol=0, atol=1e-12 * scale)
+
+
+def test_single_precision_normal_equations_round_the_double_ones():
+    """Held in float32 (the default tolerance's precision), the assembled blocks are the
+    float64 ones rounded: within a few float32 ulps of the largest entry, the same
+    pattern, the same right-hand side; the ridge reaches the preconditioner's float64
+    diagonal in full."""
+    p, nrm = sphere_samples(3000, radius=0.5, seed=3)
+    v, t = band(p, n=8)
+    params = F.FitParams()
+    assert F.matrix_dtype(params) == np.float32
+    assert F.matrix_dtype(dataclasses.replace(params, tolerance=1e-8)) == np.float64
+    h = F.vertex_scales(v, F.tet_edges(t), len(v))
+    s = F._locate(v, t, p, nrm)
+    _, dist, near = F._plane_prior(v, h, p, nrm, params.distance_neighbours)
+    N64, r64 = F._normal_equations(v, t, h, s, dist, near, params)
+    N32, r32 = F._normal_equations(v, t, h, s, dist, near, params, dtype=np.float32)
+    assert N32.dtype == np.float32 and N64.dtype == np.float64
+    np.testing.assert_array_equal(N32.indices, N64.indices)
+    np.testing.assert_array_equal(N32.indptr, N64.indptr)
+    np.testing.assert_array_equal(r32, r64)
+    scale = np.abs(N64.data).max()
+    assert np.abs(N32.data - N64.data).max() <= 8 * np.finfo(np.float32).eps * scale
+    ridge = 1e-9 * scale  # below float32's resolution of the diagonal
+    on = F._diagonal_positions(N32)
+    before = N32.data[on].astype(np.float64)
+    _, diagonal = F._ridge_operator(N32, ridge)
+    np.testing.assert_allclose(diagonal - before, np.broadcast_to(ridge * np.eye(10), before.shape), rtol=0, atol=1e-12 * scale)
+    exact = N64.data[F._diagonal_positions(N64)] + ridge * np.eye(10)
+    assert np.abs(diagonal - exact).max() <= 8 * np.finfo(np.float32).eps * scale
 
 
 # ---------------------------------------------------------------------------------------
@@ -435,3 +466,20 @@ def test_bad_samples_are_refused():
         F.fit(v, t, Samples.of(bad, n))
     with pytest.raises(BuildError, match="no surface sample lies inside the band"):
         F.fit(v, t, Samples.of(p + 10.0, n))
+
+
+@pytest.mark.parametrize("threads", ["1", "3"])
+def test_the_threaded_product_is_the_matrix_product(monkeypatch, threads):
+    """N @ x over consecutive block rows on threads equals scipy's product, bit for bit
+    (each row's sum is the same sum), for a block count that does not split evenly."""
+    import scipy.sparse as sp
+
+    from tetraquads.core.threads import worker_count
+
+    monkeypatch.setenv("OMP_NUM_THREADS", threads)
+    rng = np.random.default_rng(4)
+    N = sp.random(10 * 37, 10 * 37, density=0.05, random_state=5, format="csr").tobsr(blocksize=(10, 10))
+    x = rng.normal(size=N.shape[1])
+    with F._RowParts(N) as product:
+        assert len(product.parts) == min(worker_count(), 37)
+        np.testing.assert_array_equal(product(x), N @ x)

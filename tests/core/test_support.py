@@ -52,3 +52,24 @@ def test_the_piece_without_samples_is_unsupported():
     assert len(np.unique(groups)) == 1
     mask, _ = unsupported_tets(tq, tq.locate(joined), groups)
     assert mask.any() and (centroids[mask, 0] > 0).all()
+
+
+def test_the_groups_are_computed_only_for_a_zero_set_in_pieces():
+    """Given as a function, the sample groups are asked for only where the zero set has
+    several components, and then give the same tets as the labels themselves."""
+    tq = _two_spheres()
+    a = _on_sphere((-0.5, 0, 0), 2000, 1)
+    calls = []
+
+    def groups():
+        calls.append(1)
+        return sample_groups(a)
+
+    mask, comps = unsupported_tets(tq, tq.locate(a), groups)
+    assert comps == 2 and calls == [1]
+    np.testing.assert_array_equal(mask, unsupported_tets(tq, tq.locate(a), sample_groups(a))[0])
+    # one sphere everywhere: a single component, the groups never asked for
+    calls.clear()
+    single = TetraQuad(tq.vertices, tq.tets, np.broadcast_to(Qm.sphere((-0.5, 0, 0), 0.25), tq.quadrics.shape).copy())
+    mask, comps = unsupported_tets(single, single.locate(a), groups)
+    assert comps == 1 and calls == [] and not mask.any()

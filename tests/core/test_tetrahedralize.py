@@ -141,6 +141,25 @@ def test_red_refine_is_conforming_with_eight_children(grid):
     assert len(v2) == len(v) + len(T.unique_edges(t))
 
 
+def test_red_refine_orients_every_child_of_any_parent():
+    """Children come out positively oriented whatever the parents' orientation and
+    whichever diagonal cuts their octahedron (the orientation is derived, not measured)."""
+    v, t = tet_grid((-1, -1, -1), (1, 1, 1), 4, jitter=0.3, seed=7)
+    flip = np.random.default_rng(1).random(len(t)) < 0.4
+    t = t.copy()
+    t[flip, 2], t[flip, 3] = t[flip, 3].copy(), t[flip, 2].copy()
+    v2, t2, parent = T.red_refine(v, t)
+    vol = tet_volumes(v2, t2)
+    assert (vol > 0).all()
+    np.testing.assert_allclose(np.bincount(parent, weights=vol), np.abs(tet_volumes(v, t)), rtol=1e-12)
+    # each of the three ways of cutting the octahedron (its shortest diagonal) occurred
+    c = v[t]
+    mid = lambda i, j: 0.5 * (c[:, i] + c[:, j])  # noqa: E731
+    diagonals = [np.linalg.norm(mid(0, 1) - mid(2, 3), axis=1), np.linalg.norm(mid(0, 2) - mid(1, 3), axis=1),
+                 np.linalg.norm(mid(0, 3) - mid(1, 2), axis=1)]
+    assert len(np.unique(np.argmin(np.stack(diagonals, 1), axis=1))) == 3
+
+
 # ---------------------------------------------------------------------------------------
 # band_tets
 
@@ -267,6 +286,13 @@ def test_coarse_box_mesh_has_the_requested_mean_edge_and_covers_the_box():
     assert T.mean_edge_length(v, t[inner]) == pytest.approx(0.15, rel=0.03)
     assert (v.min(axis=0) <= lo).all() and (v.max(axis=0) >= hi).all()
     assert (tet_volumes(v, t) > 0).all()
+    # the boundary follows the box's faces to fTetWild's envelope, and nothing else is
+    # boundary: a crack or a hanging node would leave faces used once inside the box
+    faces, counts = mesh_checks.boundary_faces(t)
+    assert counts.max() <= 2, "a face is shared by more than two tets"
+    corners = v[faces[counts == 1]].reshape(-1, 3)
+    to_faces = np.minimum(corners - v.min(axis=0), v.max(axis=0) - corners).min(axis=1)
+    assert to_faces.max() <= 2.5 * T.ENVELOPE * np.linalg.norm(np.ptp(v, axis=0))
     box_area = 2 * sum(np.prod(np.delete(np.ptp(v, axis=0), k)) for k in range(3))
     _assert_conforming(v, t, boundary_area=box_area, rel=1e-3)
 
@@ -293,3 +319,21 @@ def test_band_refuses_bad_input_in_one_line(kwargs, words):
         samples = Samples.of(kwargs.pop("points"), kwargs.pop("normals", None))
         T.band_tets(samples, T.BandParams(band=1.5, **kwargs))
     assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_cell_keys_number_cells_in_their_lexicographic_order():
+    """One int64 per cell, ordered as the rows sort, equal exactly where the rows are,
+    also where the cells' box is too large to number (ranks then)."""
+    from tetraquads.core.tetrahedralize import _cell_keys, occupied_voxels
+
+    cells = np.random.default_rng(5).integers(-40, 40, size=(5000, 3))
+    keys = _cell_keys(cells)
+    order = np.lexsort(cells.T[::-1])
+    assert (np.diff(keys[order]) >= 0).all()
+    rows = np.unique(cells, axis=0)
+    _, kfirst = np.unique(keys, return_index=True)
+    np.testing.assert_array_equal(cells[kfirst], rows)
+    huge = np.array([[0, 0, 0], [2**21, 2**21, 2**21], [2**21, 0, 5], [0, 0, 0]])
+    np.testing.assert_array_equal(_cell_keys(huge), [0, 2, 1, 0])
+    points = np.random.default_rng(6).uniform(-1, 1, size=(3000, 3))
+    assert occupied_voxels(points, 0.25) == len(np.unique(np.floor(points / 0.25), axis=0))
