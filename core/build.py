@@ -41,6 +41,10 @@ __all__ = ["MIN_SAMPLES", "BuildParams", "BuildResult", "BuildSummary", "build_f
 
 #: Area of the zero set ÷ the input's area outside which the result gets a warning.
 AREA_RATIO_WARNING = 2.0
+#: Share of the samples whose fitted gradient points against their normal above which
+#: the result gets a warning (consistent normals give at most a few per mille: those
+#: next to sharp tips of a noisy scan).
+OPPOSED_NORMALS_WARNING = 0.02
 #: Distance of the input's box centre from the origin, in diagonals, up to which a build
 #: returns origin 0: a quadric's terms there are at most ~FOLD_DISTANCE² times its values
 #: near the surface, so float64 rounding stays near 1e-16 · 1e6 of the diagonal.
@@ -202,6 +206,10 @@ def _build(samples: Samples, params: BuildParams, progress: Progress | None, war
     unit_quadrics = np.asarray(fitted.quadrics, dtype=np.float64)
     unit = TetraQuad(fitted.vertices, fitted.tets, 0.5 * (unit_quadrics + np.swapaxes(unit_quadrics, 1, 2)), metadata)
     warnings.extend(check_zero_set(unit, surface, 1.0, diagonal=1.0 / norm.scale))
+    opposed = float(residual.get("opposed_normals", 0.0))
+    if opposed > OPPOSED_NORMALS_WARNING:
+        warnings.append(f"the fitted surface faces against the given normals at {100 * opposed:.0f} % of the samples: "
+                        "the normals may be inconsistently oriented (check the result)")
     # the band and its refinement are positively oriented, and a similarity keeps them so
     local = norm.local_quadrics(unit.quadrics)
     tq = TetraQuad(norm.local(unit.vertices), unit.tets, 0.5 * (local + np.swapaxes(local, 1, 2)), metadata, norm.c)

@@ -237,14 +237,32 @@ def _locate(vertices: NDArray, tets: NDArray, points: NDArray, normals: NDArray)
     return _Samples(points[ok], normals[ok], ids, lam, dlam, int((~ok).sum()))
 
 
+#: Tangent planes of this many nearest samples are checked for agreement on the side of
+#: a vertex away from the data (:func:`_plane_prior`).
+SIDE_NEIGHBOURS = 16
+#: A vertex lies beside its nearest tangent planes, not in front of or behind them, when
+#: its plane distance is below this share of its distance to the nearest sample.
+BESIDE = 0.8
+
+
 def _plane_prior(
-    vertices: NDArray, h: NDArray, points: NDArray, normals: NDArray, k: int
+    vertices: NDArray, h: NDArray, points: NDArray, normals: NDArray, k: int, reach: float = 0.75,
 ) -> tuple[NDArray, NDArray, NDArray]:
     """Tangent-plane prior per vertex: (c⁰ (N,10), signed distance d (N,), distance to data (N,)).
 
-    d_i = Σ_k w_k n_k·(v_i − p_k) over the k nearest samples (w ∝ 1/(r_k² + h_i²)); c⁰ is
-    the plane C = n̄·(p − v_i) + d_i in the local frame (linear coefficients n̄/2, j = d_i/h_i).
+    d_i = Σ_k w_k n_k·(v_i − p_k) over the k nearest samples (w ∝ 1/(r_k² + h_i²)), at
+    least as large as the distance to the nearest sample less the samples' spacing (the
+    planes underestimate it beyond a convex edge, where the vertex lies beside them); c⁰
+    is the plane C = n̄·(p − v_i) + d_i in the local frame (linear coefficients n̄/2,
+    j = d_i/h_i).  For a vertex more than ``reach`` edge lengths h_i from the data whose
+    sign is in doubt — its SIDE_NEIGHBOURS nearest planes disagree on its side, or it
+    lies BESIDE them, as beyond a sharp tip, where normals estimated from a scan can be
+    the other face's — the sign is that of the samples' winding number
+    (:func:`core.sampling.winding_numbers`: −1 inside where it is above 3/4, +1 outside
+    where it is below 1/4; in between, by a hole of an open surface, the planes' sign).
     """
+    from .sampling import winding_numbers
+
     tree = cKDTree(points)
     k = max(1, min(int(k), len(points)))
     r, idx = tree.query(vertices, k=k, workers=-1)
@@ -253,7 +271,19 @@ def _plane_prior(
     w = 1.0 / (r * r + (h[:, None] ** 2))
     w /= w.sum(axis=1, keepdims=True)
     nk = normals[idx]
-    dist = np.einsum("nk,nkd,nkd->n", w, nk, vertices[:, None, :] - points[idx])
+    plane = np.einsum("nk,nkd,nkd->n", w, nk, vertices[:, None, :] - points[idx])
+    sign = np.where(plane < 0, -1.0, 1.0)
+    away = np.flatnonzero(r[:, 0] > reach * h)
+    if len(away) and len(points) > SIDE_NEIGHBOURS:
+        side = tree.query(vertices[away], k=SIDE_NEIGHBOURS, workers=-1)[1]
+        heights = np.einsum("nkd,nkd->nk", normals[side], vertices[away][:, None, :] - points[side])
+        mixed = (heights > 0).any(axis=1) & (heights < 0).any(axis=1)
+        doubt = away[mixed | (np.abs(plane[away]) < BESIDE * r[away, 0])]
+        wn = winding_numbers(points, normals, vertices[doubt])
+        sign[doubt] = np.where(wn > 0.75, -1.0, np.where(wn < 0.25, 1.0, sign[doubt]))
+    probe = points[:: max(1, len(points) // 20_000)]
+    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1])) if len(points) > 1 else 0.0
+    dist = sign * np.maximum(np.abs(plane), r[:, 0] - spacing)
     nbar = np.einsum("nk,nkd->nd", w, nk)
     nbar /= np.maximum(np.linalg.norm(nbar, axis=1, keepdims=True), 1e-12)
     c0 = np.zeros((len(vertices), 10))
@@ -353,7 +383,7 @@ def fit_local(
     v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
     h = vertex_scales(v, tet_edges(t), len(v))
     s = _locate(v, t, p, nrm)
-    c0, _, _ = _plane_prior(v, h, p, nrm, params.distance_neighbours)
+    c0, _, _ = _plane_prior(v, h, p, nrm, params.distance_neighbours, 0.5 * params.far_distance)
     return to_quadrics(_local_coefficients(v, t, h, s, c0, params), v, h)
 
 
@@ -712,7 +742,7 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
     s = _locate(v, t, p, nrm)
     if len(s.points) == 0:
         raise BuildError("no surface sample lies inside the band of tetrahedra")
-    c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours)
+    c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours, 0.5 * params.far_distance)
     rows = _sample_rows(v, t, h, s)
     t1 = clock()
     info: dict[str, float] = {"seconds_locate": t1 - t0}
@@ -808,17 +838,19 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
 
 def _residual_stats(val, nerr, gn, diag: float, outside: int) -> dict[str, float]:
     """Residual statistics of values ``val`` (÷ ``diag``, the mesh's bounding-box diagonal),
-    normal errors ``nerr`` and gradient norms ``gn``."""
+    normal errors ``nerr`` and gradient norms ``gn``; ``opposed_normals`` is the share of
+    samples whose fitted gradient points against their normal."""
     if len(val) == 0:
         nan = float("nan")
         return {"rms_value": nan, "max_value": nan, "rms_value_rel": nan, "rms_normal_error": nan,
-                "mean_gradient_norm": nan, "outside_samples": int(outside)}
+                "opposed_normals": nan, "mean_gradient_norm": nan, "outside_samples": int(outside)}
     rms = float(np.sqrt(np.mean(val**2)))
     return {
         "rms_value": rms,
         "max_value": float(np.abs(val).max()),
         "rms_value_rel": rms / diag,
         "rms_normal_error": float(np.sqrt(np.mean(nerr**2))),
+        "opposed_normals": float(np.mean(nerr > np.sqrt(2.0))),  # |∇C/|∇C| − n| > √2: ∇C · n < 0
         "mean_gradient_norm": float(gn.mean()),
         "outside_samples": int(outside),
     }

@@ -7,6 +7,8 @@
   off creases), oriented consistently by propagation along a minimum spanning tree of
   the kNN graph of the points flattened onto their sheets (Hoppe et al. 1992) and
   flipped outward per connected component.
+* :func:`winding_numbers` — the generalised winding number of an oriented point cloud
+  (Barill et al. 2018), which tells inside from outside away from the samples.
 * :class:`Normalization` — the similarity p' = s (p − c) that maps the input into a box
   of unit diagonal, so every tolerance of the pipeline is relative to the diagonal, and
   its inverse for vertices and quadrics, so results come back in the input's units.
@@ -576,6 +578,39 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
     vote = np.bincount(labels, weights=np.einsum("ij,ij->i", normals, p - centre[labels]), minlength=ncomp)
     normals[vote[labels] < 0] *= -1.0
     return normals
+
+
+#: Samples of a cloud its winding number sums over: a random subset, whose sum has
+#: converged at the distances it is asked about (beyond about a tet edge of the band).
+WINDING_SAMPLES = 6000
+
+
+def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
+                    samples: int = WINDING_SAMPLES, seed: int = 0) -> NDArray[np.float64]:
+    """Generalised winding number of an oriented point cloud at the ``query`` points
+    (Barill et al. 2018, "Fast winding numbers for soups and clouds"):
+    w(q) = Σ_i a_i n_i · (p_i − q) / (4π |p_i − q|³), the solid angle the cloud's
+    surface elements a_i n_i subtend at q, over a random subset of at most ``samples``
+    points with a_i = the cloud's area (:func:`sample_areas`) ÷ the subset's size.
+    About 1 inside a closed surface with outward normals and 0 outside — decided by
+    the whole cloud, so a few wrong normals near q do not flip it — and in between
+    near the holes of an open one.  Meant for points a few sample spacings or more
+    from the cloud (next to a sample its term dominates)."""
+    p = _as_points(points)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(q))
+    if len(q) == 0 or len(p) < 3:
+        return out
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(p), size=min(int(samples), len(p)), replace=False)
+    sub, sub_n = p[pick], n[pick]
+    area = sample_areas(p) * len(p) / len(sub)
+    for lo in range(0, len(q), 256):  # (256, samples, 3) temporaries
+        d = sub[None] - q[lo : lo + 256, None]
+        r3 = np.maximum(np.einsum("qsd,qsd->qs", d, d), 1e-300) ** 1.5
+        out[lo : lo + 256] = np.einsum("qsd,sd,qs->q", d, sub_n, 1.0 / r3)
+    return out * (area / (4.0 * np.pi))
 
 
 # ---------------------------------------------------------------------------------------

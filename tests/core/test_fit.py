@@ -348,27 +348,41 @@ def star_prism():
 
 def test_unsupported_pieces_of_the_zero_set_are_repaired():
     """Beyond the star's sharp tips the quadrics of the two faces extrapolate into empty
-    space and the least-squares field changes sign there (pieces of zero set no sample
-    lies on); the repair regularises the field around them until one surface is left,
-    and the surface still runs through the samples."""
+    space; with the prior's signs there (the winding number's where the tangent planes
+    are in doubt) the fit leaves no piece of zero set beyond them.  A piece that no
+    sample lies on — a bubble put into the solved field at the vertex farthest outside
+    the samples — is regularised away by the repair, and the surface still runs
+    through the samples."""
     from tetraquads.core.extract import extract_zero_set
-    from tetraquads.core.sampling import sample_surface
-    from tetraquads.core.support import zero_set_components
+    from tetraquads.core.sampling import sample_surface, winding_numbers
+    from tetraquads.core.support import sample_groups, unsupported_tets, zero_set_components
+
+    def pieces(tq):
+        verts, faces = extract_zero_set(tq)
+        label = zero_set_components(faces, len(verts))
+        return len(np.unique(label[np.unique(faces)])), verts
 
     v, f = star_prism()
     p, n = sample_surface(v, f, 20_000, seed=1)
     bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
-    pieces = {}
-    for rounds in (0, 3):
-        res = F.fit(bv, bt, Samples(p, n), F.FitParams(repair_rounds=rounds))
-        verts, faces = extract_zero_set(TetraQuad(res.vertices, res.tets, res.quadrics))
-        label = zero_set_components(faces, len(verts))
-        pieces[rounds] = len(np.unique(label[np.unique(faces)]))
-        d, _ = cKDTree(p).query(verts)
-        if rounds:
-            assert res.residual["repair_rounds"] >= 1 and res.residual["zero_set_components"] == 1
-            assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
-    assert pieces[0] > 3 and pieces[3] == 1, pieces
+    res = F.fit(bv, bt, Samples(p, n), F.FitParams(repair_rounds=0))
+    assert pieces(TetraQuad(res.vertices, res.tets, res.quadrics))[0] == 1
+    params = F.FitParams()
+    _, info, _, system = F._fit_once(bv, bt, p, n, params, params.method)
+    d, _ = cKDTree(p).query(bv)
+    outside = winding_numbers(p, n, bv) < 0.25
+    bubble = int(np.argmax(np.where(outside, d, 0.0)))
+    system.c = system.c.copy()
+    system.c.reshape(len(bv), 10)[bubble, 9] = -3.0  # C(v) = h c₉ at the vertex: −3 edges
+    groups = sample_groups(system.samples.points)
+    h = system.h
+    before = TetraQuad(bv, bt, F.to_quadrics(system.c.reshape(len(bv), 10), bv, h))
+    assert unsupported_tets(before, system.samples.tet, groups)[1] == 2
+    Q, _ = F._repair(bv, bt, system, params, info)
+    count, verts = pieces(TetraQuad(bv, bt, Q))
+    assert count == 1 and info["repair_rounds"] >= 1 and info["zero_set_components"] == 1
+    d, _ = cKDTree(p).query(verts)
+    assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
 
 
 def test_the_solver_stops_at_its_tolerance_with_the_converged_surface():
@@ -483,3 +497,35 @@ def test_the_threaded_product_is_the_matrix_product(monkeypatch, threads):
     with F._RowParts(N) as product:
         assert len(product.parts) == min(worker_count(), 37)
         np.testing.assert_array_equal(product(x), N @ x)
+
+
+def test_plane_prior_sign_beyond_a_sharp_tip_follows_the_winding_number():
+    """Beyond the 30° tip of a wedge whose samples within 0.02 of the tip edge carry the
+    other face's normal (as normals estimated from a noisy scan can), the tangent planes
+    put vertices on the tip's sides inside; the prior puts them outside, at least their
+    distance to the nearest sample less the spacing; a vertex deep inside stays inside."""
+    import trimesh
+
+    from tetraquads.core.sampling import sample_surface
+
+    half = np.tan(np.radians(15.0))
+    corners = np.array([[1.0, 0.0], [0.0, half], [0.0, -half]])
+    wedge = trimesh.convex.convex_hull(np.r_[np.c_[corners, np.full(3, -0.3)], np.c_[corners, np.full(3, 0.3)]])
+    p, nrm = sample_surface(np.asarray(wedge.vertices), np.asarray(wedge.faces), 30000, seed=2)
+    near_tip = (np.hypot(p[:, 0] - 1.0, p[:, 1]) < 0.02) & (np.abs(nrm[:, 2]) < 0.5)
+    nrm = nrm.copy()
+    nrm[near_tip, 1] *= -1.0  # the other side face's normal
+    zs = np.linspace(-0.2, 0.2, 9)
+    query = np.concatenate([np.c_[np.full(9, 1.0 + a), np.full(9, b), zs] for a in (0.02, 0.03, 0.04)
+                            for b in (-0.03, -0.02, 0.02, 0.03)] + [[[0.3, 0.0, 0.0]]])
+    h = np.full(len(query), 0.01)
+    k = F.FitParams().distance_neighbours
+    r, idx = cKDTree(p).query(query, k=k)
+    w = 1.0 / (r * r + h[:, None] ** 2)
+    planes = np.einsum("nk,nkd,nkd->n", w / w.sum(axis=1, keepdims=True), nrm[idx], query[:, None] - p[idx])
+    assert (planes[:-1] < 0).sum() >= 10  # the planes alone would put these inside
+    _, dist, near = F._plane_prior(query, h, p, nrm, k)
+    np.testing.assert_allclose(near, r[:, 0])
+    spacing = np.median(cKDTree(p).query(p, k=2)[0][:, 1])
+    assert (dist[:-1] > 0).all() and (dist[:-1] >= r[:-1, 0] - 1.5 * spacing).all()
+    assert dist[-1] < -0.05

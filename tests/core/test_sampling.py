@@ -15,6 +15,7 @@ from tetraquads.core.sampling import (
     normal_neighbours,
     outliers,
     sample_surface,
+    winding_numbers,
 )
 
 
@@ -312,3 +313,28 @@ def test_area_per_sample_of_a_sphere():
     p, n = sample_surface(m.vertices, m.faces, 20_000, seed=1)
     a = sample_areas(p)
     assert a == pytest.approx(m.area / len(p), rel=0.1)
+
+
+def test_winding_numbers_tell_inside_from_outside():
+    """About 1 inside a closed surface with outward normals and 0 outside (−1 with the
+    normals flipped), also beyond an edge whose strip of normals is the other face's;
+    in between by the hole of an open one."""
+    v, f = _box((1.0, 1.4, 0.8))
+    p, n = sample_surface(v, f, 20000, seed=1)
+    rng = np.random.default_rng(3)
+    inside = rng.uniform(-0.35, 0.35, size=(300, 3)) * np.array([1.0, 1.4, 0.8])
+    d = rng.normal(size=(300, 3))
+    outside = 1.5 * d / np.abs(d / np.array([0.5, 0.7, 0.4])).max(axis=1, keepdims=True)  # scaled-up box
+    w_in, w_out = winding_numbers(p, n, inside), winding_numbers(p, n, outside)
+    assert np.abs(w_in - 1.0).max() < 0.15 and np.abs(w_out).max() < 0.15
+    np.testing.assert_allclose(winding_numbers(p, -n, inside), -w_in, rtol=1e-12)
+    # the normals within 0.03 of the edge x = 0.5, y = 0.7 swapped for the other face's
+    strip = (p[:, 0] > 0.47) & (p[:, 1] > 0.67)
+    swapped = n.copy()
+    swapped[strip] = np.where(np.abs(n[strip, :1]) > 0.5, [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+    beyond = np.c_[np.full(20, 0.55), np.full(20, 0.75), np.linspace(-0.3, 0.3, 20)]
+    assert (winding_numbers(p, swapped, beyond) < 0.25).all()
+    top = p[:, 2] > 0.39  # an open box: its top removed
+    hole = winding_numbers(p[~top], n[~top], [[0.0, 0.0, 0.4], [0.0, 0.0, 0.0]])
+    assert 0.3 < hole[0] < 0.7 and hole[1] > hole[0]
+    assert len(winding_numbers(p, n, np.zeros((0, 3)))) == 0

@@ -196,10 +196,26 @@ def test_flipped_normals_give_a_warning_good_ones_none():
     p, face = trimesh.sample.sample_surface(sphere, 3000, seed=1)
     n = sphere.face_normals[face]
     params = BuildParams.from_dict(dict(resolution=0.1))
-    assert not [w for w in B.build_from_points(p, n, params).warnings if "area" in w or "open" in w]
-    flips = np.random.default_rng(0).choice([-1.0, 1.0], size=(len(p), 1))
-    warnings = B.build_from_points(p, n * flips, params).warnings
-    assert any("area is" in w and "times the input's" in w for w in warnings), warnings
+    good = B.build_from_points(p, n, params)
+    assert not [w for w in good.warnings if "area" in w or "open" in w or "against" in w]
+    assert good.tetraquad.metadata["residual"]["opposed_normals"] <= 0.002
+    for share in (0.5, 0.05):
+        flips = np.where(np.random.default_rng(0).random((len(p), 1)) < share, -1.0, 1.0)
+        warnings = B.build_from_points(p, n * flips, params).warnings
+        assert any("faces against the given normals" in w and "inconsistently oriented" in w for w in warnings), warnings
+
+
+def test_a_zero_set_of_the_wrong_area_gives_a_warning():
+    """The zero set's area against the input's: within AREA_RATIO_WARNING none, beyond it
+    one line naming the ratio."""
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    p, face = trimesh.sample.sample_surface(sphere, 3000, seed=1)
+    tq = B.build_from_points(p, sphere.face_normals[face], BuildParams.from_dict(dict(resolution=0.1))).tetraquad
+    area = float(sphere.area)
+    assert B.check_zero_set(tq, B.Surface(area, None), 1.0) == []
+    for factor in (3.0, 1 / 3.0):
+        (line,) = B.check_zero_set(tq, B.Surface(area * factor, None), 1.0)
+        assert f"area is {1 / factor:.2g} times the input's" in line
 
 
 def test_an_open_result_of_a_closed_mesh_is_flagged(monkeypatch):
