@@ -259,7 +259,8 @@ def _plane_prior(
     lies BESIDE them, as beyond a sharp tip, where normals estimated from a scan can be
     the other face's — the sign is that of the samples' winding number
     (:func:`core.sampling.winding_numbers`: −1 inside where it is above 3/4, +1 outside
-    where it is below 1/4; in between, by a hole of an open surface, the planes' sign).
+    where it is below 1/4; in between, by a hole of an open surface, the planes' sign
+    and distance: the surface may go on across the hole, nearer than any sample).
     """
     from .sampling import winding_numbers
 
@@ -273,6 +274,9 @@ def _plane_prior(
     nk = normals[idx]
     plane = np.einsum("nk,nkd,nkd->n", w, nk, vertices[:, None, :] - points[idx])
     sign = np.where(plane < 0, -1.0, 1.0)
+    probe = points[:: max(1, len(points) // 20_000)]
+    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1])) if len(points) > 1 else 0.0
+    floor = r[:, 0] - spacing
     away = np.flatnonzero(r[:, 0] > reach * h)
     if len(away) and len(points) > SIDE_NEIGHBOURS:
         side = tree.query(vertices[away], k=SIDE_NEIGHBOURS, workers=-1)[1]
@@ -281,9 +285,8 @@ def _plane_prior(
         doubt = away[mixed | (np.abs(plane[away]) < BESIDE * r[away, 0])]
         wn = winding_numbers(points, normals, vertices[doubt])
         sign[doubt] = np.where(wn > 0.75, -1.0, np.where(wn < 0.25, 1.0, sign[doubt]))
-    probe = points[:: max(1, len(points) // 20_000)]
-    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1])) if len(points) > 1 else 0.0
-    dist = sign * np.maximum(np.abs(plane), r[:, 0] - spacing)
+        floor[doubt[(wn >= 0.25) & (wn <= 0.75)]] = 0.0  # by a hole: the surface may go on closer
+    dist = sign * np.maximum(np.abs(plane), floor)
     nbar = np.einsum("nk,nkd->nd", w, nk)
     nbar /= np.maximum(np.linalg.norm(nbar, axis=1, keepdims=True), 1e-12)
     c0 = np.zeros((len(vertices), 10))

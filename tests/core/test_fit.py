@@ -529,3 +529,37 @@ def test_plane_prior_sign_beyond_a_sharp_tip_follows_the_winding_number():
     spacing = np.median(cKDTree(p).query(p, k=2)[0][:, 1])
     assert (dist[:-1] > 0).all() and (dist[:-1] >= r[:-1, 0] - 1.5 * spacing).all()
     assert dist[-1] < -0.05
+
+
+def test_plane_prior_by_a_hole_keeps_the_planes_distance():
+    """Over the rim of an open box's hole, where the winding number is between ¼ and ¾,
+    the prior keeps the tangent planes' sign and distance (the surface may go on across
+    the hole, nearer than any sample); beside the closed part's sharp edge it is the
+    nearest sample's distance less the spacing."""
+    import trimesh
+
+    from tetraquads.core.sampling import sample_surface, winding_numbers
+
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    p, nrm = sample_surface(np.asarray(box.vertices), np.asarray(box.faces), 30000, seed=4)
+    keep = p[:, 2] < 0.49  # the top face removed
+    p, nrm = p[keep], nrm[keep]
+    x, z = np.meshgrid(np.linspace(0.30, 0.60, 13), np.linspace(0.40, 0.70, 13))
+    query = np.r_[np.c_[x.ravel(), np.zeros(x.size), z.ravel()], [[0.56, -0.56, -0.2]]]
+    h = np.full(len(query), 0.01)
+    k = F.FitParams().distance_neighbours
+    tree = cKDTree(p)
+    r, idx = tree.query(query, k=k)
+    w = 1.0 / (r * r + h[:, None] ** 2)
+    planes = np.einsum("nk,nkd,nkd->n", w / w.sum(axis=1, keepdims=True), nrm[idx], query[:, None] - p[idx])
+    side = tree.query(query, k=F.SIDE_NEIGHBOURS)[1]
+    heights = np.einsum("nkd,nkd->nk", nrm[side], query[:, None] - p[side])
+    doubt = ((heights > 0).any(axis=1) & (heights < 0).any(axis=1)) | (np.abs(planes) < F.BESIDE * r[:, 0])
+    wn = winding_numbers(p, nrm, query)
+    by_hole = doubt & (wn >= 0.25) & (wn <= 0.75)
+    assert by_hole.sum() >= 3 and not by_hole[-1] and doubt[-1]
+    _, dist, _ = F._plane_prior(query, h, p, nrm, k)
+    np.testing.assert_allclose(dist[by_hole], planes[by_hole], rtol=1e-12)
+    spacing = np.median(tree.query(p, k=2)[0][:, 1])
+    np.testing.assert_allclose(dist[-1], r[-1, 0] - spacing, rtol=0.05)
+    assert abs(planes[-1]) < dist[-1]
