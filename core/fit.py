@@ -24,8 +24,10 @@ Rows (each with its weight from :class:`FitParams`):
   corners' quadrics (without these rows a vertex lying on the surface made a visible
   cone point, the quadrics around it disagreeing there by a tenth of an edge)
 * distance rows   C(v_i) = d_i, where d_i is the signed distance of v_i to the tangent planes
-  of its nearest samples, weighted by how far v_i is from the data (kills spurious sheets
-  in the band's empty parts)
+  of its nearest samples (at least its distance to the nearest sample, with the sign of
+  the samples' winding number where the planes' is in doubt: :func:`_plane_prior`),
+  weighted by how far v_i is from the data (kills spurious sheets in the band's empty
+  parts)
 * ridge           c_i ≈ c_i⁰, the quadric of that tangent plane (fixes the null space of
   vertices that see few samples)
 
