@@ -542,13 +542,10 @@ def flip_slivers(tq: TetraQuad, vertices: NDArray, faces: NDArray, face_tet: NDA
 def crop_distance(tq: TetraQuad, samples: ArrayLike) -> float:
     """Default crop distance: half the median tetrahedron edge, and at least three times
     the median spacing of the samples (so a sparse scan is not cut open between them)."""
-    from scipy.spatial import cKDTree
+    from .sampling import sample_spacing
 
-    s = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
     edges = np.linalg.norm(tq.vertices[tq.tets[:, TET_EDGES[:, 0]]] - tq.vertices[tq.tets[:, TET_EDGES[:, 1]]], axis=2)
-    probe = s[:: max(1, len(s) // 20_000)]
-    spacing = float(np.median(cKDTree(s).query(probe, k=2)[0][:, 1])) if len(s) > 1 else 0.0
-    return max(0.5 * float(np.median(edges)), 3.0 * spacing)
+    return max(0.5 * float(np.median(edges)), 3.0 * sample_spacing(samples))
 
 
 def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,

@@ -264,7 +264,7 @@ def _plane_prior(
     where it is below 1/4; in between, by a hole of an open surface, the planes' sign
     and distance: the surface may go on across the hole, nearer than any sample).
     """
-    from .sampling import winding_numbers
+    from .sampling import sample_spacing, winding_numbers
 
     tree = cKDTree(points)
     k = max(1, min(int(k), len(points)))
@@ -276,9 +276,7 @@ def _plane_prior(
     nk = normals[idx]
     plane = np.einsum("nk,nkd,nkd->n", w, nk, vertices[:, None, :] - points[idx])
     sign = np.where(plane < 0, -1.0, 1.0)
-    probe = points[:: max(1, len(points) // 20_000)]
-    spacing = float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1])) if len(points) > 1 else 0.0
-    floor = r[:, 0] - spacing
+    floor = r[:, 0] - sample_spacing(points, tree)
     away = np.flatnonzero(r[:, 0] > reach * h)
     if len(away) and len(points) > SIDE_NEIGHBOURS:
         side = tree.query(vertices[away], k=SIDE_NEIGHBOURS, workers=-1)[1]

@@ -617,6 +617,20 @@ def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
 # sample density
 
 
+def sample_spacing(points: ArrayLike, tree=None) -> float:
+    """Median distance from a sample to its nearest other sample, over every
+    (S // 20,000)-th one (0 for fewer than two); ``tree``: a cKDTree of the points, when
+    the caller has one."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
+    tree = cKDTree(p) if tree is None else tree
+    probe = p[:: max(1, len(p) // 20_000)]
+    return float(np.median(tree.query(probe, k=2, workers=-1)[0][:, 1]))
+
+
 def sample_areas(points: ArrayLike, k: int = 16, probes: int = 4000, seed: int = 0) -> float:
     """Surface area per sample of a (roughly) uniform sampling: the mean of π r_k² / k
     over ``probes`` random samples, r_k the distance to the k-th nearest neighbour."""
