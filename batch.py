@@ -837,11 +837,28 @@ def exit_program(status: int) -> None:
       5.2.2: exit 139 with one GPUOffScreen alive, 0 when the script returns), and a
       script that fails by raising still exits 0.  So success returns from the script
       (Blender exits 0 on its own path) and a failure ends the process through
-      :func:`_end_process`."""
+      :func:`_end_process`.
+
+    Where this ends the process itself, SIGINT and SIGTERM are ignored from here on: the
+    outcome is decided, and one arriving while Python finalises would otherwise end the
+    process by that signal instead of ``status``."""
     if "bpy" not in sys.modules:
+        _ignore_signals()
         sys.exit(status)
     if not inside_blender_binary() or status != 0:
+        _ignore_signals()
         _end_process(status)
+
+
+def _ignore_signals() -> None:
+    """SIGINT and SIGTERM ignored for the rest of the process (main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        for name in ("SIGINT", "SIGTERM"):
+            if hasattr(signal, name):
+                signal.signal(getattr(signal, name), signal.SIG_IGN)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """The build as a job for a child process (the Blender operator keeps its interface
-responsive that way; pytetwild holds Python's GIL).
+responsive that way: numpy and scipy hold Python's GIL between their calls, and a
+process can be stopped at once and returns all of its memory).
 
 :func:`write_job` stores the input and the parameters in an ``.npz``;
 ``python -m tetraquads.core.job INPUT.npz OUTPUT.npz`` (:func:`main`) runs the build,

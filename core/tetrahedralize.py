@@ -5,14 +5,11 @@ The TetraQuad surface must cross tetrahedron *interiors*, so the input surface i
 given to the mesher.  :func:`band_tets` instead
 
 1. normalises the samples to a box of unit diagonal (:class:`core.sampling.Normalization`);
-2. tetrahedralizes an enclosing box with pytetwild (fTetWild) at a *coarse* edge length
-   H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal) — fTetWild's time grows
-   quickly with the number of tets it makes, so it only ever sees 12 triangles and makes
-   a few thousand tets.  Its mean edge strays from the requested length, so the
-   mesh of a slightly larger box is scaled to a mean edge of exactly H₀.  fTetWild runs
-   in a child process whose working directory is a scratch folder (it writes a scratch
-   file there; this process's directory is never changed), while this process computes
-   the distance field of step 4;
+2. covers an enclosing box with a *coarse* body-centred cubic (BCC) lattice of tets of
+   mean edge H₀ = h·2^L (h = ``resolution``, H₀ ≈ 0.1–0.2 of the diagonal;
+   :func:`lattice_tets`): congruent tets of mean-ratio quality 0.93, turned by a fixed
+   generic rotation so that no lattice plane lines up with an input's axis-aligned
+   faces.  It takes milliseconds and is deterministic;
 3. refines it L times by regular 1→8 ("red") subdivision — every edge split at its
    midpoint, the inner octahedron cut along its shortest diagonal, which is conforming
    by construction and halves the mean edge — culling, before each subdivision, the
@@ -27,8 +24,7 @@ given to the mesher.  :func:`band_tets` instead
    (÷ diagonal) to span.  The closing also fills narrow crevices and thin interiors;
    those tets carry no samples.
 
-fTetWild is not deterministic (not even with one thread), so two calls on the same
-samples give different (equally good) bands; everything after it is deterministic.
+Every step is deterministic: the same samples and parameters give the same band.
 
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
@@ -41,8 +37,6 @@ indices, so "longest" is one global order and neighbours agree.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 from typing import Callable
 
@@ -55,8 +49,8 @@ from .sampling import Normalization, Samples, _as_points
 from .tetraquad import TET_EDGES, orient_tets, tet_volumes
 
 Progress = Callable[[str, float], None]
-#: Coarsest ideal edge length (× diagonal) asked of fTetWild; finer levels come from
-#: red refinement.
+#: Coarsest mean edge length (× diagonal) of the lattice; finer levels come from red
+#: refinement.
 COARSE_EDGE = 0.15
 #: Tets of the final band per occupied h-voxel per unit of band thickness in h, measured
 #: on spheres and the bunny (±30 %); used to refuse over-budget requests before meshing.
@@ -66,17 +60,6 @@ TETS_PER_VOXEL = 7.0
 BALL_THICKNESS = 1.5
 #: Share of the last subdivision's children that the final cull keeps (measured ~0.5).
 SURVIVING_CHILDREN = 0.5
-#: Threads for fTetWild (0 = all cores).
-NUM_THREADS = 0
-#: fTetWild's envelope (× the box's diagonal): how far its boundary may stray from the
-#: box's faces — its default.  Looser ones mesh the box several times faster (3e-3:
-#: 0.2–0.5 s against 0.6–3.5 s) with tets as good by their radius ratios, but the bands
-#: refined from those meshes let the critter's thin tail pinch off its tip (a second
-#: zero-set piece in 5 of 6 boxes against 0 of 6), so the band keeps this one.
-ENVELOPE = 1e-3
-
-
-
 _SHIFT = np.int64(32)
 _MASK = np.int64((1 << 32) - 1)
 
@@ -284,128 +267,93 @@ def refine_tets(
 # the band
 
 
-def _box_mesh(lower: NDArray[np.float64], upper: NDArray[np.float64]):
-    """The 8 corners and 12 outward triangles of an axis-aligned box."""
-    corners = np.array(
-        [[(upper if (i >> k) & 1 else lower)[k] for k in range(3)] for i in range(8)], dtype=np.float64
-    )
-    faces = np.array(
-        [
-            [0, 2, 1], [1, 2, 3],  # z = lower
-            [4, 5, 6], [5, 7, 6],  # z = upper
-            [0, 1, 4], [1, 5, 4],  # y = lower
-            [2, 6, 3], [3, 6, 7],  # y = upper
-            [0, 4, 2], [2, 4, 6],  # x = lower
-            [1, 3, 5], [3, 7, 5],  # x = upper
-        ],
-        dtype=np.int32,
-    )
-    return corners, faces
+#: The coarse lattice's orientation: a fixed rotation (about a generic axis, by a generic
+#: angle) so that no lattice plane, edge or vertex lines up with the axis-aligned planes,
+#: creases and symmetry planes that modelled inputs are made of (a sample plane through
+#: lattice vertices would put zeros of the fitted field exactly on vertices).
+LATTICE_AXIS = np.array([1.0, math.sqrt(2.0), math.sqrt(3.0)]) / math.sqrt(6.0)
+LATTICE_ANGLE = 0.7236
+#: The lattice's offset from the box's centre, in cells (generic for the same reason).
+LATTICE_SHIFT = np.array([0.2137, 0.3571, 0.4619])
+#: Mean edge of the BCC lattice of cell edge 1: 3 axis edges and 3 centre-to-centre edges
+#: of length 1 and 8 corner-to-centre edges of length √3/2 per cell.
+BCC_MEAN_EDGE = (6.0 + 8.0 * math.sqrt(3.0) / 2.0) / 14.0
 
 
-#: The child process that runs fTetWild: it writes a scratch file
-#: (``__tracked_surface.stl``) into its working directory, so it runs in a temporary
-#: folder of its own while this process's directory (Blender's, in a background build)
-#: stays as it is.
-_TETWILD_CHILD = """\
-import numpy as np, pytetwild
-box = np.load("box.npz")
-v, t = pytetwild.tetrahedralize(box["corners"], box["faces"], edge_length_abs=float(box["edge_length"]),
-                                epsilon=float(box["envelope"]), optimize=True, num_threads=int(box["num_threads"]),
-                                quiet=True)
-np.savez("tets.npz", vertices=v, tets=t)
-"""
+def _rotation(axis: NDArray[np.float64], angle: float) -> NDArray[np.float64]:
+    """Rotation matrix about a unit axis (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
 
 
-class _BoxTets:
-    """One fTetWild mesh of the box [lower, upper] at an ideal edge length, made by a
-    child process (``_TETWILD_CHILD``) that runs while this process goes on;
-    :meth:`result` waits for it, :meth:`cancel` stops it."""
+def bcc_tets(cells: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """The body-centred cubic tetrahedralization of a block of n₀×n₁×n₂ unit cells
+    (corners at integer points, centres at half-integer points), positively oriented.
 
-    def __init__(self, lower: ArrayLike, upper: ArrayLike, edge_length: float, num_threads: int | None = None) -> None:
-        import subprocess
-        import sys
+    Each interior face between two cells (centres c_in, c_out one apart along axis a)
+    with its four edges P–Q gives the four tets (c_in, c_out, P, Q): all congruent, with
+    two edges of length 1 and four of √3/2 (mean-ratio quality 0.93), twelve per cell.
+    Regular 1→8 refinement cutting the inner octahedron along its shortest diagonal
+    (:func:`red_refine`) splits each into eight of the same shape, so every level of the
+    band keeps this quality.  The tets cover at least the box between the outermost
+    cells' centres."""
+    n = np.asarray(cells, dtype=np.int64).reshape(3)
+    if (n < 2).any():
+        raise BuildError(f"a lattice block needs at least 2 cells along each axis, got {n.tolist()}")
+    corners = np.stack(np.meshgrid(*[np.arange(m + 1) for m in n], indexing="ij"), -1).reshape(-1, 3)
+    centres = np.stack(np.meshgrid(*[np.arange(m) for m in n], indexing="ij"), -1).reshape(-1, 3)
+    vertices = np.vstack([corners.astype(np.float64), centres + 0.5])
+    n_corners = len(corners)
 
-        corners, faces = _box_mesh(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64))
-        self._scratch = tempfile.TemporaryDirectory(prefix="tetraquads_")
-        folder = self._scratch.name
-        np.savez(os.path.join(folder, "box.npz"), corners=corners, faces=faces, edge_length=float(edge_length),
-                 envelope=ENVELOPE, num_threads=NUM_THREADS if num_threads is None else int(num_threads))
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p and os.path.isdir(p)))
-        self._child = subprocess.Popen([sys.executable, "-c", _TETWILD_CHILD], cwd=folder, env=env,
-                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                       text=True)
+    def corner_id(i):
+        return (i[0] * (n[1] + 1) + i[1]) * (n[2] + 1) + i[2]
 
-    def result(self) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """(vertices, tets positively oriented); BuildError (one line) when fTetWild fails."""
-        try:
-            _, errors = self._child.communicate()
-            if self._child.returncode != 0:
-                lines = [ln for ln in errors.strip().splitlines() if ln.strip()]
-                reason = lines[-1] if lines else f"exit status {self._child.returncode}"
-                raise BuildError(f"pytetwild failed to mesh the enclosing box: {reason}")
-            with np.load(os.path.join(self._scratch.name, "tets.npz")) as out:
-                v = np.asarray(out["vertices"], dtype=np.float64)
-                t = np.asarray(out["tets"], dtype=np.int64)
-        finally:
-            self.cancel()
-        return v, orient_tets(v, t)
+    def centre_id(i):
+        return n_corners + (i[0] * n[1] + i[1]) * n[2] + i[2]
 
-    def cancel(self) -> None:
-        """Stop the child (if it still runs) and remove its folder."""
-        if self._child.poll() is None:
-            self._child.kill()
-            self._child.wait()
-        self._scratch.cleanup()
+    tets = []
+    for a in range(3):
+        b, c = [x for x in range(3) if x != a]
+        cell_in = centres[centres[:, a] < n[a] - 1].T
+        cell_out = cell_in.copy()
+        cell_out[a] += 1
+        c_in, c_out = centre_id(cell_in), centre_id(cell_out)
+        ring = []
+        for db, dc in ((0, 0), (1, 0), (1, 1), (0, 1)):
+            q = cell_out.copy()
+            q[b] += db
+            q[c] += dc
+            ring.append(corner_id(q))
+        for k in range(4):
+            tets.append(np.stack([c_in, c_out, ring[k], ring[(k + 1) % 4]], 1))
+    t = np.concatenate(tets)
+    return vertices, orient_tets(vertices, t)
+
+
+def lattice_tets(lower: ArrayLike, upper: ArrayLike, edge_length: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Tets covering the box [lower, upper] whose mean edge length is ``edge_length``:
+    :func:`bcc_tets` of cell edge s = edge_length / BCC_MEAN_EDGE, turned by the fixed
+    rotation (LATTICE_AXIS, LATTICE_ANGLE) and shifted by LATTICE_SHIFT cells about the
+    box's centre, with one cell to spare beyond the box on every side.  Deterministic:
+    the same box gives the same tets."""
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    s = float(edge_length) / BCC_MEAN_EDGE
+    rotation = _rotation(LATTICE_AXIS, LATTICE_ANGLE)
+    centre = 0.5 * (lower + upper)
+    # the box's corners in the lattice's frame (rows are points: x = centre + u Rᵀ)
+    box = np.array([[(upper if (i >> k) & 1 else lower)[k] for k in range(3)] for i in range(8)])
+    u = (box - centre) @ rotation / s
+    first = np.floor(u.min(axis=0) - LATTICE_SHIFT) - 2.0  # one spare cell of centres
+    cells = (np.ceil(u.max(axis=0) - LATTICE_SHIFT) + 2.0 - first).astype(np.int64)
+    v, t = bcc_tets(cells)
+    return centre + ((v + first + LATTICE_SHIFT) * s) @ rotation.T, t
 
 
 def mean_edge_length(vertices: NDArray[np.float64], tets: NDArray[np.int64]) -> float:
     """Mean length of the distinct edges of a tet mesh."""
     e = unique_edges(tets)
     return float(np.linalg.norm(vertices[e[:, 1]] - vertices[e[:, 0]], axis=1).mean())
-
-
-def _padded_box(lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float):
-    """(centre, half-size) of the box :func:`coarse_box_tets` asks fTetWild for."""
-    centre = 0.5 * (lower + upper)
-    return centre, 0.5 * (upper - lower) * pad + edge_length
-
-
-def start_coarse_box(lower: ArrayLike, upper: ArrayLike, edge_length: float, pad: float = 1.25) -> _BoxTets:
-    """The first fTetWild request of :func:`coarse_box_tets`, started now (its child
-    process runs while the caller does other work; pass it as ``first``)."""
-    centre, half = _padded_box(np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64),
-                               float(edge_length), pad)
-    return _BoxTets(centre - half, centre + half, float(edge_length))
-
-
-def coarse_box_tets(
-    lower: NDArray[np.float64], upper: NDArray[np.float64], edge_length: float, pad: float = 1.25,
-    first: _BoxTets | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """fTetWild tets covering [lower, upper] whose mean edge length is ``edge_length``.
-
-    fTetWild's mean edge strays from the requested ideal length (0.5–1.1× of it on
-    boxes), so a box ``pad`` times larger about the centre is meshed and the result
-    scaled by k = edge_length / (its mean edge); if the scaled mesh no longer covers
-    [lower, upper], the request is corrected by k and repeated.  ``first``: the first
-    request, already started (:func:`start_coarse_box` with the same arguments)."""
-    lower = np.asarray(lower, dtype=np.float64)
-    upper = np.asarray(upper, dtype=np.float64)
-    centre, half = _padded_box(lower, upper, float(edge_length), pad)
-    ideal = float(edge_length)
-    for attempt in range(4):
-        job = first if attempt == 0 and first is not None else _BoxTets(centre - half, centre + half, ideal)
-        v, t = job.result()
-        # the mean edge where the band will be (fTetWild grades towards the box faces)
-        c = v[t].mean(axis=1)
-        inner = ((c >= lower) & (c <= upper)).all(axis=1)
-        k = edge_length / mean_edge_length(v, t[inner] if inner.sum() >= 8 else t)
-        vs = centre + k * (v - centre)
-        if (vs.min(axis=0) <= lower).all() and (vs.max(axis=0) >= upper).all():
-            return vs, t
-        ideal *= k
-    raise BuildError("pytetwild could not mesh the enclosing box at the requested resolution")
 
 
 def _tet_spheres(v: NDArray[np.float64], t: NDArray[np.int64]):
@@ -650,28 +598,21 @@ def unit_band_tets(
             budget.check(samples, lower, voxels, what="the band and its closure")
         del coarse
 
-    # coarse enclosing box from fTetWild, scaled so its mean edge is exactly h·2^L; its
-    # child process meshes the box while this one computes the distance field
+    # coarse lattice over the box, its mean edge h·2^L
     levels = max(0, int(round(math.log2(COARSE_EDGE / h))))
     coarse = h * 2.0**levels
-    lo = q.min(axis=0) - (r + h)
-    hi = q.max(axis=0) + (r + h)
+    field = _VoxelField(q, r, R, voxel)
+    if field.closes:
+        # tets fill the closure beyond the band's own shell (the volume of the tets the
+        # area estimate counts) too
+        extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
+        estimate += closure_tets(max(extra, 0.0), h)
+        budget.check(samples, estimate, voxels, what="the band and its closure")
+    nearest = _NearestSamples(q, h)
+    report("band: lattice", 0.1)
     t0 = time.perf_counter()
-    first = start_coarse_box(lo, hi, coarse)
-    try:
-        field = _VoxelField(q, r, R, voxel)
-        if field.closes:
-            # tets fill the closure beyond the band's own shell (the volume of the tets the
-            # area estimate counts) too
-            extra = float(np.count_nonzero(field.keep)) * voxel**3 - shell_volume(area, h)
-            estimate += closure_tets(max(extra, 0.0), h)
-            budget.check(samples, estimate, voxels, what="the band and its closure")
-        nearest = _NearestSamples(q, h)  # while the child still meshes
-        report("band: tetrahedralizing the box (pytetwild)", 0.1)
-        v, t = coarse_box_tets(lo, hi, coarse, first=first)
-    finally:
-        first.cancel()
-    t_tetwild = time.perf_counter() - t0
+    v, t = lattice_tets(q.min(axis=0) - (r + h), q.max(axis=0) + (r + h), coarse)
+    t_lattice = time.perf_counter() - t0
 
     t_refine = time.perf_counter()
     for level in range(levels + 1):
@@ -717,7 +658,7 @@ def unit_band_tets(
     report("band: done", 1.0)
     if info is not None:
         info.update(
-            seconds_tetwild=t_tetwild,
+            seconds_lattice=t_lattice,
             seconds_refine=time.perf_counter() - t_refine,
             seconds=time.perf_counter() - t_start,
             levels=levels,

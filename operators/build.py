@@ -7,8 +7,8 @@ is.  A point cloud (a mesh without faces) uses its vertices and the POINT
 ``FLOAT_VECTOR`` attribute ``tq_normal`` when present.  The parameters are the object's
 ``tetraquad_build`` settings.
 
-In the UI the heavy stages (pytetwild holds the GIL, so a thread would freeze Blender)
-run in a child Python process (``python -m tetraquads.core.job`` with the parent's
+In the UI the heavy stages (numpy and scipy hold the GIL between their calls, so a
+thread would stall Blender) run in a child Python process (``python -m tetraquads.core.job`` with the parent's
 ``sys.path``) that runs the package's bpy-free build job and exchanges ``.npz`` files in
 a temporary folder.  A modal timer polls it and mirrors its progress into
 ``WindowManager.tetraquad_progress`` / ``tetraquad_progress_text``; Esc kills it and

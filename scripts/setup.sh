@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent developer setup: Debian libraries for headless EGL/Mesa (where missing) and
 # a .venv/ in the repository root with bpy 5.0.1 (Python 3.11, numpy 1.26.4), trimesh,
-# pytetwild 0.2.3, scipy and pytest, in which this checkout is importable as the package
+# scipy and pytest, in which this checkout is importable as the package
 # ``tetraquads`` (a link in the venv's site-packages, pointed at the checkout that runs
 # this script).  Re-running it reuses what is already there.
 set -euo pipefail

@@ -26,7 +26,7 @@ for op in ("import_file", "export_npz", "export_mesh", "build", "rebuild", "conv
         ops[op] = False
 result["operators"] = ops
 wheels = {}
-for mod in ("trimesh", "pytetwild", "scipy.sparse", "scipy.spatial"):
+for mod in ("trimesh", "scipy.sparse", "scipy.spatial"):
     try:
         m = importlib.import_module(mod)
         wheels[mod] = m.__file__
@@ -38,7 +38,7 @@ tq_mod = importlib.import_module(name + ".core.tetraquad")
 quadric = importlib.import_module(name + ".core.quadric")
 tq = tq_mod.constant_tetraquad(quadric.sphere((0, 0, 0), 0.5), n=3)
 result["locate"] = int((tq.locate([[0.0, 0.0, 0.0]]) >= 0).sum())
-# ... and the installed operators build with the bundled pytetwild and scipy
+# ... and the installed operators build with the bundled scipy
 bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
 source = bpy.context.active_object
 source.tetraquad_build.samples = 5000

@@ -106,10 +106,8 @@ def test_each_zip_installs_one_wheel_of_each_dependency_on_every_python(extensio
             major, minor = map(int, python.split("."))
             picked = _wheels_blender_installs(generated["wheels"], platform, (major, minor))
             by_name = {w.split("-")[0]: w for w in picked}
-            assert sorted(by_name) == ["pytetwild", "scipy", "trimesh"] and len(picked) == 3, (platform, python, picked)
+            assert sorted(by_name) == ["scipy", "trimesh"] and len(picked) == 2, (platform, python, picked)
             assert f"-cp{major}{minor}-cp{major}{minor}-" in by_name["scipy"], (platform, python, picked)
-            tetwild_tag = "-cp311-cp311-" if (major, minor) == (3, 11) else "-cp312-abi3-"
-            assert tetwild_tag in by_name["pytetwild"], (platform, python, picked)
 
 
 def _zip_with_wheels(path: Path, wheels: list[str], platform: str = "linux-x64") -> Path:
@@ -123,8 +121,8 @@ def _zip_with_wheels(path: Path, wheels: list[str], platform: str = "linux-x64")
 
 
 def test_zip_check_catches_what_blender_would_refuse(tmp_path):
-    """cp311 wheels plus pytetwild's cp312-abi3: Blender derives only Python 3.11 (an abi3
-    wheel reports "3", dropped beside "3.11"), so 5.1+ would refuse the zip."""
+    """cp311 wheels beside trimesh's py3-none-any: Blender derives only Python 3.11 (a
+    version-free wheel reports "3", dropped beside "3.11"), so 5.1+ would refuse the zip."""
     ext = build_extension.load_blender_ext()
     manifest = build_extension.read_manifest()
     linux = [w for w in manifest["wheels"] if ext.blender_platform_compatible_with_wheel_platform_from_filepath("linux-x64", w)]

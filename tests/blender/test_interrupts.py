@@ -1,6 +1,6 @@
 """Interrupted runs leave nothing beside their outputs: ``batch.py build`` with four
-outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (fTetWild's child
-process running) through fitting to the middle of the output phase.
+outputs, sent SIGINT (Ctrl-C) or SIGTERM at stages from meshing (the band being
+refined) through fitting to the middle of the output phase.
 Each run ends with status 130 (SIGINT) or 143 (SIGTERM) and one line, or — when the
 signal came after the outputs were moved into place — with all of them; never with a
 partial or temporary file.  A run killed by SIGKILL cannot clean up: the next run
@@ -63,8 +63,8 @@ def finish(proc: subprocess.Popen, seen: list[str]) -> tuple[int, list[str]]:
 @pytest.mark.parametrize(
     "signum, marker, delay",
     [
-        (signal.SIGINT, "10 %  tetrahedralize", 0.3),  # while fTetWild meshes
-        (signal.SIGINT, "%  fit", 0.0),  # after fTetWild has run
+        (signal.SIGINT, "10 %  tetrahedralize", 0.0),  # while the band is refined
+        (signal.SIGINT, "%  fit", 0.0),  # after the band is made
         (signal.SIGTERM, "writing outputs", 0.15),  # importing bpy
         (signal.SIGINT, "writing outputs", 0.5),
         (signal.SIGTERM, "writing outputs", 0.9),
@@ -173,3 +173,29 @@ def test_the_output_folder_deleted_during_a_build(mesh, tmp_path):
     assert len(messages) == 1 and "no longer exists" in messages[0], messages
     assert "Traceback" not in "\n".join(lines)
     assert list(tmp_path.iterdir()) == []
+
+
+#: ``batch.exit_program`` after a command, with a thread Python's exit waits for
+AT_EXIT = """
+import importlib.util, os, sys, threading, time
+spec = importlib.util.spec_from_file_location("batch_at_exit", os.path.join(sys.argv[1], "batch.py"))
+batch = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(batch)
+threading.Thread(target=time.sleep, args=(1.5,)).start()
+print("exiting", flush=True)
+batch.exit_program(int(sys.argv[2]))
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("status", [0, 2])
+def test_a_signal_while_the_process_exits_keeps_its_status(signum, status):
+    """Once the exit status is decided, a signal that arrives while Python finalises
+    neither changes it nor prints anything (the process is past its last output)."""
+    proc = subprocess.Popen([sys.executable, "-c", AT_EXIT, str(ROOT), str(status)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "exiting"
+    time.sleep(0.5)
+    proc.send_signal(signum)
+    _, errors = proc.communicate(timeout=60)
+    assert proc.returncode == status and errors.strip() == "", (proc.returncode, errors)

@@ -88,7 +88,7 @@ def test_register_is_cheap_and_makes_no_gpu_call():
         import bpy
         import tetraquads as pkg
         pkg.register()
-        heavy = sorted(m for m in ("scipy", "pytetwild", "trimesh") if m in sys.modules)
+        heavy = sorted(m for m in ("scipy", "trimesh") if m in sys.modules)
         print("HEAVY", ",".join(heavy) or "-")
         pkg.unregister()
         pkg.register()

@@ -137,8 +137,8 @@ def test_over_budget_builds_are_refused_before_meshing(values, match):
     with pytest.raises(BuildError, match=match) as info:
         B.build_from_mesh(sphere.vertices, sphere.faces, BuildParams.from_dict(values), progress=progress)
     assert "\n" not in str(info.value)
-    assert "fit" not in seen  # refused before the fit; pytetwild never ran:
-    assert not any("pytetwild" in s for s in seen)
+    assert "fit" not in seen  # refused before the fit; the lattice was never made:
+    assert not any("lattice" in s for s in seen)
 
 
 def test_point_clouds_are_budgeted_too():

@@ -1,4 +1,4 @@
-"""Band tetrahedralization (pytetwild box + refinement) and conforming refinement of
+"""Band tetrahedralization (BCC lattice + refinement) and conforming refinement of
 core.tetrahedralize (no bpy).  Coarse resolutions keep this file fast."""
 
 from __future__ import annotations
@@ -197,7 +197,7 @@ def test_band_is_a_conforming_oriented_shell_near_the_samples(sphere_band):
     # mean edge near the requested resolution
     e = np.linalg.norm(v[t[:, T.TET_EDGES[:, 0]]] - v[t[:, T.TET_EDGES[:, 1]]], axis=2)
     assert 0.6 * 0.08 * diag < e.mean() < 1.4 * 0.08 * diag
-    assert info["tets"] == len(t) and info["seconds_tetwild"] > 0
+    assert info["tets"] == len(t) and info["seconds_lattice"] >= 0
 
 
 def test_band_encloses_the_inside(sphere_band):
@@ -246,8 +246,7 @@ def test_band_works_in_tiny_and_huge_units(unit, offset):
     v, t = T.band_tets(Samples.of(q, n), T.BandParams(resolution=0.1, band=1.5))
     assert (tet_volumes(v, t) > 0).all()
     # results are in the input's own coordinates: around the unit sphere, out to the
-    # band's outer layer (measured 1.88-2.09 units over runs: pytetwild's mesh of the
-    # coarse box differs run to run)
+    # band's outer layer
     lo, hi = v.min(axis=0), v.max(axis=0)
     assert np.all(lo > offset - 2.5 * unit) and np.all(hi < offset + 2.5 * unit)
     assert np.all(lo < offset - 0.9 * unit) and np.all(hi > offset + 0.9 * unit)
@@ -262,7 +261,7 @@ def test_budget_is_checked_before_meshing_with_a_clear_message():
     stages: list[str] = []
     with pytest.raises(BuildError) as err:
         T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.01, band=1.5, max_tets=100_000), progress=lambda s, f=0.0: stages.append(s))
-    assert not any("pytetwild" in s for s in stages), stages  # refused before meshing
+    assert not any("lattice" in s for s in stages), stages  # refused before meshing
     msg = str(err.value)
     assert "budget of 100,000" in msg and "tets" in msg and "\n" not in msg
     assert "resolution" in msg
@@ -275,26 +274,68 @@ def test_progress_reports_stages_in_order():
     fractions = [f for _, f in calls]
     assert all(0.0 <= f <= 1.0 for f in fractions)
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
-    assert any("pytetwild" in s for s, _ in calls)
+    assert any("lattice" in s for s, _ in calls)
 
 
-def test_coarse_box_mesh_has_the_requested_mean_edge_and_covers_the_box():
-    lo, hi = np.array([-0.3, -0.2, -0.25]), np.array([0.35, 0.2, 0.25])
-    v, t = T.coarse_box_tets(lo, hi, 0.15)
-    c = v[t].mean(axis=1)
-    inner = ((c >= lo) & (c <= hi)).all(axis=1)
-    assert T.mean_edge_length(v, t[inner]) == pytest.approx(0.15, rel=0.03)
-    assert (v.min(axis=0) <= lo).all() and (v.max(axis=0) >= hi).all()
+def _mean_ratio(v, t):
+    """6√2·volume / (rms edge)³: 1 for a regular tet."""
+    p = v[t]
+    vol = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6
+    e = np.linalg.norm(p[:, T.TET_EDGES[:, 0]] - p[:, T.TET_EDGES[:, 1]], axis=2)
+    return 6 * np.sqrt(2) * vol / np.sqrt((e**2).mean(axis=1)) ** 3
+
+
+def test_bcc_block_is_a_conforming_tiling_of_congruent_tets():
+    v, t = T.bcc_tets((4, 3, 5))
     assert (tet_volumes(v, t) > 0).all()
-    # the boundary follows the box's faces to fTetWild's envelope, and nothing else is
-    # boundary: a crack or a hanging node would leave faces used once inside the box
+    # twelve tets of volume 1/12 per cell away from the block's faces; every tet congruent
+    assert np.allclose(tet_volumes(v, t), 1 / 12)
+    e = np.sort(np.linalg.norm(v[t[:, T.TET_EDGES[:, 0]]] - v[t[:, T.TET_EDGES[:, 1]]], axis=2), axis=1)
+    assert np.allclose(e, [np.sqrt(3) / 2] * 4 + [1, 1])
+    q = _mean_ratio(v, t)
+    assert np.allclose(q, q[0]) and q[0] > 0.92
     faces, counts = mesh_checks.boundary_faces(t)
     assert counts.max() <= 2, "a face is shared by more than two tets"
-    corners = v[faces[counts == 1]].reshape(-1, 3)
-    to_faces = np.minimum(corners - v.min(axis=0), v.max(axis=0) - corners).min(axis=1)
-    assert to_faces.max() <= 2.5 * T.ENVELOPE * np.linalg.norm(np.ptp(v, axis=0))
-    box_area = 2 * sum(np.prod(np.delete(np.ptp(v, axis=0), k)) for k in range(3))
-    _assert_conforming(v, t, boundary_area=box_area, rel=1e-3)
+    # the box between the outermost centres is covered: its points all lie in some tet
+    rng = np.random.default_rng(0)
+    x = 0.5 + rng.random((2000, 3)) * (np.array([4, 3, 5]) - 1)
+    assert _inside_band(v, t, x).all()
+
+
+def test_red_refinement_of_the_lattice_keeps_its_quality():
+    v, t = T.bcc_tets((3, 3, 3))
+    q0 = _mean_ratio(v, t).min()
+    for _ in range(2):
+        v, t, _ = T.red_refine(v, t)
+        _assert_conforming(v, t)
+    assert _mean_ratio(v, t).min() == pytest.approx(q0, rel=1e-9)
+
+
+def test_lattice_has_the_requested_mean_edge_covers_the_box_and_is_not_axis_aligned():
+    lo, hi = np.array([-0.3, -0.2, -0.25]), np.array([0.35, 0.2, 0.25])
+    v, t = T.lattice_tets(lo, hi, 0.15)
+    assert T.mean_edge_length(v, t) == pytest.approx(0.15, rel=0.02)
+    assert (tet_volumes(v, t) > 0).all()
+    rng = np.random.default_rng(1)
+    assert _inside_band(v, t, lo + rng.random((3000, 3)) * (hi - lo)).all()
+    # no edge runs along an axis, and no two vertices share a coordinate along an axis
+    # by the lattice's structure (a sample plane x = const never holds lattice vertices)
+    e = T.unique_edges(t)
+    d = v[e[:, 1]] - v[e[:, 0]]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.abs(d).max() < 0.99
+    for k in range(3):
+        assert np.min(np.abs(d[:, k])) > 1e-3
+    # deterministic: the same box gives the same tets
+    v2, t2 = T.lattice_tets(lo, hi, 0.15)
+    assert np.array_equal(v, v2) and np.array_equal(t, t2)
+
+
+def test_band_is_deterministic():
+    p, n = _sphere_samples(6000, seed=9)
+    a = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.08, band=1.5))
+    b = T.band_tets(Samples.of(p, n), T.BandParams(resolution=0.08, band=1.5))
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
 
 
 def test_estimate_is_the_right_order_of_magnitude(sphere_band):

@@ -109,7 +109,7 @@ def main() -> int:
     if not ok:
         return finish(1)
     site = sorted((user / "extensions" / ".local").glob("lib/python3*/site-packages"))
-    check("wheels installed", bool(site) and all(any(p.glob(f"{m}*")) for p in site for m in ("scipy", "pytetwild", "trimesh")),
+    check("wheels installed", bool(site) and all(any(p.glob(f"{m}*")) for p in site for m in ("scipy", "trimesh")),
           str(site[0]) if site else "no .local site-packages")
 
     # 2. preferences: no splash, no viewport anti-aliasing (the screenshot is compared
