@@ -580,9 +580,17 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
     return normals
 
 
-#: Samples of a cloud its winding number sums over: a random subset, whose sum has
-#: converged at the distances it is asked about (beyond about a tet edge of the band).
+#: Samples of a cloud its winding number sums exactly over, near each query point: a
+#: random subset, whose sum has converged at the distances it is asked about (beyond
+#: about a tet edge of the band).
 WINDING_SAMPLES = 6000
+#: Cells along the cloud's bounding-box diagonal that group the samples for the winding
+#: number's far field.
+WINDING_CELLS = 16
+#: A cell counts as far from a query point beyond this many times its radius: its
+#: samples' terms are then summed as one dipole at their centroid (the error of that is
+#: of second order in radius ÷ distance, below 1/BETA² of the cell's own term).
+WINDING_FAR = 3.0
 
 
 def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
@@ -590,27 +598,64 @@ def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
     """Generalised winding number of an oriented point cloud at the ``query`` points
     (Barill et al. 2018, "Fast winding numbers for soups and clouds"):
     w(q) = Σ_i a_i n_i · (p_i − q) / (4π |p_i − q|³), the solid angle the cloud's
-    surface elements a_i n_i subtend at q, over a random subset of at most ``samples``
-    points with a_i = the cloud's area (:func:`sample_areas`) ÷ the subset's size.
-    About 1 inside a closed surface with outward normals and 0 outside — decided by
-    the whole cloud, so a few wrong normals near q do not flip it — and in between
-    near the holes of an open one.  Meant for points a few sample spacings or more
-    from the cloud (next to a sample its term dominates)."""
+    surface elements a_i n_i subtend at q, a_i = the cloud's area per sample
+    (:func:`sample_areas`).  About 1 inside a closed surface with outward normals and 0
+    outside — decided by the whole cloud, so a few wrong normals near q do not flip it —
+    and in between near the holes of an open one.  Meant for points a few sample
+    spacings or more from the cloud (next to a sample its term dominates).
+
+    Evaluated as Barill et al. do, to first order: the samples are grouped into cubic
+    cells (WINDING_CELLS along the diagonal); a cell farther from q than WINDING_FAR
+    times its radius contributes its dipole D_c = Σ a_i n_i at its centroid p̄_c,
+    D_c·(p̄_c − q)/(4π|p̄_c − q|³); a nearer one the exact terms of its samples in a
+    random subset of at most ``samples`` points, each carrying its cell's area ÷ its
+    cell's share of the subset (a near cell without a subset sample: its dipole)."""
     p = _as_points(points)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(query, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(len(q))
     if len(q) == 0 or len(p) < 3:
         return out
+    area = sample_areas(p)
+    lo = p.min(axis=0)
+    size = max(float(np.linalg.norm(p.max(axis=0) - lo)) / WINDING_CELLS, 1e-300)
+    cells = np.floor((p - lo) / size).astype(np.int64)
+    dims = cells.max(axis=0) + 1
+    _, cell = np.unique((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2], return_inverse=True)
+    cell = cell.reshape(-1)
+    count = np.bincount(cell).astype(np.float64)
+    centre = np.stack([np.bincount(cell, p[:, k]) for k in range(3)], axis=1) / count[:, None]
+    dipole = area * np.stack([np.bincount(cell, n[:, k]) for k in range(3)], axis=1)
+    radius = np.zeros(len(count))
+    np.maximum.at(radius, cell, np.linalg.norm(p - centre[cell], axis=1))
+    # the near field's subset, sorted by cell
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(p), size=min(int(samples), len(p)), replace=False)
-    sub, sub_n = p[pick], n[pick]
-    area = sample_areas(p) * len(p) / len(sub)
-    for lo in range(0, len(q), 256):  # (256, samples, 3) temporaries
-        d = sub[None] - q[lo : lo + 256, None]
-        r3 = np.maximum(np.einsum("qsd,qsd->qs", d, d), 1e-300) ** 1.5
-        out[lo : lo + 256] = np.einsum("qsd,sd,qs->q", d, sub_n, 1.0 / r3)
-    return out * (area / (4.0 * np.pi))
+    pick = np.sort(rng.choice(len(p), size=min(int(samples), len(p)), replace=False))
+    pick = pick[np.argsort(cell[pick], kind="stable")]
+    sub_cell = cell[pick]
+    sub_count = np.bincount(sub_cell, minlength=len(count))
+    start = np.concatenate([[0], np.cumsum(sub_count)[:-1]])
+    weight = np.where(sub_count > 0, area * count / np.maximum(sub_count, 1), 0.0)
+    sub_p, sub_an = p[pick], n[pick] * weight[sub_cell, None]
+    for lo_q in range(0, len(q), 256):  # (256, cells, 3) temporaries
+        qq = q[lo_q : lo_q + 256]
+        d = centre[None] - qq[:, None]
+        r2 = np.maximum(np.einsum("qcd,qcd->qc", d, d), 1e-300)
+        term = np.einsum("qcd,cd->qc", d, dipole) / r2**1.5
+        near = r2 < (WINDING_FAR * radius[None]) ** 2
+        near &= sub_count[None] > 0  # a near cell without subset samples keeps its dipole
+        term[near] = 0.0
+        w = term.sum(axis=1)
+        qi, ci = np.nonzero(near)
+        if len(qi):
+            reps = sub_count[ci]
+            pair = np.repeat(np.arange(len(qi)), reps)
+            member = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps) + np.repeat(start[ci], reps)
+            dm = sub_p[member] - qq[qi[pair]]
+            rm = np.maximum(np.einsum("md,md->m", dm, dm), 1e-300) ** 1.5
+            w += np.bincount(qi[pair], np.einsum("md,md->m", dm, sub_an[member]) / rm, minlength=len(qq))
+        out[lo_q : lo_q + 256] = w
+    return out / (4.0 * np.pi)
 
 
 # ---------------------------------------------------------------------------------------

@@ -338,3 +338,19 @@ def test_winding_numbers_tell_inside_from_outside():
     hole = winding_numbers(p[~top], n[~top], [[0.0, 0.0, 0.4], [0.0, 0.0, 0.0]])
     assert 0.3 < hole[0] < 0.7 and hole[1] > hole[0]
     assert len(winding_numbers(p, n, np.zeros((0, 3)))) == 0
+
+
+def test_winding_numbers_far_field_agrees_with_the_exact_sum():
+    """Cells far from a query point summed as one dipole each: against the exact sum
+    over every sample, at points at least 0.1 from a box's faces (inside and outside)."""
+    from tetraquads.core.sampling import sample_areas
+
+    v, f = _box((1.0, 1.4, 0.8))
+    p, n = sample_surface(v, f, 20000, seed=1)
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.0, 1.0, size=(400, 3)) * np.array([1.0, 1.4, 0.8])
+    q = q[np.abs(np.abs(q) - [0.5, 0.7, 0.4]).min(axis=1) > 0.1]
+    d = p[None] - q[:, None]
+    exact = np.einsum("qsd,sd,qs->q", d, n, 1 / np.einsum("qsd,qsd->qs", d, d) ** 1.5) * sample_areas(p) / (4 * np.pi)
+    assert np.abs(winding_numbers(p, n, q, samples=len(p)) - exact).max() < 0.03  # the far field's own error
+    assert np.abs(winding_numbers(p, n, q) - exact).max() < 0.06  # with the near field's subset
