@@ -9,9 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: Blender platform -> the pip ``--platform`` tags its wheels are fetched for.  pytetwild
-#: 0.2.3 ships macOS wheels only for macOS 15 (``macosx_15_0``); pip also takes older
-#: macOS tags (scipy's ``macosx_14_0``) for a ``macosx_15_0`` request.
+#: Blender platform -> the pip ``--platform`` tags its wheels are fetched for; pip also
+#: takes older macOS tags (scipy's ``macosx_14_0``) for a ``macosx_15_0`` request.
 PLATFORMS: dict[str, tuple[str, ...]] = {
     "linux-x64": ("manylinux2014_x86_64", "manylinux_2_17_x86_64", "manylinux_2_27_x86_64", "manylinux_2_28_x86_64"),
     "windows-x64": ("win_amd64",),

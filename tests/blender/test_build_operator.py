@@ -322,8 +322,8 @@ def test_child_process_job_matches_the_synchronous_build():
     finally:
         job.cleanup()
     assert not folder.exists()
-    # the same build as the synchronous path (pytetwild's meshes differ slightly from run
-    # to run, so compare what the fit achieves rather than the arrays)
+    # the same build as the synchronous path (the child runs on one thread fewer, whose
+    # BLAS sums may round differently, so compare what the fit achieves, not the arrays)
     assert bpy.ops.tetraquad.build() == {"FINISHED"}
     inline = storage.object_to_tetraquad(bpy.data.objects["Ico_TetraQuad"])
     child = result.tetraquad

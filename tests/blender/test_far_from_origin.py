@@ -37,7 +37,7 @@ OFFSETS = (1e6, 1e9, 1e11, 1e12)
 SCALES = (1e-9, 1e12)
 DIRECTION = np.array([1.0, -0.6, 0.3])
 #: a far build's Chamfer distance may exceed the origin's by this factor and this share
-#: of the diagonal (two builds of one shape differ: fTetWild's band is not the same twice)
+#: of the diagonal (two builds of one shape differ: far from the origin its samples round differently)
 CHAMFER_FACTOR, CHAMFER_SLACK = 1.5, 5e-5
 SIZE = 96
 

@@ -200,9 +200,9 @@ def test_a_reconstruction_loses_no_pixel(draw_module):
     a camera whose far plane is far: the early-depth path finds every pixel the CPU
     reference hits.  (With the pixel's ray taken from its far-plane point, whose float32
     unprojection cancels, the resolve lost 11-16 of ~39k pixels here.)  The build is not
-    bit-reproducible (fTetWild's threads, the solver's BLAS), so the image differs from run
-    to run, and a ray entering a tetrahedron through a face seen edge-on can miss it (about
-    one pixel in 10^6, README Limits): at most one pixel in 10^4 may go either way; here
+    bit-reproducible across machines and thread counts (the solver's BLAS sums), so the
+    image can differ between them, and a ray entering a tetrahedron through a face seen
+    edge-on can miss it (about one pixel in 10^6, README Limits): at most one pixel in 10^4 may go either way; here
     1.3M pixels of fresh builds lost none, one CI machine's build lost one of ~40k."""
     import trimesh
 

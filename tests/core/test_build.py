@@ -99,8 +99,8 @@ def test_tiny_and_huge_units_give_the_same_relative_result():
         assert r.tetraquad.field(np.zeros((1, 3)))[0] == pytest.approx(-scale, rel=0.2) or np.isnan(
             r.tetraquad.field(np.zeros((1, 3)))[0]
         )
-    # (fTetWild's threads make the band differ a little from run to run)
-    assert out[0] == pytest.approx(out[1], rel=0.3) and max(out) < 1e-3
+    # the same band and fit in the normalised frame, to rounding
+    assert out[0] == pytest.approx(out[1], rel=1e-6) and max(out) < 1e-3
 
 
 def test_point_cloud_without_normals_estimates_them_with_a_warning():
