@@ -580,6 +580,18 @@ def estimate_normals(points: ArrayLike, k: int = 16, graph_neighbours: int = GRA
     return normals
 
 
+def cell_keys(cells: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 per row of integer cell coordinates (N,3), in the rows' lexicographic
+    order (a 1-D unique of them is many times faster than a row unique): the cell's
+    number in the cells' box, or its rank among the rows where the box has too many
+    cells to number in int64."""
+    cells = cells - cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+        return np.unique(cells, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+
 #: Samples of a cloud its winding number sums exactly over, near each query point: a
 #: random subset, whose sum has converged at the distances it is asked about (beyond
 #: about a tet edge of the band).
@@ -619,9 +631,7 @@ def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
     area = sample_areas(p)
     lo = p.min(axis=0)
     size = max(float(np.linalg.norm(p.max(axis=0) - lo)) / WINDING_CELLS, 1e-300)
-    cells = np.floor((p - lo) / size).astype(np.int64)
-    dims = cells.max(axis=0) + 1
-    _, cell = np.unique((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2], return_inverse=True)
+    _, cell = np.unique(cell_keys(np.floor((p - lo) / size).astype(np.int64)), return_inverse=True)
     cell = cell.reshape(-1)
     count = np.bincount(cell).astype(np.float64)
     centre = np.stack([np.bincount(cell, p[:, k]) for k in range(3)], axis=1) / count[:, None]

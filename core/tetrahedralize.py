@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
 from .params import BandParams
-from .sampling import Normalization, Samples, _as_points
+from .sampling import Normalization, Samples, _as_points, cell_keys
 from .tetraquad import TET_EDGES, orient_tets, tet_volumes
 
 Progress = Callable[[str, float], None]
@@ -334,8 +334,8 @@ def lattice_tets(lower: ArrayLike, upper: ArrayLike, edge_length: float) -> tupl
     """Tets covering the box [lower, upper] whose mean edge length is ``edge_length``:
     :func:`bcc_tets` of cell edge s = edge_length / BCC_MEAN_EDGE, turned by the fixed
     rotation (LATTICE_AXIS, LATTICE_ANGLE) and shifted by LATTICE_SHIFT cells about the
-    box's centre, with one cell to spare beyond the box on every side.  Deterministic:
-    the same box gives the same tets."""
+    box's centre, with at least one cell to spare beyond the box on every side.
+    Deterministic: the same box gives the same tets."""
     lower = np.asarray(lower, dtype=np.float64)
     upper = np.asarray(upper, dtype=np.float64)
     s = float(edge_length) / BCC_MEAN_EDGE
@@ -344,7 +344,7 @@ def lattice_tets(lower: ArrayLike, upper: ArrayLike, edge_length: float) -> tupl
     # the box's corners in the lattice's frame (rows are points: x = centre + u Rᵀ)
     box = np.array([[(upper if (i >> k) & 1 else lower)[k] for k in range(3)] for i in range(8)])
     u = (box - centre) @ rotation / s
-    first = np.floor(u.min(axis=0) - LATTICE_SHIFT) - 2.0  # one spare cell of centres
+    first = np.floor(u.min(axis=0) - LATTICE_SHIFT) - 2.0  # spare cells of centres beyond the box
     cells = (np.ceil(u.max(axis=0) - LATTICE_SHIFT) + 2.0 - first).astype(np.int64)
     v, t = bcc_tets(cells)
     return centre + ((v + first + LATTICE_SHIFT) * s) @ rotation.T, t
@@ -364,21 +364,9 @@ def _tet_spheres(v: NDArray[np.float64], t: NDArray[np.int64]):
     return c, rho
 
 
-def _cell_keys(cells: NDArray[np.int64]) -> NDArray[np.int64]:
-    """One int64 per row of integer cell coordinates (N,3), in the rows' lexicographic
-    order (a 1-D unique of them is many times faster than a row unique): the cell's
-    number in the cells' box, or its rank among the rows where the box has too many
-    cells to number in int64."""
-    cells = cells - cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
-        return np.unique(cells, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
-    return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-
-
 def occupied_voxels(points: NDArray[np.float64], size: float) -> int:
     """Number of distinct cubes of edge ``size`` that hold at least one point."""
-    return int(len(np.unique(_cell_keys(np.floor(points / size).astype(np.int64)))))
+    return int(len(np.unique(cell_keys(np.floor(points / size).astype(np.int64)))))
 
 
 def estimate_band_tets(points: ArrayLike, params: BandParams, area: float | None = None) -> float:
@@ -477,7 +465,7 @@ class _NearestSamples:
 
         self.q = q
         self.delta = float(delta)
-        _, first = np.unique(_cell_keys(np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)), return_index=True)
+        _, first = np.unique(cell_keys(np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)), return_index=True)
         self.representatives = first
         self.exact = cKDTree(q, balanced_tree=False, compact_nodes=False)
         self.coarse = cKDTree(q[first], balanced_tree=False, compact_nodes=False)

@@ -365,7 +365,8 @@ def test_band_refuses_bad_input_in_one_line(kwargs, words):
 def test_cell_keys_number_cells_in_their_lexicographic_order():
     """One int64 per cell, ordered as the rows sort, equal exactly where the rows are,
     also where the cells' box is too large to number (ranks then)."""
-    from tetraquads.core.tetrahedralize import _cell_keys, occupied_voxels
+    from tetraquads.core.sampling import cell_keys as _cell_keys
+    from tetraquads.core.tetrahedralize import occupied_voxels
 
     cells = np.random.default_rng(5).integers(-40, 40, size=(5000, 3))
     keys = _cell_keys(cells)
