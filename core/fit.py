@@ -792,15 +792,21 @@ def _evaluate(v, t, h, s: _Samples, rows, c, info: dict) -> tuple[NDArray, NDArr
 #: A repair's correction is solved until its residual is this share of its first one
 #: (the new rows change the field only around the repaired tets).
 REPAIR_REDUCTION = 0.01
+#: Each repair round that still finds an unsupported piece adds the smoothness rows
+#: again at this many times the last round's weight: a piece the samples around it hold
+#: against weak rows (the pinched-off tip of a noisy sharp wedge) goes within a few
+#: rounds, while a piece that weak rows remove costs only those.
+REPAIR_GROWTH = 4.0
 
 
 def _repair(v, t, system: _System, params: FitParams, info: dict):
     """Regularise the field where its zero set has pieces that no group of samples
-    supports (core.support): smoothness rows of weight ``repair_weight`` on the edges
-    among the corners of the tets those pieces cross and their neighbours (one ring),
-    where the data leave the field free to change sign, then conjugate gradients again
-    from the last solution; up to ``repair_rounds`` times.  Returns (quadrics, per-tet
-    residual) or None when nothing was unsupported."""
+    supports (core.support): smoothness rows on the edges among the corners of the tets
+    those pieces cross and their neighbours (one ring), where the data leave the field
+    free to change sign, then conjugate gradients again from the last solution; up to
+    ``repair_rounds`` times, round k adding rows of weight ``repair_weight`` ·
+    REPAIR_GROWTH^k around the pieces still there.  Returns (quadrics, per-tet residual)
+    or None when nothing was unsupported."""
     from .support import sample_groups, unsupported_tets
 
     h, s = system.h, system.samples
@@ -812,6 +818,7 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
     smoothed = np.zeros(len(edges), dtype=bool)
     extra, extra_diagonal = None, np.zeros((n, 10, 10))
     rounds = comps = 0
+    weight = float(params.repair_weight)
     for _ in range(params.repair_rounds):
         bad, comps = unsupported_tets(TetraQuad(v, t, to_quadrics(system.c, v, h)), s.tet, groups)
         if not bad.any():
@@ -819,11 +826,9 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
         near = np.zeros(n, dtype=bool)
         near[t[bad]] = True
         near[t[near[t].any(axis=1)]] = True  # and the tets touching them
-        new = near[edges].all(axis=1) & ~smoothed
-        if not new.any():
-            break
-        smoothed |= new
-        B, diagonal = _smoothness_matrix(v, t, h, edges[new], params.repair_weight)
+        region = near[edges].all(axis=1)
+        smoothed |= region
+        B, diagonal = _smoothness_matrix(v, t, h, edges[region], weight)
         extra = B if extra is None else extra + B
         extra_diagonal += diagonal
         system.c, it, rel = _conjugate_gradients(system.N, system.diagonal, system.rhs, system.c, params, extra=extra,
@@ -831,6 +836,7 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
         info["iterations"] = info.get("iterations", 0) + it
         info["relative_residual"] = rel
         rounds += 1
+        weight *= REPAIR_GROWTH
     else:
         comps = unsupported_tets(TetraQuad(v, t, to_quadrics(system.c, v, h)), s.tet, groups)[1]
     info.update(repair_rounds=rounds, repaired_edges=int(smoothed.sum()), zero_set_components=comps)

@@ -138,8 +138,9 @@ class FitParams:
     repair_rounds:      rounds of regularising the field where its zero set has pieces
                         no group of samples supports (core.support; global fit only;
                         0 = none).
-    repair_weight:      weight of the smoothness rows those rounds add on the edges
-                        around the tets such pieces cross.
+    repair_weight:      weight of the smoothness rows the first round adds on the edges
+                        around the tets such pieces cross (each later round that still
+                        finds them adds them again, core.fit.REPAIR_GROWTH times heavier).
     """
 
     method: str = "global"

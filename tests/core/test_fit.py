@@ -385,6 +385,38 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
     assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
 
 
+def test_a_piece_the_data_hold_goes_in_later_repair_rounds():
+    """A piece of zero set that no sample lies on but the normal equations ask for (their
+    right side made that of the field with a bubble, as samples around a pinched-off
+    tip hold it): one round's smoothness rows leave it, the later rounds' heavier rows
+    remove it, and the surface still runs through the samples."""
+    from tetraquads.core.extract import extract_zero_set
+    from tetraquads.core.sampling import sample_surface, winding_numbers
+    from tetraquads.core.support import zero_set_components
+
+    v, f = star_prism()
+    p, n = sample_surface(v, f, 20_000, seed=1)
+    bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
+    d, _ = cKDTree(p).query(bv)
+    bubble = int(np.argmax(np.where(winding_numbers(p, n, bv) < 0.25, d, 0.0)))
+    pieces = {}
+    for rounds in (1, 4):
+        params = F.FitParams(repair_rounds=rounds)
+        _, info, _, system = F._fit_once(bv, bt, p, n, params, params.method)
+        c = system.c.copy()
+        c.reshape(len(bv), 10)[bubble, 9] = -3.0  # C(v) = h c₉ at the vertex: −3 edges
+        system.c = c
+        system.rhs = (system.N @ c.ravel().astype(system.N.dtype)).astype(np.float64)
+        Q, _ = F._repair(bv, bt, system, params, info)
+        verts, faces = extract_zero_set(TetraQuad(bv, bt, Q))
+        label = zero_set_components(faces, len(verts))
+        pieces[rounds] = len(np.unique(label[np.unique(faces)]))
+        assert info["repair_rounds"] == rounds and info["zero_set_components"] == pieces[rounds]
+    assert pieces == {1: 2, 4: 1}, pieces
+    far = cKDTree(p).query(verts)[0]
+    assert np.quantile(far, 0.99) < 0.25 * 2.4 / 20, np.quantile(far, 0.99)  # a quarter cell
+
+
 def test_the_solver_stops_at_its_tolerance_with_the_converged_surface():
     """The global fit ends at its tolerance, not at its iteration cap, and its field at
     the samples is that of the fit solved to machine precision (to 1e-3 of an edge)."""
