@@ -548,12 +548,63 @@ def crop_distance(tq: TetraQuad, samples: ArrayLike) -> float:
     return max(0.5 * float(np.median(edges)), 3.0 * sample_spacing(samples))
 
 
+#: The crop keeps every face within this many sample spacings of a sample: random
+#: sampling leaves gaps wider than that inside the surface (up to ~4.5 spacings among
+#: 100k samples), so only the rim beyond the samples' edge is eroded past it.
+CROP_NEAR = 1.5
+#: Neighbours of a face's balance (:func:`sample_balance`).
+CROP_NEIGHBOURS = 32
+#: Balance above which a face lies beyond the samples' edge: about 0.1 inside a uniformly
+#: sampled surface (0.43 at its 99th percentile, 32 neighbours), 4 / (3π) ≈ 0.42 on the
+#: edge of a half-plane of samples, towards 1 beyond it.
+CROP_BALANCE = 0.3
+#: A piece of the cropped mesh nearest to fewer samples than this is not a surface the
+#: samples describe (specks the erosion leaves in the rim).
+CROP_MIN_SAMPLES = 10
+
+
+def zero_set_components(faces: NDArray[np.int64], n_vertices: int) -> NDArray[np.int64]:
+    """(V,) component label of each vertex of a triangle mesh (joined along edges)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    return connected_components(g, directed=False)[1].astype(np.int64)
+
+
+def sample_balance(points: NDArray[np.float64], normals: NDArray[np.float64], samples: NDArray[np.float64], tree,
+                   k: int = CROP_NEIGHBOURS) -> NDArray[np.float64]:
+    """(P,) how one-sided the samples around each point are: |mean of the offsets of its
+    k nearest samples projected onto the plane ⟂ its normal| ÷ the k-th distance — 0
+    for samples all around it, 4 / (3π) on the straight edge of a uniform sampling, → 1
+    beyond the samples' edge.  ``tree`` is a cKDTree of ``samples``."""
+    k = int(min(k, len(samples)))
+    if len(points) == 0 or k < 1:
+        return np.zeros(len(points))
+    dk, nb = tree.query(points, k=k, workers=-1)
+    dk, nb = dk.reshape(len(points), k), nb.reshape(len(points), k)
+    offsets = samples[nb] - points[:, None]
+    offsets -= np.einsum("pki,pi->pk", offsets, normals)[..., None] * normals[:, None]
+    return np.linalg.norm(offsets.mean(axis=1), axis=1) / np.maximum(dk[:, -1], 1e-300)
+
+
 def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
                     distance: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """The triangles of a mesh whose centroid lies within ``distance`` of some sample,
-    and only the vertices they use (a watertight zero set cut open where the fit closed
-    a hole of the input).  The TetraQuad itself is not changed."""
+    """The triangles of a mesh that the samples support, and only the vertices they use
+    (a watertight zero set cut open where the fit closed a hole of the input).  The
+    TetraQuad itself is not changed.
+
+    1. A face whose centroid lies farther than ``distance`` from every sample goes.
+    2. The rim left beyond the samples' edge is eroded from that cut: the faces farther
+       than CROP_NEAR sample spacings from every sample whose samples lie to one side
+       (:func:`sample_balance` > CROP_BALANCE), joined to a face of step 1 through such
+       faces, go too.  Gaps of random sampling inside the surface have samples all
+       around them and are not joined to a cut, so they stay closed.
+    3. A piece left nearest to fewer than CROP_MIN_SAMPLES samples goes."""
     from scipy.spatial import cKDTree
+
+    from .sampling import sample_spacing
 
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -562,7 +613,30 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
         return v[:0], f
     if len(s) == 0:
         raise TetraQuadError("cropping needs the samples the fit used, and there are none")
-    d, _ = cKDTree(s).query(v[f].mean(axis=1), distance_upper_bound=float(distance), workers=-1)
-    f = f[np.isfinite(d)]
+    tree = cKDTree(s)
+    tri = v[f]
+    centroid = tri.mean(axis=1)
+    d, _ = tree.query(centroid, workers=-1)
+    keep = d <= float(distance)
+    rim = keep & (d > CROP_NEAR * sample_spacing(s, tree))
+    if rim.any() and not keep.all():
+        ids = np.flatnonzero(rim)
+        n = np.cross(tri[ids, 1] - tri[ids, 0], tri[ids, 2] - tri[ids, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        beyond = np.zeros(len(f), dtype=bool)
+        beyond[ids] = sample_balance(centroid[ids], n, s, tree) > CROP_BALANCE
+        if beyond.any():
+            label = zero_set_components(f[beyond], len(v))  # over the faces beyond only
+            cut = np.zeros(len(v), dtype=bool)
+            cut[f[~keep]] = True
+            fb = f[beyond]
+            joined = np.unique(label[fb[cut[fb]]])
+            keep[np.flatnonzero(beyond)[np.isin(label[fb[:, 0]], joined)]] = False
+    if keep.any():
+        label = zero_set_components(f[keep], len(v))[f[keep][:, 0]]
+        _, nearest = cKDTree(centroid[keep]).query(s, workers=-1)
+        votes = np.bincount(label[nearest], minlength=len(v))
+        keep[np.flatnonzero(keep)[votes[label] < CROP_MIN_SAMPLES]] = False
+    f = f[keep]
     used, inverse = np.unique(f, return_inverse=True)
     return v[used], inverse.reshape(-1, 3).astype(np.int64)

@@ -48,16 +48,6 @@ def sample_groups(points: NDArray[np.float64], k: int = GROUP_NEIGHBOURS, link: 
     return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
-def zero_set_components(faces: NDArray[np.int64], n_vertices: int) -> NDArray[np.int64]:
-    """(V,) component label of each vertex of a triangle mesh (joined along edges)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    e = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    return connected_components(g, directed=False)[1].astype(np.int64)
-
-
 def unsupported_tets(tq: TetraQuad, sample_tets: NDArray[np.int64],
                      groups: NDArray[np.int64] | Callable[[], NDArray[np.int64]]
                      ) -> tuple[NDArray[np.bool_], int]:
@@ -67,7 +57,7 @@ def unsupported_tets(tq: TetraQuad, sample_tets: NDArray[np.int64],
     them (called only when the zero set has several components); a sample belongs to
     the component that crosses its tet (samples in tets the zero set does not cross
     vote for none)."""
-    from .extract import marching_zero_set
+    from .extract import marching_zero_set, zero_set_components
 
     mask = np.zeros(tq.n_tets, dtype=bool)
     _, faces, face_tet, _ = marching_zero_set(tq, 2, positions=False)

@@ -19,6 +19,7 @@ from tetraquads.core.extract import (
     marching_zero_set,
     project_to_zero_set,
     reference_subdivision,
+    zero_set_components,
 )
 from tetraquads.core.tetraquad import TET_EDGES, TetraQuad, constant_tetraquad, tet_grid, tet_volumes
 
@@ -242,19 +243,58 @@ def test_project_to_zero_set_moves_points_onto_the_surface():
     assert not ok[moved].any() and np.array_equal(far[moved], p[moved])
 
 
+def _boundary_loops(faces):
+    """Number of boundary loops of a triangle mesh (components of its one-face edges)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    undirected = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    edges, count = np.unique(undirected, axis=0, return_counts=True)
+    b = edges[count == 1]
+    if len(b) == 0:
+        return 0
+    n = int(faces.max()) + 1
+    label = connected_components(coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n, n)), directed=False)[1]
+    return len(np.unique(label[b[:, 0]]))
+
+
 def test_crop_keeps_the_part_near_the_samples():
+    """Random samples on two caps of a sphere whose zero set is the whole sphere: the crop
+    keeps the two caps, each cut open along one loop — its rim eroded to within
+    CROP_NEAR spacings (plus a face) of the samples' edge, not left out to the crop
+    distance; the gaps between random samples inside a cap stay closed — and drops a
+    speck of mesh that hardly any sample is nearest to."""
+    from scipy.spatial import cKDTree
+
+    from tetraquads.core.extract import CROP_NEAR
+    from tetraquads.core.sampling import sample_spacing
+
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=5, jitter=0.1, seed=10)
     v, f = extract_zero_set(tq)
     rng = np.random.default_rng(4)
-    d = rng.normal(size=(4000, 3))
+    d = rng.normal(size=(6000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    samples = CENTER + RADIUS * d[d[:, 2] > 0.2]  # a cap: the rest is a "hole fill"
+    on_caps = (d[:, 2] > 0.2) | (d[:, 2] < -0.6)  # the rest is a "hole fill"
+    samples = CENTER + RADIUS * d[on_caps]
     distance = crop_distance(tq, samples)
-    assert 0.0 < distance < 0.5 * RADIUS
-    cv, cf = crop_to_samples(v, f, samples, distance)
+    spacing = sample_spacing(samples)
+    assert 0.0 < distance < 0.5 * RADIUS and distance >= 3 * spacing
+    # a speck: a small tetrahedron's surface at one sample, apart from the sphere
+    speck = samples[0] + 0.2 * spacing * np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    fv = np.concatenate([v, speck])
+    ff = np.concatenate([f, len(v) + np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])])
+    cv, cf = crop_to_samples(fv, ff, samples, distance)
     assert 0 < len(cf) < len(f) and len(np.unique(cf)) == len(cv)
+    label = zero_set_components(cf, len(cv))
+    assert len(np.unique(label)) == 2 and _boundary_loops(cf) == 2
+    # every face beyond the caps' edges lies within CROP_NEAR spacings and a face of them
     z = (cv[cf].mean(axis=1) - CENTER)[:, 2] / RADIUS
-    assert z.min() > 0.2 - 2 * distance / RADIUS and (cv[cf].mean(axis=1)[:, 2] - CENTER[2] > 0.3 * RADIUS).any()
+    face = np.sqrt(np.median(np.linalg.norm(np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]]), axis=1)))
+    beyond = (z < 0.2) & (z > -0.6)
+    edge = np.concatenate([samples[np.abs(d[on_caps, 2] - 0.2) < 0.05], samples[np.abs(d[on_caps, 2] + 0.6) < 0.05]])
+    reach = cKDTree(edge).query(cv[cf[beyond]].mean(axis=1))[0]
+    assert beyond.any() and reach.max() < CROP_NEAR * spacing + 2 * face, (reach.max() / spacing, face / spacing)
+    assert reach.max() < 0.6 * distance
     undirected, oriented = edge_counts(cf)
     assert (undirected == 1).any() and (oriented == 1).all()  # open, still consistently oriented
     with pytest.raises(TetraQuadError, match="cropping needs the samples"):

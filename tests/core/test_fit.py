@@ -355,7 +355,8 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
     through the samples."""
     from tetraquads.core.extract import extract_zero_set
     from tetraquads.core.sampling import sample_surface, winding_numbers
-    from tetraquads.core.support import sample_groups, unsupported_tets, zero_set_components
+    from tetraquads.core.extract import zero_set_components
+    from tetraquads.core.support import sample_groups, unsupported_tets
 
     def pieces(tq):
         verts, faces = extract_zero_set(tq)
@@ -392,7 +393,7 @@ def test_a_piece_the_data_hold_goes_in_later_repair_rounds():
     remove it, and the surface still runs through the samples."""
     from tetraquads.core.extract import extract_zero_set
     from tetraquads.core.sampling import sample_surface, winding_numbers
-    from tetraquads.core.support import zero_set_components
+    from tetraquads.core.extract import zero_set_components
 
     v, f = star_prism()
     p, n = sample_surface(v, f, 20_000, seed=1)
