@@ -5,15 +5,15 @@ Poisson (open3d) on the same points, in the same run.
 
 Inputs: the meshes of ``../shared/data`` (bunny, spot, fandisk; skipped with a message
 when absent), procedural shapes made here (a thin disk, a tube along a trefoil knot, a
-faceted low-poly solid, a creased box, a critter with horns, ears and a tail), and a
-*scan* of each (``NAME-scan``): ``--samples`` area-uniform points with Gaussian noise of
+faceted low-poly solid, a creased box, a critter with horns, ears and a tail; an open
+curved sheet, the leaf), and a *scan* of each (``NAME-scan``): ``--samples`` area-uniform points with Gaussian noise of
 σ = 0.2 % or 0.5 % of the diagonal (alternating along the list of all inputs, so a scan
 gets the same σ and seed in any ``--inputs`` subset) plus 0.5 % outliers uniform in
 the box, written without normals to an ``.xyz`` file.
 
 For each input the product's own command line runs in a child process with its defaults:
 ``batch.py build INPUT --tetraquad OUT.npz --mesh OUT.ply`` (plus ``--crop`` on open
-inputs, the bunny and its scan).  Its build time is the ``seconds`` the build records in
+inputs, the bunny, the leaf and their scans).  Its build time is the ``seconds`` the build records in
 the TetraQuad's metadata (sampling or normals, band, fit; per stage in ``timings``), the
 wall time of the whole command is given beside it.  Screened Poisson
 (``create_from_point_cloud_poisson``) runs on the same points: for a mesh the samples and
@@ -54,8 +54,11 @@ DATA = ROOT.parent / "shared" / "data"
 
 FILES = {"bunny": "stanford-bunny.obj", "spot": "spot.obj", "fandisk": "fandisk.obj"}
 PROCEDURAL = ("disk", "knot", "facets", "creased", "critter")
+#: open shapes added after the list above (and its scans), so every input before them
+#: keeps its noise level and seed
+OPEN_SHAPES = ("leaf",)
 #: inputs with holes: their --mesh output is cropped (--crop)
-OPEN = {"bunny"}
+OPEN = {"bunny", *OPEN_SHAPES}
 METRIC_POINTS = 200_000
 FAR_DISTANCE = 0.01
 NORMAL_ANGLE = 30.0
@@ -86,10 +89,20 @@ def _grid_surface(point, nu: int, nv: int, wrap_u: bool, wrap_v: bool):
 
 
 def procedural(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """Closed test shapes: thin parts, creases, facets, a knotted tube, protrusions."""
+    """Test shapes: closed ones with thin parts, creases, facets, a knotted tube,
+    protrusions; and an open, curved sheet."""
     import trimesh
 
-    if name == "disk":  # a thin plate with sharp rims: 4 % of its diameter thick
+    if name == "leaf":  # an open sheet, an oval narrowing to its tips, curled and waved
+        def point(U, V):
+            a, r = 2 * np.pi * U, np.sqrt(V)  # polar over the unit disk, area-fair rings
+            x, y = 1.2 * r * np.cos(a), 0.6 * r * np.sin(a) * (1 - 0.5 * (r * np.cos(a)) ** 2)
+            return np.stack([x, y, 0.35 * y**2 + 0.08 * np.sin(3 * x) + 0.1 * x**2], -1)
+        v, f = _grid_surface(point, 240, 90, True, False)
+        m = trimesh.Trimesh(v, f, process=True)  # the rings' centre points merge into one
+        m.update_faces(m.nondegenerate_faces())
+        m.remove_unreferenced_vertices()
+    elif name == "disk":  # a thin plate with sharp rims: 4 % of its diameter thick
         m = trimesh.creation.cylinder(radius=1.0, height=0.08, sections=160)
     elif name == "knot":  # a tube around a trefoil knot
         def point(U, V):
@@ -295,7 +308,7 @@ def run_poisson(points, normals, depth: int):
 
 def default_inputs() -> list[str]:
     names = list(FILES) + list(PROCEDURAL)
-    return names + [f"{n}-scan" for n in names]
+    return names + [f"{n}-scan" for n in names] + [x for n in OPEN_SHAPES for x in (n, f"{n}-scan")]
 
 
 def bench_input(name: str, args, workdir: Path) -> list[dict]:

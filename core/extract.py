@@ -554,10 +554,17 @@ def crop_distance(tq: TetraQuad, samples: ArrayLike) -> float:
 CROP_NEAR = 1.5
 #: Neighbours of a face's balance (:func:`sample_balance`).
 CROP_NEIGHBOURS = 32
-#: Balance above which a face lies beyond the samples' edge: about 0.1 inside a uniformly
-#: sampled surface (0.43 at its 99th percentile, 32 neighbours), 4 / (3π) ≈ 0.42 on the
-#: edge of a half-plane of samples, towards 1 beyond it.
+#: Balance above which a face lies beyond the samples' edge: 4 / (3π) ≈ 0.42 on the edge
+#: of a half-plane of samples, towards 1 beyond it; on closed inputs the faces farther
+#: than CROP_NEAR spacings from every sample have a median of 0.1–0.12 and a 99th
+#: percentile of 0.27–0.32 (six meshes and scans, 32 neighbours).
 CROP_BALANCE = 0.3
+#: Balance beyond doubt: a face with it starts the erosion by itself, without a face of
+#: step 1 next to it (the fold of the zero set round a sheet's edge lies within the crop
+#: distance), and a face nearer than CROP_NEAR spacings to a sample with it is beyond
+#: too (the fringe of a noisy scan's edge).  Above the largest on those closed inputs:
+#: 0.37–0.46 for the faces, 0.36–0.45 for the samples themselves.
+CROP_SEED_BALANCE = 0.6
 #: A piece of the cropped mesh nearest to fewer samples than this is not a surface the
 #: samples describe (specks the erosion leaves in the rim).
 CROP_MIN_SAMPLES = 10
@@ -573,20 +580,26 @@ def zero_set_components(faces: NDArray[np.int64], n_vertices: int) -> NDArray[np
     return connected_components(g, directed=False)[1].astype(np.int64)
 
 
-def sample_balance(points: NDArray[np.float64], normals: NDArray[np.float64], samples: NDArray[np.float64], tree,
-                   k: int = CROP_NEIGHBOURS) -> NDArray[np.float64]:
+def sample_balance(points: NDArray[np.float64], samples: NDArray[np.float64], sample_normals: NDArray[np.float64],
+                   tree, k: int = CROP_NEIGHBOURS) -> NDArray[np.float64]:
     """(P,) how one-sided the samples around each point are: |mean of the offsets of its
-    k nearest samples projected onto the plane ⟂ its normal| ÷ the k-th distance — 0
-    for samples all around it, 4 / (3π) on the straight edge of a uniform sampling, → 1
-    beyond the samples' edge.  ``tree`` is a cKDTree of ``samples``."""
+    k nearest samples, projected onto the plane ⟂ their dominant normal| ÷ the k-th
+    distance — 0 for samples all around it, 4 / (3π) on the straight edge of a uniform
+    sampling, → 1 beyond the samples' edge, whatever way the point's own surface turns
+    there (the zero set folds round the edge of a sheet).  The dominant normal is the
+    principal axis of the samples' normals (n nᵀ summed: the two sides of a thin plate
+    agree), so offsets along it — curvature, a crease's two faces, noise — do not
+    count.  ``tree`` is a cKDTree of ``samples``."""
     k = int(min(k, len(samples)))
     if len(points) == 0 or k < 1:
         return np.zeros(len(points))
     dk, nb = tree.query(points, k=k, workers=-1)
     dk, nb = dk.reshape(len(points), k), nb.reshape(len(points), k)
-    offsets = samples[nb] - points[:, None]
-    offsets -= np.einsum("pki,pi->pk", offsets, normals)[..., None] * normals[:, None]
-    return np.linalg.norm(offsets.mean(axis=1), axis=1) / np.maximum(dk[:, -1], 1e-300)
+    n = sample_normals[nb]
+    axis = np.linalg.eigh(np.einsum("pki,pkj->pij", n, n))[1][:, :, -1]
+    mean = (samples[nb] - points[:, None]).mean(axis=1)
+    mean -= np.einsum("pi,pi->p", mean, axis)[:, None] * axis
+    return np.linalg.norm(mean, axis=1) / np.maximum(dk[:, -1], 1e-300)
 
 
 def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
@@ -596,11 +609,13 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
     TetraQuad itself is not changed.
 
     1. A face whose centroid lies farther than ``distance`` from every sample goes.
-    2. The rim left beyond the samples' edge is eroded from that cut: the faces farther
-       than CROP_NEAR sample spacings from every sample whose samples lie to one side
-       (:func:`sample_balance` > CROP_BALANCE), joined to a face of step 1 through such
-       faces, go too.  Gaps of random sampling inside the surface have samples all
-       around them and are not joined to a cut, so they stay closed.
+    2. The rim left beyond the samples' edge is eroded from that cut.  A face is beyond
+       the edge when it lies farther than CROP_NEAR sample spacings from every sample and
+       its samples lie to one side (:func:`sample_balance` > CROP_BALANCE), or when the
+       balance is beyond doubt (> CROP_SEED_BALANCE; a face nearer than CROP_NEAR takes
+       its nearest sample's).  The faces beyond joined through faces beyond to a face of
+       step 1 or to one beyond doubt go.  Gaps of random sampling inside the surface
+       have samples all around them and are joined to neither, so they stay closed.
     3. A piece left nearest to fewer than CROP_MIN_SAMPLES samples goes."""
     from scipy.spatial import cKDTree
 
@@ -616,22 +631,25 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
     tree = cKDTree(s)
     tri = v[f]
     centroid = tri.mean(axis=1)
-    d, _ = tree.query(centroid, workers=-1)
+    d, nearest_sample = tree.query(centroid, workers=-1)
     keep = d <= float(distance)
     rim = keep & (d > CROP_NEAR * sample_spacing(s, tree))
-    if rim.any() and not keep.all():
-        ids = np.flatnonzero(rim)
-        n = np.cross(tri[ids, 1] - tri[ids, 0], tri[ids, 2] - tri[ids, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        beyond = np.zeros(len(f), dtype=bool)
-        beyond[ids] = sample_balance(centroid[ids], n, s, tree) > CROP_BALANCE
-        if beyond.any():
-            label = zero_set_components(f[beyond], len(v))  # over the faces beyond only
-            cut = np.zeros(len(v), dtype=bool)
-            cut[f[~keep]] = True
-            fb = f[beyond]
-            joined = np.unique(label[fb[cut[fb]]])
-            keep[np.flatnonzero(beyond)[np.isin(label[fb[:, 0]], joined)]] = False
+    # each sample's normal: that of the mesh's face nearest to it (the fitted surface
+    # runs through the samples, smoother than their noise)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    sn = normal[cKDTree(centroid).query(s, workers=-1)[1]]
+    balance = sample_balance(s, s, sn, tree)[nearest_sample]
+    ids = np.flatnonzero(rim)
+    balance[ids] = sample_balance(centroid[ids], s, sn, tree)
+    beyond = (rim & (balance > CROP_BALANCE)) | (balance > CROP_SEED_BALANCE)
+    if beyond.any():
+        label = zero_set_components(f[beyond], len(v))  # over the faces beyond only
+        cut = np.zeros(len(v), dtype=bool)
+        cut[f[~keep]] = True
+        fb = f[beyond]
+        joined = np.union1d(label[fb[cut[fb]]], label[f[balance > CROP_SEED_BALANCE][:, 0]])
+        keep[np.flatnonzero(beyond)[np.isin(label[fb[:, 0]], joined)]] = False
     if keep.any():
         label = zero_set_components(f[keep], len(v))[f[keep][:, 0]]
         _, nearest = cKDTree(centroid[keep]).query(s, workers=-1)

@@ -301,6 +301,35 @@ def test_crop_keeps_the_part_near_the_samples():
         crop_to_samples(v, f, np.zeros((0, 3)), distance)
 
 
+def test_crop_erodes_the_fold_round_a_sheets_edge_without_a_cut():
+    """Random samples on a flat disk and a zero set that folds round its edge (a flat
+    closed ellipsoid a little wider than the disk), all of it within the crop distance:
+    no face is dropped by distance, yet the fold goes — both sides are kept out to
+    within CROP_NEAR spacings and a face of the disk's edge, each one piece with one
+    boundary loop."""
+    from tetraquads.core.extract import CROP_NEAR
+    from tetraquads.core.sampling import sample_spacing
+
+    rng = np.random.default_rng(8)
+    r, a = np.sqrt(rng.uniform(size=8000)), rng.uniform(0, 2 * np.pi, size=8000)
+    samples = np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(r)], 1)
+    spacing = sample_spacing(samples)
+    m = trimesh.creation.icosphere(subdivisions=6)
+    v = np.asarray(m.vertices) * np.array([1.1, 1.1, 0.02])
+    f = np.asarray(m.faces)
+    distance = 1.0  # the whole fold is within it
+    cv, cf = crop_to_samples(v, f, samples, distance)
+    centroid = cv[cf].mean(axis=1)
+    radius = np.linalg.norm(centroid[:, :2], axis=1)
+    face = np.sqrt(np.median(np.linalg.norm(np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]]), axis=1)))
+    assert radius.max() < 1 + CROP_NEAR * spacing + 2 * face, ((radius.max() - 1) / spacing, face / spacing)
+    inner = np.linalg.norm(v[f].mean(axis=1)[:, :2], axis=1) < 0.95
+    assert len(cf) >= inner.sum()
+    label = zero_set_components(cf, len(cv))
+    assert len(np.unique(label)) == 2 and _boundary_loops(cf) == 2
+    assert (centroid[:, 2] > 0).sum() > 0.45 * len(cf) and (centroid[:, 2] < 0).sum() > 0.45 * len(cf)
+
+
 def test_bad_tolerance():
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=2)
     with pytest.raises(TetraQuadError, match="tolerance must be a finite number"):
