@@ -565,6 +565,9 @@ CROP_BALANCE = 0.3
 #: too (the fringe of a noisy scan's edge).  Above the largest on those closed inputs:
 #: 0.37–0.46 for the faces, 0.36–0.45 for the samples themselves.
 CROP_SEED_BALANCE = 0.6
+#: Points whose balance is computed at a time (their k neighbours' arrays are ~1.5 kB
+#: each, so memory stays bounded whatever the number of samples).
+BALANCE_CHUNK = 65_536
 #: A piece of the cropped mesh nearest to fewer samples than this is not a surface the
 #: samples describe (specks the erosion leaves in the rim).
 CROP_MIN_SAMPLES = 10
@@ -591,15 +594,19 @@ def sample_balance(points: NDArray[np.float64], samples: NDArray[np.float64], sa
     agree), so offsets along it — curvature, a crease's two faces, noise — do not
     count.  ``tree`` is a cKDTree of ``samples``."""
     k = int(min(k, len(samples)))
-    if len(points) == 0 or k < 1:
-        return np.zeros(len(points))
-    dk, nb = tree.query(points, k=k, workers=-1)
-    dk, nb = dk.reshape(len(points), k), nb.reshape(len(points), k)
-    n = sample_normals[nb]
-    axis = np.linalg.eigh(np.einsum("pki,pkj->pij", n, n))[1][:, :, -1]
-    mean = (samples[nb] - points[:, None]).mean(axis=1)
-    mean -= np.einsum("pi,pi->p", mean, axis)[:, None] * axis
-    return np.linalg.norm(mean, axis=1) / np.maximum(dk[:, -1], 1e-300)
+    out = np.zeros(len(points))
+    if k < 1:
+        return out
+    for lo in range(0, len(points), BALANCE_CHUNK):  # (chunk, k, 3) arrays at a time
+        p = points[lo:lo + BALANCE_CHUNK]
+        dk, nb = tree.query(p, k=k, workers=-1)
+        dk, nb = dk.reshape(len(p), k), nb.reshape(len(p), k)
+        n = sample_normals[nb]
+        axis = np.linalg.eigh(np.einsum("pki,pkj->pij", n, n))[1][:, :, -1]
+        mean = (samples[nb] - p[:, None]).mean(axis=1)
+        mean -= np.einsum("pi,pi->p", mean, axis)[:, None] * axis
+        out[lo:lo + BALANCE_CHUNK] = np.linalg.norm(mean, axis=1) / np.maximum(dk[:, -1], 1e-300)
+    return out
 
 
 def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
