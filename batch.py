@@ -675,7 +675,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--tetraquad", metavar="OUT.npz", required=True, help="write the TetraQuad (.npz: vertices, tets, quadrics, samples, normals, metadata)")
     b.add_argument("--mesh", metavar="OUT.ply", help="also write the extracted zero set C = 0 as a triangle mesh (.ply, .obj, .stl, .off, .glb)")
     b.add_argument("--subdivisions", type=_subdivisions, metavar="N", help=f"--mesh: marching-tetrahedra level of each tetrahedron before the adaptive refinement where the surface curves (1-{MAX_MESH_SUBDIVISIONS}, default {_extract_default()})")
-    b.add_argument("--crop", action="store_true", help="--mesh: drop the parts of the surface far from every sample (open scans keep their holes; the TetraQuad is unchanged)")
+    b.add_argument("--crop", action="store_true", help="--mesh: drop the parts of the surface the samples do not support, far from every sample or beyond their edge (open scans keep their holes; the TetraQuad is unchanged)")
     b.add_argument("--blend", metavar="OUT.blend", help="also write a .blend holding the TetraQuad object")
     b.add_argument("--image", metavar="OUT.png", help=f"also render a screenshot, framed automatically ({DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]}, transparent background)")
     b.add_argument("--samples", type=_positive_int, metavar="N", help=f"number of surface samples drawn from a mesh (default {defaults['samples']})")

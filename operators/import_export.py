@@ -319,7 +319,7 @@ SUBDIVISIONS = IntProperty(
 
 CROP = BoolProperty(
     name="Crop",
-    description="Drop the parts of the surface far from every sample the fit used (open scans keep their holes; the TetraQuad is unchanged)",
+    description="Drop the parts of the surface the fit's samples do not support: far from every sample or beyond their edge (open scans keep their holes; the TetraQuad is unchanged)",
     default=False,
 )
 

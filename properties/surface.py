@@ -18,7 +18,7 @@ class TETRAQUAD_PG_surface(bpy.types.PropertyGroup):
     )
     mesh_crop: BoolProperty(
         name="Crop",
-        description="Convert to Mesh and Export drop the parts of the surface far from every sample the fit used (open scans keep their holes)",
+        description="Convert to Mesh and Export drop the parts of the surface the fit's samples do not support: far from every sample or beyond their edge (open scans keep their holes)",
         default=False,
     )
 
