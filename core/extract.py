@@ -626,7 +626,7 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
     3. A piece left nearest to fewer than CROP_MIN_SAMPLES samples goes."""
     from scipy.spatial import cKDTree
 
-    from .sampling import sample_spacing
+    from .sampling import face_areas_normals, sample_spacing
 
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -636,16 +636,13 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
     if len(s) == 0:
         raise TetraQuadError("cropping needs the samples the fit used, and there are none")
     tree = cKDTree(s)
-    tri = v[f]
-    centroid = tri.mean(axis=1)
+    centroid = v[f].mean(axis=1)
     d, nearest_sample = tree.query(centroid, workers=-1)
     keep = d <= float(distance)
     rim = keep & (d > CROP_NEAR * sample_spacing(s, tree))
     # each sample's normal: that of the mesh's face nearest to it (the fitted surface
     # runs through the samples, smoother than their noise)
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-    sn = normal[cKDTree(centroid).query(s, workers=-1)[1]]
+    sn = face_areas_normals(v, f)[1][cKDTree(centroid).query(s, workers=-1)[1]]
     balance = sample_balance(s, s, sn, tree)[nearest_sample]
     ids = np.flatnonzero(rim)
     balance[ids] = sample_balance(centroid[ids], s, sn, tree)

@@ -258,6 +258,13 @@ def _boundary_loops(faces):
     return len(np.unique(label[b[:, 0]]))
 
 
+def _face_size(vertices, faces):
+    """Typical edge of a triangle mesh: √(median of twice the face areas)."""
+    from tetraquads.core.sampling import face_areas_normals
+
+    return float(np.sqrt(np.median(2 * face_areas_normals(vertices, faces)[0])))
+
+
 def test_crop_keeps_the_part_near_the_samples():
     """Random samples on two caps of a sphere whose zero set is the whole sphere: the crop
     keeps the two caps, each cut open along one loop — its rim eroded to within
@@ -289,7 +296,7 @@ def test_crop_keeps_the_part_near_the_samples():
     assert len(np.unique(label)) == 2 and _boundary_loops(cf) == 2
     # every face beyond the caps' edges lies within CROP_NEAR spacings and a face of them
     z = (cv[cf].mean(axis=1) - CENTER)[:, 2] / RADIUS
-    face = np.sqrt(np.median(np.linalg.norm(np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]]), axis=1)))
+    face = _face_size(cv, cf)
     beyond = (z < 0.2) & (z > -0.6)
     edge = np.concatenate([samples[np.abs(d[on_caps, 2] - 0.2) < 0.05], samples[np.abs(d[on_caps, 2] + 0.6) < 0.05]])
     reach = cKDTree(edge).query(cv[cf[beyond]].mean(axis=1))[0]
@@ -321,7 +328,7 @@ def test_crop_erodes_the_fold_round_a_sheets_edge_without_a_cut():
     cv, cf = crop_to_samples(v, f, samples, distance)
     centroid = cv[cf].mean(axis=1)
     radius = np.linalg.norm(centroid[:, :2], axis=1)
-    face = np.sqrt(np.median(np.linalg.norm(np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]]), axis=1)))
+    face = _face_size(cv, cf)
     assert radius.max() < 1 + CROP_NEAR * spacing + 2 * face, ((radius.max() - 1) / spacing, face / spacing)
     inner = np.linalg.norm(v[f].mean(axis=1)[:, :2], axis=1) < 0.95
     assert len(cf) >= inner.sum()

@@ -346,6 +346,28 @@ def star_prism():
     return v, f
 
 
+def _zero_set_pieces(tq):
+    """(components of the extracted zero set, its vertices)."""
+    from tetraquads.core.extract import extract_zero_set, zero_set_components
+
+    verts, faces = extract_zero_set(tq)
+    label = zero_set_components(faces, len(verts))
+    return len(np.unique(label[np.unique(faces)])), verts
+
+
+def _star_band_and_bubble():
+    """20k samples of the star prism, its band (20 cells), and the band vertex farthest
+    outside the samples (winding number < 1/4), where a test puts a bubble."""
+    from tetraquads.core.sampling import sample_surface, winding_numbers
+
+    v, f = star_prism()
+    p, n = sample_surface(v, f, 20_000, seed=1)
+    bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
+    d, _ = cKDTree(p).query(bv)
+    bubble = int(np.argmax(np.where(winding_numbers(p, n, bv) < 0.25, d, 0.0)))
+    return p, n, bv, bt, bubble
+
+
 def test_unsupported_pieces_of_the_zero_set_are_repaired():
     """Beyond the star's sharp tips the quadrics of the two faces extrapolate into empty
     space; with the prior's signs there (the winding number's where the tangent planes
@@ -353,26 +375,13 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
     sample lies on — a bubble put into the solved field at the vertex farthest outside
     the samples — is regularised away by the repair, and the surface still runs
     through the samples."""
-    from tetraquads.core.extract import extract_zero_set
-    from tetraquads.core.sampling import sample_surface, winding_numbers
-    from tetraquads.core.extract import zero_set_components
     from tetraquads.core.support import sample_groups, unsupported_tets
 
-    def pieces(tq):
-        verts, faces = extract_zero_set(tq)
-        label = zero_set_components(faces, len(verts))
-        return len(np.unique(label[np.unique(faces)])), verts
-
-    v, f = star_prism()
-    p, n = sample_surface(v, f, 20_000, seed=1)
-    bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
+    p, n, bv, bt, bubble = _star_band_and_bubble()
     res = F.fit(bv, bt, Samples(p, n), F.FitParams(repair_rounds=0))
-    assert pieces(TetraQuad(res.vertices, res.tets, res.quadrics))[0] == 1
+    assert _zero_set_pieces(TetraQuad(res.vertices, res.tets, res.quadrics))[0] == 1
     params = F.FitParams()
     _, info, _, system = F._fit_once(bv, bt, p, n, params, params.method)
-    d, _ = cKDTree(p).query(bv)
-    outside = winding_numbers(p, n, bv) < 0.25
-    bubble = int(np.argmax(np.where(outside, d, 0.0)))
     system.c = system.c.copy()
     system.c.reshape(len(bv), 10)[bubble, 9] = -3.0  # C(v) = h c₉ at the vertex: −3 edges
     groups = sample_groups(system.samples.points)
@@ -380,7 +389,7 @@ def test_unsupported_pieces_of_the_zero_set_are_repaired():
     before = TetraQuad(bv, bt, F.to_quadrics(system.c.reshape(len(bv), 10), bv, h))
     assert unsupported_tets(before, system.samples.tet, groups)[1] == 2
     Q, _ = F._repair(bv, bt, system, params, info)
-    count, verts = pieces(TetraQuad(bv, bt, Q))
+    count, verts = _zero_set_pieces(TetraQuad(bv, bt, Q))
     assert count == 1 and info["repair_rounds"] >= 1 and info["zero_set_components"] == 1
     d, _ = cKDTree(p).query(verts)
     assert np.quantile(d, 0.99) < 0.25 * 2.4 / 20, np.quantile(d, 0.99)  # a quarter cell
@@ -391,15 +400,7 @@ def test_a_piece_the_data_hold_goes_in_later_repair_rounds():
     right side made that of the field with a bubble, as samples around a pinched-off
     tip hold it): one round's smoothness rows leave it, the later rounds' heavier rows
     remove it, and the surface still runs through the samples."""
-    from tetraquads.core.extract import extract_zero_set
-    from tetraquads.core.sampling import sample_surface, winding_numbers
-    from tetraquads.core.extract import zero_set_components
-
-    v, f = star_prism()
-    p, n = sample_surface(v, f, 20_000, seed=1)
-    bv, bt = band(p, n=20, lower=-1.2, upper=1.2)
-    d, _ = cKDTree(p).query(bv)
-    bubble = int(np.argmax(np.where(winding_numbers(p, n, bv) < 0.25, d, 0.0)))
+    p, n, bv, bt, bubble = _star_band_and_bubble()
     pieces = {}
     for rounds in (1, 4):
         params = F.FitParams(repair_rounds=rounds)
@@ -409,9 +410,7 @@ def test_a_piece_the_data_hold_goes_in_later_repair_rounds():
         system.c = c
         system.rhs = (system.N @ c.ravel().astype(system.N.dtype)).astype(np.float64)
         Q, _ = F._repair(bv, bt, system, params, info)
-        verts, faces = extract_zero_set(TetraQuad(bv, bt, Q))
-        label = zero_set_components(faces, len(verts))
-        pieces[rounds] = len(np.unique(label[np.unique(faces)]))
+        pieces[rounds], verts = _zero_set_pieces(TetraQuad(bv, bt, Q))
         assert info["repair_rounds"] == rounds and info["zero_set_components"] == pieces[rounds]
     assert pieces == {1: 2, 4: 1}, pieces
     far = cKDTree(p).query(verts)[0]
