@@ -314,21 +314,37 @@ def _sample_rows(v: NDArray, t: NDArray, h: NDArray, s: _Samples):
     """Value rows (P,4,10) and gradient rows (P,3,4,10) in the local unknowns c_k.
 
     C(p) = Σ_k λ_k h_k ψ(u_k)·c_k,  ∇C(p) = Σ_k [λ_k ∂ψ(u_k) c_k + ∇λ_k h_k ψ(u_k)·c_k];
-    value rows are divided by h_s, the mean scale of the sample's tet.
+    value rows are divided by h_s, the mean scale of the sample's tet.  Formed in chunks
+    of ROW_CHUNK samples on a few threads (elementwise, so the same as in one piece).
     """
+    from .threads import over_chunks
+
+    P = len(s.points)
     corners = t[s.tet]  # (P,4)
-    hk = h[corners]  # (P,4)
-    u = (s.points[:, None, :] - v[corners]) / hk[..., None]  # (P,4,3)
-    psi = basis(u)  # (P,4,10)
-    hs = hk.mean(axis=1)
-    value = (s.lam * hk / hs[:, None])[..., None] * psi
-    grad = (s.dlam.transpose(0, 2, 1) * hk[:, None, :])[..., None] * psi[:, None]  # (P,3,4,10)
-    # + λ_k ∂_d ψ(u_k): four entries per direction d (_DPSI_ENTRIES)
-    lam2 = 2.0 * s.lam
-    for d, entries in enumerate(_DPSI_ENTRIES):
-        for col, axis in entries:
-            grad[:, d, :, col] += lam2 * u[..., axis] if axis >= 0 else lam2
+    value = np.empty((P, 4, 10))
+    grad = np.empty((P, 3, 4, 10))
+
+    def job(part: slice) -> None:
+        hk = h[corners[part]]  # (m,4)
+        u = (s.points[part, None, :] - v[corners[part]]) / hk[..., None]  # (m,4,3)
+        psi = basis(u)  # (m,4,10)
+        hs = hk.mean(axis=1)
+        lam = s.lam[part]
+        value[part] = (lam * hk / hs[:, None])[..., None] * psi
+        g = grad[part]
+        np.multiply((s.dlam[part].transpose(0, 2, 1) * hk[:, None, :])[..., None], psi[:, None], out=g)
+        # + λ_k ∂_d ψ(u_k): four entries per direction d (_DPSI_ENTRIES)
+        lam2 = 2.0 * lam
+        for d, entries in enumerate(_DPSI_ENTRIES):
+            for col, axis in entries:
+                g[:, d, :, col] += lam2 * u[..., axis] if axis >= 0 else lam2
+
+    over_chunks(P, ROW_CHUNK, job)
     return corners, value, grad
+
+
+#: Samples whose rows :func:`_sample_rows` forms at once on one thread.
+ROW_CHUNK = 8192
 
 
 def _block_accumulate(index: NDArray, blocks: NDArray, n: int) -> NDArray:
@@ -451,24 +467,30 @@ def _chunk(K: int) -> int:
     return max(1, GRAM_CHUNK_BYTES // (8 * (10 * K) ** 2))
 
 
-def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, out: NDArray[np.float64]) -> None:
+def _gram_blocks(make_rows: Callable[[slice], NDArray], G: int, group: NDArray, pair: NDArray,
+                 out: NDArray[np.float64]) -> None:
     """Add to ``out`` (n_pairs, 10, 10) Σ_g of the 10×10 blocks (a, b) of R_gᵀR_g, summed
     per pair id (in place: the normal matrix's blocks are held once).
 
-    rows (G, r, K, 10): r rows of each group g on the unknowns of its K corners; group (G,):
-    a sorted id of the set of corners g's rows live on (the sample's tet) — groups with the
-    same id are summed first; pair (ids, K·K): pair id of corner pair (a, b) at a·K + b per
-    group id.  The products run in ``out``'s precision (:func:`matrix_dtype`: in single
-    precision the Gram blocks are as close to the exact ones as their rounding to it)."""
-    G, r, K, _ = rows.shape
-    chunk = _chunk(K)
+    ``make_rows(part)`` (m, r, K, 10): the r rows of each group g in the slice ``part`` of
+    range(G) on the unknowns of its K corners; group (G,): a sorted id of the set of
+    corners g's rows live on (the sample's tet) — groups with the same id are summed
+    first; pair (ids, K·K): pair id of corner pair (a, b) at a·K + b per group id.  The
+    products run in ``out``'s precision (:func:`matrix_dtype`: in single precision the
+    Gram blocks are as close to the exact ones as their rounding to it).  Chunks are
+    formed on a few threads and added in their order
+    (:func:`core.threads.over_chunks_in_order`), so the sum is a sequential run's."""
+    from .threads import over_chunks_in_order
+
     flat = out.reshape(len(out), 100)
     dtype = out.dtype
-    for lo in range(0, G, chunk):
-        R = rows[lo : lo + chunk].reshape(-1, r, K * 10).astype(dtype, copy=False)
-        m = len(R)
+
+    def job(part: slice) -> tuple[NDArray, NDArray]:
+        rows = make_rows(part)
+        m, r, K, _ = rows.shape
+        R = rows.reshape(m, r, K * 10).astype(dtype, copy=False)
         gram = np.matmul(np.ascontiguousarray(np.swapaxes(R, 1, 2)), R).reshape(m, -1)  # (m, 100K²)
-        g = group[lo : lo + chunk]
+        g = group[part]
         start = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
         u = len(start)
         seg = sp.csr_matrix((np.ones(m, dtype), np.arange(m), np.r_[start, m]), shape=(u, m))
@@ -476,7 +498,13 @@ def _gram_blocks(rows: NDArray, group: NDArray, pair: NDArray, out: NDArray[np.f
         gram = gram.reshape(u, K, 10, K, 10).transpose(0, 1, 3, 2, 4).reshape(u * K * K, 100)
         ids, inverse = np.unique(pair[g[start]].ravel(), return_inverse=True)
         S = sp.csr_matrix((np.ones(u * K * K, dtype), (inverse, np.arange(u * K * K))), shape=(len(ids), u * K * K))
-        flat[ids] += S @ gram
+        return ids, S @ gram
+
+    def consume(result: tuple[NDArray, NDArray]) -> None:
+        ids, blocks = result
+        flat[ids] += blocks
+
+    over_chunks_in_order(G, _chunk(int(round(np.sqrt(pair.shape[1])))), job, consume)
 
 
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
@@ -507,19 +535,21 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
     blocks = np.zeros((len(keys), 10, 10), dtype=dtype)
     if k > 1:
-        _gram_blocks(wv * value[order][:, None], sample_tet, pair, blocks)
+        _gram_blocks(lambda part: wv * value[order[part]][:, None], P, sample_tet, pair, blocks)
         sub = np.arange(0, P, k)
-        sub_order = np.argsort(s.tet[sub], kind="stable")
-        sub_tet = np.searchsorted(tet_ids, s.tet[sub][sub_order])
-        _gram_blocks(wg * grad[sub][sub_order], sub_tet, pair, blocks)
+        sub_order = sub[np.argsort(s.tet[sub], kind="stable")]
+        sub_tet = np.searchsorted(tet_ids, s.tet[sub_order])
+        _gram_blocks(lambda part: wg * grad[sub_order[part]], len(sub), sub_tet, pair, blocks)
     else:
-        step = _chunk(4)
-        for lo in range(0, P, step):
-            chunk = order[lo : lo + step]
+
+        def value_and_gradient_rows(part: slice) -> NDArray:
+            chunk = order[part]
             rows = np.empty((len(chunk), 4, 4, 10))
             rows[:, 0] = wv * value[chunk]
             rows[:, 1:] = wg * grad[chunk]
-            _gram_blocks(rows, sample_tet[lo : lo + step], pair, blocks)
+            return rows
+
+        _gram_blocks(value_and_gradient_rows, P, sample_tet, pair, blocks)
     # r = Aᵀb: the gradient rows ∇C(p_s) = n_s
     gsum = np.einsum("sdkc,sd->skc", grad[::k], (wg * wg) * s.normals[::k])  # (Pg,4,10)
     r = _block_accumulate(corners[::k].ravel(), gsum.reshape(-1, 10), n).ravel()
@@ -543,13 +573,15 @@ def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
     its own pair (i, j) and (j, i) — added without a search — and its two diagonal
     blocks are summed per vertex (``on``: the positions of the diagonal blocks); the
     products in ``blocks``' precision (:func:`_gram_blocks`)."""
+    from .threads import over_chunks_in_order
+
     n = len(v)
     flat = blocks.reshape(len(blocks), 100)
     diagonal = np.zeros((n, 100), dtype=blocks.dtype)
     i6 = np.arange(6)
-    step = _chunk(2)
-    for lo in range(0, len(edges), step):
-        e = edges[lo : lo + step]
+
+    def job(part: slice) -> tuple[slice, NDArray, NDArray, NDArray]:
+        e = edges[part]
         m = len(e)
         _, vg, hess = _smoothness_rows(v, t, h, params, e)
         R = vg.reshape(m, 4, 20).astype(blocks.dtype)
@@ -557,9 +589,20 @@ def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
         gram = gram.transpose(0, 1, 3, 2, 4).reshape(m, 4, 100)  # (0,0), (0,1), (1,0), (1,1)
         # the Hessian rows: entry (i, i), i < 6, of each block
         gram[:, :, 11 * i6] += (hess[:, :, :, None] * hess[:, :, None, :]).reshape(m, 6, 4).transpose(0, 2, 1)
-        flat[epair[lo : lo + step, 1]] += gram[:, 1]
-        flat[epair[lo : lo + step, 2]] += gram[:, 2]
-        diagonal += _block_accumulate(e[:, 0], gram[:, 0], n) + _block_accumulate(e[:, 1], gram[:, 3], n)
+        # the two diagonal blocks, summed per vertex of the chunk
+        ends, inverse = np.unique(e.ravel(), return_inverse=True)
+        inverse = inverse.reshape(m, 2)
+        on_ends = _block_accumulate(inverse[:, 0], gram[:, 0], len(ends)) + _block_accumulate(inverse[:, 1], gram[:, 3], len(ends))
+        return part, gram, ends, on_ends
+
+    def consume(result: tuple[slice, NDArray, NDArray, NDArray]) -> None:
+        part, gram, ends, on_ends = result
+        flat[epair[part, 1]] += gram[:, 1]
+        flat[epair[part, 2]] += gram[:, 2]
+        diagonal[ends] += on_ends
+
+    # in the chunks' order (core.threads.over_chunks_in_order): the sums of one thread
+    over_chunks_in_order(len(edges), _chunk(2), job, consume)
     flat[on] += diagonal
 
 

@@ -10,8 +10,9 @@ one.
 from __future__ import annotations
 
 import os
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from typing import Any, Callable
 
 #: The most threads any chunked job runs on.
 MAX_WORKERS = 8
@@ -41,3 +42,26 @@ def over_chunks(n: int, chunk: int, job: Callable[[slice], None]) -> None:
     with ThreadPoolExecutor(workers) as pool:
         for _ in pool.map(job, parts):
             pass
+
+
+def over_chunks_in_order(n: int, chunk: int, job: Callable[[slice], Any], consume: Callable[[Any], None]) -> None:
+    """Run ``job(part)`` on the consecutive slices of range(n) of ``chunk`` items on up to
+    :func:`worker_count` threads, and ``consume`` each result in the slices' order on
+    the calling thread.  Whatever the threads' timing, consume sees what a sequential
+    run gives, in its order (a sum accumulated by ``consume`` is the same to the last
+    bit); at most two results per thread are held at once, so memory stays that of a
+    few chunks.  A job's exception is re-raised."""
+    parts = [slice(s, min(s + chunk, n)) for s in range(0, n, max(int(chunk), 1))]
+    workers = min(len(parts), worker_count())
+    if workers <= 1:
+        for part in parts:
+            consume(job(part))
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        pending: deque = deque()
+        for part in parts:
+            pending.append(pool.submit(job, part))
+            if len(pending) >= 2 * workers:
+                consume(pending.popleft().result())
+        while pending:
+            consume(pending.popleft().result())

@@ -531,6 +531,35 @@ def test_the_threaded_product_is_the_matrix_product(monkeypatch, threads):
         np.testing.assert_array_equal(product(x), N @ x)
 
 
+@pytest.mark.parametrize("extra", [{}, {"gradient_fraction": 0.34}])
+def test_rows_and_normal_equations_on_threads_are_those_of_one_thread(monkeypatch, extra):
+    """Formed in many small chunks on three threads, the sample rows and the normal
+    equations are bit for bit those of one thread: the chunks are summed in their order,
+    whichever thread finishes first."""
+    p, nrm = sphere_samples(3000, radius=0.5, seed=3)
+    v, t = band(p, n=8)
+    params = dataclasses.replace(F.FitParams(), **extra)
+    h = F.vertex_scales(v, F.tet_edges(t), len(v))
+    s = F._locate(v, t, p, nrm)
+    _, dist, near = F._plane_prior(v, h, p, nrm, params.distance_neighbours)
+    monkeypatch.setattr(F, "ROW_CHUNK", 97)
+    monkeypatch.setattr(F, "GRAM_CHUNK_BYTES", 8 * 1600 * 61)  # 61 samples' Gram blocks per chunk
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        rows = F._sample_rows(v, t, h, s)
+        out[threads] = rows, F._normal_equations(v, t, h, s, dist, near, params, rows, F.matrix_dtype(params))
+    (rows1, (N1, r1)), (rows3, (N3, r3)) = out["1"], out["3"]
+    for a, b in zip(rows1, rows3):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(N1.data, N3.data)
+    np.testing.assert_array_equal(N1.indices, N3.indices)
+    np.testing.assert_array_equal(r1, r3)
+    monkeypatch.setattr(F, "GRAM_CHUNK_BYTES", 32 * 1024**2)  # one chunk: the same sums up to rounding
+    N, _ = F._normal_equations(v, t, h, s, dist, near, params, rows1, F.matrix_dtype(params))
+    assert np.abs(N.data - N1.data).max() <= 8 * np.finfo(np.float32).eps * np.abs(N.data).max()
+
+
 def test_plane_prior_sign_beyond_a_sharp_tip_follows_the_winding_number():
     """Beyond the 30° tip of a wedge whose samples within 0.02 of the tip edge carry the
     other face's normal (as normals estimated from a noisy scan can), the tangent planes
