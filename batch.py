@@ -244,7 +244,7 @@ def _run_build(vertices, faces, normals, params, label: str):
 def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None, crop_samples=None) -> None:
     """The zero set C = 0 of ``tq`` as a triangle mesh file: core.extract's adaptive
     extraction (``subdivisions`` = its marching level, default the core's), cut down to
-    the parts near ``crop_samples`` when given (core.extract.crop_to_samples), written
+    the parts near ``crop_samples`` when given (core.extract.crop_zero_set), written
     by core.io.write_mesh (float64 positions in PLY, OBJ and OFF)."""
     from tetraquads.core import extract
     from tetraquads.core.io import write_mesh
@@ -254,7 +254,7 @@ def _write_mesh(path: Path, tq, file_type: str, subdivisions: int | None = None,
     if len(faces) == 0:
         raise BadInput("the fitted TetraQuad has no zero set to export (C = 0 nowhere in the band)")
     if crop_samples is not None:
-        verts, faces = extract.crop_to_samples(verts, faces, crop_samples, extract.crop_distance(tq, crop_samples))
+        verts, faces = extract.crop_zero_set(tq, verts, faces, crop_samples)
         if len(faces) == 0:
             raise BadInput("--crop removed the whole zero set (no part of it lies near the samples)")
     write_mesh(path, verts, faces, file_type)

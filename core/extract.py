@@ -548,6 +548,19 @@ def crop_distance(tq: TetraQuad, samples: ArrayLike) -> float:
     return max(0.5 * float(np.median(edges)), 3.0 * sample_spacing(samples))
 
 
+def crop_zero_set(tq: TetraQuad, vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike
+                  ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """:func:`crop_to_samples` of a zero-set mesh of ``tq`` against the samples it was
+    fitted to, at :func:`crop_distance`, with the surface's normal at each sample (∇C/|∇C|
+    of the TetraQuad: where the fit holds, the data's normal, smooth across a noisy
+    scan's; zero outside the band or where ∇C vanishes)."""
+    s = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
+    g = tq.gradient(s) if len(s) else np.zeros((0, 3))
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    normals = np.where(np.isfinite(norm) & (norm > 0), g / np.where(norm > 0, norm, 1.0), 0.0)
+    return crop_to_samples(vertices, faces, s, crop_distance(tq, s) if len(s) else 0.0, normals)
+
+
 #: The crop keeps every face within this many sample spacings of a sample: random
 #: sampling leaves gaps wider than that inside the surface (up to ~4.5 spacings among
 #: 100k samples), so only the rim beyond the samples' edge is eroded past it.
@@ -565,6 +578,16 @@ CROP_BALANCE = 0.3
 #: too (the fringe of a noisy scan's edge).  Above the largest on those closed inputs:
 #: 0.37–0.46 for the faces, 0.36–0.45 for the samples themselves.
 CROP_SEED_BALANCE = 0.6
+#: A face on the crop's cut by the samples' edge has turned away from the data when its
+#: normal is more than this many degrees from the surface's at every one of its
+#: CROP_NEIGHBOURS nearest samples (:func:`turned_away`).  The rim the crop keeps reaches
+#: at most CROP_NEAR spacings past the samples, and over that a surface the samples
+#: resolve (radius of curvature above ~3 spacings) turns by less: more is the start of
+#: the fold round a sheet's edge.
+CROP_TURN = 30.0
+#: Rings of such faces peeled off the cut, at most: a guard on the loop, as only faces by
+#: the samples' edge are peeled, a band a few faces wide.
+CROP_PEEL_ROUNDS = 32
 #: Points whose balance is computed at a time (their k neighbours' arrays are ~1.5 kB
 #: each, so memory stays bounded whatever the number of samples).
 BALANCE_CHUNK = 65_536
@@ -609,8 +632,53 @@ def sample_balance(points: NDArray[np.float64], samples: NDArray[np.float64], sa
     return out
 
 
-def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
-                    distance: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def turned_away(points: NDArray[np.float64], normals: NDArray[np.float64], samples: NDArray[np.float64],
+                sample_normals: NDArray[np.float64], tree, k: int = CROP_NEIGHBOURS) -> NDArray[np.bool_]:
+    """(P,) True where the unit normal at a point is more than CROP_TURN degrees from the
+    normal (either orientation) at every one of its k nearest samples: the surface there
+    turns away from every tangent plane the data give it.  ``tree`` is a cKDTree of
+    ``samples``."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    k = int(min(k, len(samples)))
+    _, idx = tree.query(points, k=k, workers=-1)
+    idx = np.asarray(idx).reshape(len(points), k)
+    best = np.abs(np.einsum("pd,pkd->pk", normals, sample_normals[idx])).max(axis=1)
+    return best < np.cos(np.radians(CROP_TURN))
+
+
+def _peel_turned_edge(v: NDArray, f: NDArray, s: NDArray, normals: NDArray, balance_normals: NDArray,
+                      tree) -> NDArray[np.bool_]:
+    """(F,) the faces of ``f`` to keep after peeling its boundary: ring by ring (at most
+    CROP_PEEL_ROUNDS), a face on the boundary that lies by the samples' edge (its
+    :func:`sample_balance` > CROP_BALANCE) and has turned away from the data
+    (:func:`turned_away` against the samples' ``normals``) goes.  A face found not
+    turned stays, and so does everything inside it."""
+    from .sampling import face_areas_normals
+
+    undirected = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    _, edge = np.unique(undirected[:, 0] * np.int64(len(v)) + undirected[:, 1], return_inverse=True)
+    edge = edge.reshape(len(f), 3)
+    count = np.bincount(edge.ravel())
+    alive = np.ones(len(f), dtype=bool)
+    tested = np.zeros(len(f), dtype=bool)
+    for _ in range(CROP_PEEL_ROUNDS):
+        ids = np.flatnonzero(alive & ~tested & (count[edge] == 1).any(axis=1))
+        if len(ids) == 0:
+            break
+        tested[ids] = True
+        centroid = v[f[ids]].mean(axis=1)
+        turned = np.flatnonzero(turned_away(centroid, face_areas_normals(v, f[ids])[1], s, normals, tree))
+        gone = ids[turned[sample_balance(centroid[turned], s, balance_normals, tree) > CROP_BALANCE]]
+        if len(gone) == 0:
+            break
+        alive[gone] = False
+        count -= np.bincount(edge[gone].ravel(), minlength=len(count))
+    return alive
+
+
+def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike, distance: float,
+                    sample_normals: ArrayLike | None = None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """The triangles of a mesh that the samples support, and only the vertices they use
     (a watertight zero set cut open where the fit closed a hole of the input).  The
     TetraQuad itself is not changed.
@@ -623,7 +691,10 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
        its nearest sample's).  The faces beyond joined through faces beyond to a face of
        step 1 or to one beyond doubt go.  Gaps of random sampling inside the surface
        have samples all around them and are joined to neither, so they stay closed.
-    3. A piece left nearest to fewer than CROP_MIN_SAMPLES samples goes."""
+    3. With ``sample_normals`` (the surface's normal at each sample), the cut's edge is
+       peeled where the surface has turned away from the data, as the fold round a
+       sheet's edge begins to within CROP_NEAR spacings (:func:`_peel_turned_edge`).
+    4. A piece left nearest to fewer than CROP_MIN_SAMPLES samples goes."""
     from scipy.spatial import cKDTree
 
     from .sampling import face_areas_normals, sample_spacing
@@ -654,6 +725,12 @@ def crop_to_samples(vertices: ArrayLike, faces: ArrayLike, samples: ArrayLike,
         fb = f[beyond]
         joined = np.union1d(label[fb[cut[fb]]], label[f[balance > CROP_SEED_BALANCE][:, 0]])
         keep[np.flatnonzero(beyond)[np.isin(label[fb[:, 0]], joined)]] = False
+    if sample_normals is not None and keep.any():
+        normals = np.asarray(sample_normals, dtype=np.float64).reshape(-1, 3)
+        if len(normals) != len(s):
+            raise TetraQuadError(f"cropping got {len(normals)} sample normals for {len(s)} samples")
+        ids = np.flatnonzero(keep)
+        keep[ids[~_peel_turned_edge(v, f[ids], s, normals, sn, tree)]] = False
     if keep.any():
         label = zero_set_components(f[keep], len(v))[f[keep][:, 0]]
         _, nearest = cKDTree(centroid[keep]).query(s, workers=-1)

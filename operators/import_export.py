@@ -281,8 +281,8 @@ def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
     """(vertices, faces, origin) of the zero set C = 0 of a TetraQuad object: float64
     vertices relative to the TetraQuad's origin (3,), object space = origin + vertex
     (core.extract's adaptive extraction, in its local frame); with ``crop`` only the
-    parts near the samples its fit used (core.extract.crop_to_samples)."""
-    from ..core.extract import crop_distance, crop_to_samples, extract_zero_set
+    parts near the samples its fit used (core.extract.crop_zero_set)."""
+    from ..core.extract import crop_zero_set, extract_zero_set
 
     stored = storage.object_to_tetraquad(obj)
     origin, tq = stored.origin, stored.at_origin()
@@ -297,7 +297,7 @@ def zero_set_of(obj: bpy.types.Object, subdivisions: int, crop: bool = False):
     if len(faces) == 0:
         raise TetraQuadError(f"'{obj.name}': the zero set C = 0 is empty (the surface does not cross any tetrahedron)")
     if crop:
-        verts, faces = crop_to_samples(verts, faces, samples, crop_distance(tq, samples))
+        verts, faces = crop_zero_set(tq, verts, faces, samples)
         if len(faces) == 0:
             raise TetraQuadError(f"'{obj.name}': cropping removed the whole zero set (no part of it lies near the samples)")
     return verts, faces, origin

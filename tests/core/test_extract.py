@@ -337,6 +337,99 @@ def test_crop_erodes_the_fold_round_a_sheets_edge_without_a_cut():
     assert (centroid[:, 2] > 0).sum() > 0.45 * len(cf) and (centroid[:, 2] < 0).sum() > 0.45 * len(cf)
 
 
+def _grid_sheet(profile, width, n_across, n_along):
+    """A triangulated sheet: the curve ``profile(u)`` (M,) → (M, 2) in the xz-plane at
+    u = linspace(0, 1, n_across), swept along y over [−width/2, width/2]."""
+    u = np.linspace(0.0, 1.0, n_across)
+    y = np.linspace(-0.5 * width, 0.5 * width, n_along)
+    xz = profile(u)
+    v = np.stack([np.repeat(xz[:, 0], n_along), np.tile(y, n_across), np.repeat(xz[:, 1], n_along)], 1)
+    i, j = np.meshgrid(np.arange(n_across - 1), np.arange(n_along - 1), indexing="ij")
+    a = (i * n_along + j).ravel()
+    f = np.concatenate([np.stack([a, a + n_along, a + 1], 1), np.stack([a + 1, a + n_along, a + n_along + 1], 1)])
+    return v, f
+
+
+def _turn_from_z(vertices, faces):
+    """Each face's angle (degrees) from the z axis, either orientation."""
+    from tetraquads.core.sampling import face_areas_normals
+
+    return np.degrees(np.arccos(np.clip(np.abs(face_areas_normals(vertices, faces)[1][:, 2]), 0.0, 1.0)))
+
+
+def test_crop_peels_the_start_of_the_fold_the_rim_keeps_but_not_a_crease():
+    """A flat square of random samples (normal +z) and a zero set that goes on past one
+    edge and bends down through 90° within CROP_NEAR spacings of it.  Given the
+    samples' normals, the crop peels the faces of that bend turned more than CROP_TURN
+    from every nearby sample's normal, and keeps the ones below it; without normals it
+    keeps the bend.  A sheet bent through 90° round a crease of radius one spacing,
+    sampled all over (normals: the sheet's own), loses no face to the peel, also where
+    its boundary crosses the crease."""
+    from tetraquads.core.extract import CROP_NEAR, CROP_TURN
+    from tetraquads.core.sampling import sample_spacing, sample_surface
+
+    rng = np.random.default_rng(12)
+    samples = np.concatenate([rng.uniform(-1.0, 1.0, size=(3000, 2)), np.zeros((3000, 1))], 1)
+    normals = np.tile([0.0, 0.0, 1.0], (len(samples), 1))
+    spacing = sample_spacing(samples)
+    w = 1.2 * spacing  # the bend's arc length past the edge x = 1
+    rho = w / (0.5 * np.pi)
+
+    def flat_then_bend(u):
+        s = -1.0 + u * (2.0 + w)  # arc length from x = −1
+        phi = np.clip(s - 1.0, 0.0, None) / rho
+        x = np.where(s <= 1.0, s, 1.0 + rho * np.sin(phi))
+        return np.stack([x, -rho * (1.0 - np.cos(phi))], 1)
+
+    v, f = _grid_sheet(flat_then_bend, 2.0, int((2.0 + w) / (0.2 * spacing)), 60)
+    plain = crop_to_samples(v, f, samples, 1.0)
+    peeled = crop_to_samples(v, f, samples, 1.0, normals)
+    turn_plain, turn_peeled = _turn_from_z(*plain), _turn_from_z(*peeled)
+    assert turn_plain.max() > 80.0  # without normals the bend stays
+    face = np.degrees(0.2 * spacing / rho)  # one face's turn
+    assert turn_peeled.max() < CROP_TURN + face, turn_peeled.max()
+    kept = turn_peeled < CROP_TURN - face
+    assert kept.sum() == (turn_plain < CROP_TURN - face).sum()  # nothing below the turn goes
+    assert _boundary_loops(peeled[1]) == 1 and len(np.unique(zero_set_components(peeled[1], len(peeled[0])))) == 1
+
+    r = spacing  # the crease's radius
+
+    def bent(u):
+        s = -1.0 + u * (2.0 + 0.5 * np.pi * r)
+        phi = np.clip(s, 0.0, 0.5 * np.pi * r) / r
+        x = np.where(s < 0, s, r * np.sin(phi))
+        z = np.where(s < 0, 0.0, r * (1.0 - np.cos(phi))) + np.clip(s - 0.5 * np.pi * r, 0.0, None)
+        return np.stack([x, z], 1)
+
+    v, f = _grid_sheet(bent, 2.0, int((2.0 + 0.5 * np.pi * r) / (0.2 * spacing)), 60)
+    crease = sample_surface(v, f, 6000, seed=3)
+    assert (_turn_from_z(v, f) > 80.0).any()
+    cv, cf = crop_to_samples(v, f, crease.points, 1.0, crease.normals)
+    assert len(cf) > 0.99 * len(f) and _boundary_loops(cf) == 1
+    np.testing.assert_array_equal(cf, crop_to_samples(v, f, crease.points, 1.0)[1])  # the peel took nothing
+
+
+def test_crop_zero_set_crops_with_the_fields_normals_at_the_samples():
+    """crop_zero_set: the crop at crop_distance with ∇C/|∇C| at each sample — on a
+    sphere's TetraQuad the radial normals — and the normals must match the samples."""
+    from tetraquads.core.extract import crop_zero_set
+
+    tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=5, jitter=0.1, seed=10)
+    v, f = extract_zero_set(tq)
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    samples = CENTER + RADIUS * d[d[:, 2] > 0.2]
+    cv, cf = crop_zero_set(tq, v, f, samples)
+    radial = (samples - CENTER) / RADIUS
+    ev, ef = crop_to_samples(v, f, samples, crop_distance(tq, samples), radial)
+    assert 0 < len(cf) < len(f)
+    np.testing.assert_array_equal(cf, ef)
+    np.testing.assert_allclose(cv, ev)
+    with pytest.raises(TetraQuadError, match="sample normals for"):
+        crop_to_samples(v, f, samples, 0.1, radial[:-1])
+
+
 def test_bad_tolerance():
     tq = constant_tetraquad(q.sphere(CENTER, RADIUS), n=2)
     with pytest.raises(TetraQuadError, match="tolerance must be a finite number"):
