@@ -10,7 +10,8 @@ build (bounding-box diagonal 1, edge length h = resolution):
   about constant thickness in h around the surface, so its tets grow as A / h²), plus
   the tets of the band's closure beyond that shell, ≈ (V_closure − V_shell) / (TET_VOLUME · h³)
   once the closure's voxel grid is known (``core.tetrahedralize``);
-* memory ≈ BASE_BYTES + BYTES_PER_SAMPLE · S + BYTES_PER_TET · T + the voxel grid,
+* memory ≈ BASE_BYTES + BYTES_PER_THREAD · threads + BYTES_PER_SAMPLE · S +
+  BYTES_PER_TET · T + the voxel grid,
   coefficients measured on this pipeline (``bench/memory.py`` prints the estimate
   beside the measured peak of the command line's builds, so a change that makes the
   pipeline hungrier shows there).
@@ -38,6 +39,10 @@ BYTES_PER_SAMPLE = 4000.0
 BYTES_PER_TET = 1500.0
 BYTES_PER_VOXEL = 48.0
 BASE_BYTES = 64.0 * 1024**2
+#: Bytes per thread of the numerical core (core.threads.worker_count): the fit's assembly
+#: forms a chunk of Gram products per thread (core.fit.GRAM_CHUNK_BYTES of them in double
+#: precision, held with their sums in single) and holds two finished chunks per thread.
+BYTES_PER_THREAD = 48.0 * 1024**2
 #: Extra bytes per point of a cloud whose normals are estimated (k-NN, PCA, spanning tree).
 BYTES_PER_NORMAL = 1500.0
 #: Bytes per child tetrahedron while the band is refined (vertices, tets, edge keys).
@@ -132,9 +137,13 @@ def closure_tets(volume: float, resolution: float) -> float:
 
 
 def build_bytes(samples: float, tets: float, voxels: float = 0.0, estimated_normals: bool = False) -> float:
-    """Peak bytes of a build with ``samples`` samples and ``tets`` band tetrahedra."""
+    """Peak bytes of a build with ``samples`` samples and ``tets`` band tetrahedra, on
+    this machine's thread count."""
+    from .threads import worker_count
+
     per_sample = BYTES_PER_SAMPLE + (BYTES_PER_NORMAL if estimated_normals else 0.0)
-    return BASE_BYTES + per_sample * float(samples) + BYTES_PER_TET * float(tets) + BYTES_PER_VOXEL * float(voxels)
+    return (BASE_BYTES + BYTES_PER_THREAD * worker_count() + per_sample * float(samples) + BYTES_PER_TET * float(tets)
+            + BYTES_PER_VOXEL * float(voxels))
 
 
 @dataclass(frozen=True)
