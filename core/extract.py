@@ -554,11 +554,12 @@ def crop_zero_set(tq: TetraQuad, vertices: ArrayLike, faces: ArrayLike, samples:
     fitted to, at :func:`crop_distance`, with the surface's normal at each sample (∇C/|∇C|
     of the TetraQuad: where the fit holds, the data's normal, smooth across a noisy
     scan's; zero outside the band or where ∇C vanishes)."""
+    from .normals import unit
+
     s = np.asarray(samples, dtype=np.float64).reshape(-1, 3)
-    g = tq.gradient(s) if len(s) else np.zeros((0, 3))
-    norm = np.linalg.norm(g, axis=1, keepdims=True)
-    normals = np.where(np.isfinite(norm) & (norm > 0), g / np.where(norm > 0, norm, 1.0), 0.0)
-    return crop_to_samples(vertices, faces, s, crop_distance(tq, s) if len(s) else 0.0, normals)
+    if len(s) == 0:
+        return crop_to_samples(vertices, faces, s, 0.0)  # refused there, in one line
+    return crop_to_samples(vertices, faces, s, crop_distance(tq, s), np.nan_to_num(unit(tq.gradient(s))))
 
 
 #: The crop keeps every face within this many sample spacings of a sample: random
@@ -656,8 +657,7 @@ def _peel_turned_edge(v: NDArray, f: NDArray, s: NDArray, normals: NDArray, bala
     turned stays, and so does everything inside it."""
     from .sampling import face_areas_normals
 
-    undirected = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-    _, edge = np.unique(undirected[:, 0] * np.int64(len(v)) + undirected[:, 1], return_inverse=True)
+    _, edge = np.unique(_face_edge_keys(f), return_inverse=True)
     edge = edge.reshape(len(f), 3)
     count = np.bincount(edge.ravel())
     alive = np.ones(len(f), dtype=bool)

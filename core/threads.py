@@ -33,15 +33,7 @@ def over_chunks(n: int, chunk: int, job: Callable[[slice], None]) -> None:
     """Run ``job(part)`` on the consecutive slices of range(n) of ``chunk`` items, on up
     to :func:`worker_count` threads when there are several.  The jobs write disjoint
     slices; a job's exception is re-raised."""
-    parts = [slice(s, min(s + chunk, n)) for s in range(0, n, max(int(chunk), 1))]
-    workers = min(len(parts), worker_count())
-    if workers <= 1:
-        for part in parts:
-            job(part)
-        return
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(job, parts):
-            pass
+    over_chunks_in_order(n, chunk, job, lambda _: None)
 
 
 def over_chunks_in_order(n: int, chunk: int, job: Callable[[slice], Any], consume: Callable[[Any], None]) -> None:
