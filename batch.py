@@ -748,9 +748,12 @@ def _interruptible():
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; ``argv`` excludes the program name.  Returns the exit status."""
+    load_package()
+    from tetraquads.core.process import with_build_environment
+
+    with_build_environment()  # before numpy's first import (the parser's defaults make it)
     parser = build_parser()
     args = parser.parse_args(script_arguments(sys.argv) if argv is None else argv)
-    load_package()
     try:
         with _interruptible():
             return args.func(args)

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .. import storage
 from ..core.errors import TetraQuadError
+from ..core.process import with_build_environment
 from .reports import report_failure
 
 #: top-level package name of the add-on (``tetraquads`` or ``bl_ext.<repo>.tetraquads``)
@@ -245,7 +246,7 @@ class BuildJob:
         self.log = self.folder / "progress.log"
         self.errors = self.folder / "stderr.log"
         job.write_job(self.input, geometry.vertices, geometry.faces, geometry.normals, build_params(settings))
-        env = dict(os.environ)
+        env = with_build_environment(dict(os.environ))
         env["PYTHONPATH"] = os.pathsep.join(_child_path())
         env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 2) - 1)))
         with open(self.log, "wb") as out, open(self.errors, "wb") as err:
