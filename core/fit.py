@@ -508,8 +508,8 @@ def _gram_blocks(make_rows: Callable[[slice], NDArray], G: int, group: NDArray, 
 
 
 def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDArray,
-                      near: NDArray, params: FitParams, rows: tuple | None = None, dtype: type = np.float64
-                      ) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
+                      near: NDArray, params: FitParams, rows: tuple | None = None, dtype: type = np.float64,
+                      edges: NDArray | None = None) -> tuple[sp.bsr_matrix, NDArray[np.float64]]:
     """N = AᵀA and r = Aᵀb of the fit's weighted rows A (module doc), assembled without A.
 
     Each sample's rows R_s (its value row and, for every k-th sample, its 3 gradient rows,
@@ -519,7 +519,8 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     every diagonal block present, indices sorted), one block per ordered vertex pair,
     held in ``dtype`` and its Gram products formed in it (:func:`matrix_dtype`); r in
     float64.
-    ``rows``: :func:`_sample_rows` of these samples when already computed."""
+    ``rows``: :func:`_sample_rows` of these samples when already computed; ``edges``:
+    :func:`tet_edges` of ``t`` when already computed."""
     n = len(v)
     P = len(s.points)
     corners, value, grad = rows if rows is not None else _sample_rows(v, t, h, s)
@@ -531,7 +532,10 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     order = np.argsort(s.tet, kind="stable")
     tet_ids, sample_tet = np.unique(s.tet[order], return_inverse=True)
     smooth = params.smoothness_weight + params.continuity_weight > 0
-    edges = tet_edges(t) if smooth else np.zeros((0, 2), dtype=np.int64)
+    if not smooth:
+        edges = np.zeros((0, 2), dtype=np.int64)
+    elif edges is None:
+        edges = tet_edges(t)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
     blocks = np.zeros((len(keys), 10, 10), dtype=dtype)
     if k > 1:
@@ -763,12 +767,13 @@ def fit_global(
 
 @dataclass
 class _System:
-    """What a global fit keeps for refits on the same mesh: the scales, the located
-    samples and their rows, the tangent-plane distances at the vertices, the normal
-    matrix with the ridge (as the products use it) and its diagonal blocks, its
-    right-hand side and the solution."""
+    """What a global fit keeps for refits on the same mesh: the scales, the mesh's edges,
+    the located samples and their rows, the tangent-plane distances at the vertices,
+    the normal matrix with the ridge (as the products use it) and its diagonal blocks,
+    its right-hand side and the solution."""
 
     h: NDArray[np.float64]
+    edges: NDArray[np.int64]
     samples: _Samples
     rows: tuple
     dist: NDArray[np.float64]
@@ -778,13 +783,15 @@ class _System:
     c: NDArray[np.float64]
 
 
-def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress | None = None):
+def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress | None = None,
+              edges: NDArray | None = None):
     """One fit on a fixed mesh; returns (quadrics, info incl. residual and stage seconds,
     per-tet residual rms |C|/h + rms normal error, the :class:`_System` of a global fit
-    or None)."""
+    or None).  ``edges``: :func:`tet_edges` of ``t`` when already computed."""
     clock = time.perf_counter
     t0 = clock()
-    h = vertex_scales(v, tet_edges(t), len(v))
+    edges = tet_edges(t) if edges is None else edges
+    h = vertex_scales(v, edges, len(v))
     s = _locate(v, t, p, nrm)
     if len(s.points) == 0:
         raise BuildError("no surface sample lies inside the band of tetrahedra")
@@ -797,7 +804,7 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         c = _local_coefficients(v, t, h, s, c0, params)
         info["seconds_local"] = clock() - t1
     else:
-        N, r = _normal_equations(v, t, h, s, dist, near, params, rows, matrix_dtype(params))
+        N, r = _normal_equations(v, t, h, s, dist, near, params, rows, matrix_dtype(params), edges)
         t3 = clock()
         ridge = max(params.ridge, 1e-14)
         N, diagonal = _ridge_operator(N, ridge)
@@ -805,7 +812,7 @@ def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress |
         # from the prior: as few iterations as from the per-vertex fits, without their solve
         c, it, rel = _conjugate_gradients(N, diagonal, rhs, c0, params, progress)
         info.update(iterations=it, relative_residual=rel, seconds_rows=t3 - t1, seconds_solve=clock() - t3)
-        system = _System(h, s, rows, dist, N, diagonal, rhs, c)
+        system = _System(h, edges, s, rows, dist, N, diagonal, rhs, c)
     Q, per_tet = _evaluate(v, t, h, s, rows, c, info)
     return Q, info, per_tet, system
 
@@ -852,12 +859,11 @@ def _repair(v, t, system: _System, params: FitParams, info: dict):
     or None when nothing was unsupported."""
     from .support import sample_groups, unsupported_tets
 
-    h, s = system.h, system.samples
+    h, s, edges = system.h, system.samples, system.edges
     from functools import cache
 
     groups = cache(lambda: sample_groups(s.points))  # only where the zero set is in pieces
     n = len(v)
-    edges = tet_edges(t)
     smoothed = np.zeros(len(edges), dtype=bool)
     extra, extra_diagonal = None, np.zeros((n, 10, 10))
     rounds = comps = 0
@@ -958,7 +964,8 @@ def fit(
     params = params or FitParams()
     params.validate()
     v, t, p, nrm = _mesh_and_samples(vertices, tets, samples)
-    h0 = float(np.median(vertex_scales(v, tet_edges(t), len(v)))) if len(t) else 0.0
+    edges = tet_edges(t)  # of the mesh of each round, formed once for all of its stages
+    h0 = float(np.median(vertex_scales(v, edges, len(v)))) if len(t) else 0.0
     params = noise_weights(params, noise, h0)
     history: list[dict[str, float]] = []
     timings: dict[str, float] = {"fit": 0.0, "repair": 0.0, "refine": 0.0}
@@ -966,7 +973,8 @@ def fit(
         t0 = time.perf_counter()
         Q, info, per_tet, system = _fit_once(v, t, p, nrm, params, params.method,
                                              None if progress is None else
-                                             (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))))
+                                             (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))),
+                                             edges)
         timings["fit"] += time.perf_counter() - t0
         if system is not None and params.repair_rounds > 0:
             t0 = time.perf_counter()
@@ -996,4 +1004,5 @@ def fit(
         if max_tets is not None and len(t2) > max_tets:
             break
         v, t = v2, t2  # refine_tets keeps the tets positively oriented
+        edges = tet_edges(t)
     return FitResult(v, t, Q, history[-1], history, timings)
