@@ -39,9 +39,12 @@ saves), the matrix products on a few threads; the normal matrix is assembled blo
 block (one 10×10 block per pair of vertices sharing a tet) from per-tet Gram matrices of
 the rows, never from the rows, in single precision where the tolerance allows.
 ``fit`` sets the weights from the samples' measured noise (:func:`noise_weights`),
-repairs the pieces of the zero set that no sample supports (smoothness rows around them,
-core.support) and adds adaptive refinement: tetrahedra whose residual stays high are
-split with ``core.tetrahedralize.refine_tets`` and the quadrics refitted.
+first bisects the tetrahedra a sharp crease of the samples runs through
+(``core.tetrahedralize.refine_creases``: the cubic rounds a crease over about one tet,
+so finer tets along it keep it sharper), repairs the pieces of the zero set that no
+sample supports (smoothness rows around them, core.support) and adds adaptive
+refinement: tetrahedra whose residual stays high are split with
+``core.tetrahedralize.refine_tets`` and the quadrics refitted.
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ from . import spd
 from .errors import BuildError
 from .params import FitParams
 from .sampling import Samples
-from .tetrahedralize import refine_tets
+from .tetrahedralize import refine_creases, refine_tets
 from .tetraquad import TET_EDGES, TetraQuad
 
 Progress = Callable[[str, float], None]
@@ -227,10 +230,12 @@ class _Samples:
     outside: int
 
 
-def _locate(vertices: NDArray, tets: NDArray, points: NDArray, normals: NDArray) -> _Samples:
-    """Find each sample's tet (samples outside the band are dropped and counted)."""
+def _locate(vertices: NDArray, tets: NDArray, points: NDArray, normals: NDArray,
+            tet_of_sample: NDArray | None = None) -> _Samples:
+    """Find each sample's tet, or take ``tet_of_sample`` when known (samples outside the
+    band, −1, are dropped and counted)."""
     tq = TetraQuad(vertices, tets, np.zeros((len(vertices), 4, 4)))
-    ids = tq.locate(points)
+    ids = tq.locate(points) if tet_of_sample is None else tet_of_sample
     ok = ids >= 0
     ids = ids[ok]
     lam = np.clip(tq.barycentric(points[ok], ids), 0.0, 1.0)
@@ -784,15 +789,16 @@ class _System:
 
 
 def _fit_once(v, t, p, nrm, params: FitParams, method: str, progress: Progress | None = None,
-              edges: NDArray | None = None):
+              edges: NDArray | None = None, tet_of_sample: NDArray | None = None):
     """One fit on a fixed mesh; returns (quadrics, info incl. residual and stage seconds,
     per-tet residual rms |C|/h + rms normal error, the :class:`_System` of a global fit
-    or None).  ``edges``: :func:`tet_edges` of ``t`` when already computed."""
+    or None).  ``edges``: :func:`tet_edges` of ``t``, ``tet_of_sample``: each sample's
+    tet (−1: none), when already computed."""
     clock = time.perf_counter
     t0 = clock()
     edges = tet_edges(t) if edges is None else edges
     h = vertex_scales(v, edges, len(v))
-    s = _locate(v, t, p, nrm)
+    s = _locate(v, t, p, nrm, tet_of_sample)
     if len(s.points) == 0:
         raise BuildError("no surface sample lies inside the band of tetrahedra")
     c0, dist, near = _plane_prior(v, h, p, nrm, params.distance_neighbours, 0.5 * params.far_distance)
@@ -956,9 +962,11 @@ def fit(
     params: FitParams | None = None, progress: Progress | None = None, max_tets: int | None = None,
     noise: float = 0.0,
 ) -> FitResult:
-    """Fit quadrics with ``params.method``, then refine the worst tets and refit
-    ``params.refinement_steps`` times (``core.tetrahedralize.refine_tets``); the
-    refinement stops before the mesh would exceed ``max_tets`` (the build's budget).
+    """Bisect the tets sharp creases of the samples run through (``params.crease_*``,
+    ``core.tetrahedralize.refine_creases``), fit quadrics with ``params.method``, then
+    refine the worst tets and refit ``params.refinement_steps`` times
+    (``core.tetrahedralize.refine_tets``); the refinements stop before the mesh would
+    exceed ``max_tets`` (the build's budget).
     ``noise``: the samples' measured noise σ (their units); the weights follow it
     (:func:`noise_weights`, on the band's median edge)."""
     params = params or FitParams()
@@ -968,13 +976,23 @@ def fit(
     h0 = float(np.median(vertex_scales(v, edges, len(v)))) if len(t) else 0.0
     params = noise_weights(params, noise, h0)
     history: list[dict[str, float]] = []
-    timings: dict[str, float] = {"fit": 0.0, "repair": 0.0, "refine": 0.0}
+    timings: dict[str, float] = {"creases": 0.0, "fit": 0.0, "repair": 0.0, "refine": 0.0}
+    tet_of_sample, creased = None, []
+    if params.crease_levels > 0 and len(t):
+        t0 = time.perf_counter()
+        tet_of_sample = TetraQuad(v, t, np.zeros((len(v), 4, 4))).locate(p)
+        v, t, tet_of_sample, creased = refine_creases(v, t, p, nrm, tet_of_sample, params.crease_angle,
+                                                      params.crease_levels,
+                                                      int(len(v) * (1.0 + params.crease_budget)), max_tets)
+        if creased:
+            edges = tet_edges(t)
+        timings["creases"] = time.perf_counter() - t0
     for step in range(params.refinement_steps + 1):
         t0 = time.perf_counter()
         Q, info, per_tet, system = _fit_once(v, t, p, nrm, params, params.method,
                                              None if progress is None else
                                              (lambda st, f, k=step: progress("fit", (k + f) / (params.refinement_steps + 1))),
-                                             edges)
+                                             edges, tet_of_sample if step == 0 else None)
         timings["fit"] += time.perf_counter() - t0
         if system is not None and params.repair_rounds > 0:
             t0 = time.perf_counter()
@@ -985,7 +1003,8 @@ def fit(
         del system
         res = {k: float(x) for k, x in info.items()}
         res.update(tets=int(len(t)), vertices=int(len(v)), step=step, noise=float(noise),
-                   gradient_weight=params.gradient_weight, smoothness_weight=params.smoothness_weight)
+                   gradient_weight=params.gradient_weight, smoothness_weight=params.smoothness_weight,
+                   crease_tets=float(sum(creased)) if step == 0 else 0.0)
         history.append(res)
         if progress is not None:
             progress("fit", (step + 1) / (params.refinement_steps + 1))

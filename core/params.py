@@ -116,7 +116,18 @@ class FitParams:
     ridge:              weight pulling each quadric towards its tangent-plane prior; keeps
                         vertices with few samples determined.
     distance_neighbours: nearest samples averaged for the distance estimate.
-    refinement_steps:   rounds of adaptive refinement (0 = none).
+    crease_angle:       angle (degrees) a tet's sample normals must span for the tet to
+                        count as crossed by a sharp crease (core.tetrahedralize.crease_spread).
+                        A crease of dihedral angle θ rounded over keeps its normals within
+                        θ/2 of one face or the other: at 60° that is 30°, the angle below
+                        which a surface reads as smooth (Blender's own Auto Smooth
+                        default), so shallower creases are left to the fit.
+    crease_levels:      times the tets a sharp crease crosses are bisected before the fit,
+                        each time judged anew (0 = none): the cubic rounds a crease over
+                        about one tet, so finer tets along it keep it sharper.
+    crease_budget:      most vertices that refinement adds, as a share of the band's (the
+                        sharpest creases first).
+    refinement_steps:   rounds of adaptive refinement after the fit (0 = none).
     refine_fraction:    at most this share of the tets (the worst) is split per round.
     refine_threshold:   tets whose residual (rms |C|/h + rms normal error) is below this are
                         never split.
@@ -153,6 +164,9 @@ class FitParams:
     far_distance: float = 1.5
     ridge: float = 1e-3
     distance_neighbours: int = 4
+    crease_angle: float = 60.0
+    crease_levels: int = 3
+    crease_budget: float = 0.1
     refinement_steps: int = 0
     refine_fraction: float = 0.02
     refine_threshold: float = 0.3
@@ -183,6 +197,13 @@ class FitParams:
             raise BuildError(f"repair_rounds must be ≥ 0, got {self.repair_rounds!r}")
         if self.refinement_steps < 0:
             raise BuildError(f"refinement_steps must be ≥ 0, got {self.refinement_steps!r}")
+        _check_types(self, ("crease_levels",), ("crease_angle", "crease_budget"))
+        if not (np.isfinite(self.crease_angle) and 0 < self.crease_angle <= 180):
+            raise BuildError(f"crease_angle must be in (0, 180] degrees, got {self.crease_angle!r}")
+        if self.crease_levels < 0:
+            raise BuildError(f"crease_levels must be ≥ 0, got {self.crease_levels!r}")
+        if not (np.isfinite(self.crease_budget) and self.crease_budget >= 0):
+            raise BuildError(f"crease_budget must be a finite number ≥ 0, got {self.crease_budget!r}")
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,12 @@ given to the mesher.  :func:`band_tets` instead
 
 Every step is deterministic: the same samples and parameters give the same band.
 
+:func:`refine_creases` bisects the band's tets a sharp crease of the samples runs
+through — judged by the spread of the samples' normals in each tet
+(:func:`crease_spread`) — a few times, judging the children anew each time, within a
+vertex budget; :func:`refine_marked` runs the bisection on the tets around the marked
+ones only, and :func:`relocate` finds the samples' new tets among the children.
+
 :func:`refine_tets` refines *marked* tets conformingly by longest-edge bisection
 (Rivara): the set S of edges to split is closed under "a tet that has an edge in S has
 its longest edge in S"; the edges of S that are the longest edge of every tet containing
@@ -219,26 +225,32 @@ def refine_tets(
     for _ in range(max_passes):
         if len(S) == 0:
             break
-        rows = np.arange(len(t))
-        # closure: a tet with an edge in S has its longest edge in S
+        # closure: a tet with an edge in S has its longest edge in S; only tets with two
+        # corners among the ends of S's edges can hold one
         while True:
-            in_s = _member(keys, S)
-            touched = in_s.any(axis=1)
-            need = keys[rows[touched], longest[touched]]
-            new = np.setdiff1d(need, S, assume_unique=False)
+            ends = np.zeros(n_vertices, dtype=bool)
+            for end in _key_ends(S):
+                ends[end] = True
+            candidates = np.flatnonzero(np.count_nonzero(ends[t], axis=1) >= 2)
+            in_s = _member(keys[candidates], S)
+            holds = in_s.any(axis=1)
+            touched, in_s = candidates[holds], in_s[holds]
+            new = np.setdiff1d(keys[touched, longest[touched]], S, assume_unique=False)
             if len(new) == 0:
                 break
             S = np.union1d(S, new)
         # edges of S that are not the longest edge of some tet holding them must wait
         not_longest = in_s.copy()
-        not_longest[rows, longest] = False
-        blocked = np.unique(keys[not_longest])
+        not_longest[np.arange(len(touched)), longest[touched]] = False
+        blocked = np.unique(keys[touched][not_longest])
         sel = np.setdiff1d(S, blocked, assume_unique=True)
-        tet_long_key = keys[rows, longest]
-        split = touched & _member(tet_long_key, sel)
+        tet_long_key = keys[touched, longest[touched]]
+        splits = _member(tet_long_key, sel)
+        split = np.zeros(len(t), dtype=bool)
+        split[touched[splits]] = True
         lo, hi = _key_ends(sel)
         mids = 0.5 * (vcat[lo] + vcat[hi])
-        mid_id = np.searchsorted(sel, tet_long_key[split]) + n_vertices
+        mid_id = np.searchsorted(sel, tet_long_key[splits]) + n_vertices
         chunks.append(mids)
         n_vertices += len(sel)
         vcat = np.concatenate(chunks) if len(chunks) > 1 else v
@@ -261,6 +273,138 @@ def refine_tets(
     else:
         raise BuildError(f"tet refinement did not finish in {max_passes} passes")
     return vcat, t, parent
+
+
+#: Fewest samples a tet must hold for :func:`crease_spread` to judge their normals.
+CREASE_MIN_SAMPLES = 3
+#: Tets around the marked ones (vertex rings) that :func:`refine_marked` first refines
+#: in; it grows the region until the closure of the bisection stays inside it.
+REGION_RINGS = 3
+
+
+def crease_spread(tet_of_sample: NDArray[np.int64], normals: NDArray[np.float64], n_tets: int) -> NDArray[np.float64]:
+    """Per tet, the middle eigenvalue λ₂ of the mean normal tensor M_T = mean(n nᵀ) of
+    its samples: the angle θ a crease through the tet turns its normals by, as
+    λ₂ = sin²(θ/2) when both sides are equally represented (M_T's eigenvalues are then
+    cos²(θ/2), sin²(θ/2) and 0, whatever the crease's direction).  M_T does not see a
+    normal's sign, so a sample whose normal was oriented the wrong way changes nothing,
+    and beyond 90° θ reads as 180° − θ: the two sides of a thin part (opposite normals)
+    are not a crease.  A smooth patch across a tet of edge h and curvature κ gives
+    λ₂ ≈ (κh)²/12 and normals scattered by σ radians about one direction σ²/2, both far
+    below a sharp crease's.  0 for tets with fewer than CREASE_MIN_SAMPLES samples;
+    ``tet_of_sample`` is −1 for samples in no tet."""
+    inside = tet_of_sample >= 0
+    ids, n = tet_of_sample[inside], normals[inside]
+    count = np.bincount(ids, minlength=n_tets)
+    judged = np.flatnonzero(count >= CREASE_MIN_SAMPLES)
+    M = np.empty((len(judged), 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            M[:, a, b] = M[:, b, a] = np.bincount(ids, weights=n[:, a] * n[:, b], minlength=n_tets)[judged]
+    M /= count[judged, None, None]
+    spread = np.zeros(n_tets)
+    spread[judged] = np.linalg.eigvalsh(M)[:, 1]
+    return spread
+
+
+def refine_marked(
+    vertices: NDArray[np.float64], tets: NDArray[np.int64], marked: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`refine_tets` of the marked tets, run on the tets within a few vertex rings
+    of them only: the rest is kept as it is when no edge it shares with that region was
+    split (the bisection's closure stayed inside), else the region grows.  The same
+    contract as :func:`refine_tets` (tets of the region come last), in time that grows
+    with the marked tets, not the mesh."""
+    t = tets
+    rings = REGION_RINGS
+    while True:
+        region = marked.copy()
+        for _ in range(rings):
+            touched = np.zeros(len(vertices), dtype=bool)
+            touched[t[region].ravel()] = True
+            region = touched[t].any(axis=1)
+        if region.all():
+            return refine_tets(vertices, t, marked)
+        inner = np.flatnonzero(region)
+        v, sub, parent = refine_tets(vertices, t[inner], marked[inner])
+        touched = np.zeros(len(vertices), dtype=bool)
+        touched[t[inner].ravel()] = True
+        rest = np.flatnonzero(~region)
+        beside = rest[touched[t[rest]].any(axis=1)]
+        shared = np.intersect1d(edge_keys(t[inner]).ravel(), edge_keys(t[beside]).ravel())
+        if _member(shared, np.unique(edge_keys(sub))).all():
+            return v, np.concatenate([t[rest], sub]), np.concatenate([rest, inner[parent]])
+        rings *= 2
+
+
+def relocate(vertices: NDArray[np.float64], tets: NDArray[np.int64], parent: NDArray[np.int64],
+             tet_of_sample: NDArray[np.int64], points: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Each sample's tet after a refinement whose output tet j lies in input tet
+    ``parent[j]``: kept tets are looked up, the samples of split ones located among the
+    children only (−1 stays −1)."""
+    from .tetraquad import TetraQuad
+
+    children = np.bincount(parent)
+    only_child = np.full(len(children), -1, dtype=np.int64)
+    single = children[parent] == 1
+    only_child[parent[single]] = np.flatnonzero(single)
+    out = np.full(len(tet_of_sample), -1, dtype=np.int64)
+    inside = np.flatnonzero(tet_of_sample >= 0)
+    out[inside] = only_child[tet_of_sample[inside]]
+    split = inside[children[tet_of_sample[inside]] > 1]
+    if len(split):
+        candidates = np.flatnonzero(~single)
+        used, corners = np.unique(tets[candidates], return_inverse=True)
+        found = TetraQuad(vertices[used], corners.reshape(-1, 4), np.zeros((len(used), 4, 4))).locate(points[split])
+        out[split] = np.where(found >= 0, candidates[np.maximum(found, 0)], -1)
+    return out
+
+
+def refine_creases(
+    vertices: NDArray[np.float64], tets: NDArray[np.int64], points: NDArray[np.float64],
+    normals: NDArray[np.float64], tet_of_sample: NDArray[np.int64], angle: float, levels: int,
+    max_vertices: int | None = None, max_tets: int | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], list[int]]:
+    """Bisect the tets a crease sharper than ``angle`` degrees runs through
+    (:func:`crease_spread` above sin²(angle/2)), ``levels`` times, each time judging the
+    children anew, so the refinement follows the crease and stops where a tet's samples
+    lie on one side of it.  A cubic field rounds a crease over about one tet; each level
+    narrows that band.  Within ``max_vertices`` (the sharpest tets first when a level
+    would exceed it, then no more levels) and ``max_tets``.
+
+    Returns (vertices, tets (positively oriented, conforming), each sample's tet, the
+    tets bisected per level).
+    """
+    counts: list[int] = []
+    v, t, ids = vertices, tets, tet_of_sample
+    threshold = math.sin(math.radians(angle) / 2.0) ** 2
+    for _ in range(int(levels)):
+        spread = crease_spread(ids, normals, len(t))
+        marked = spread > threshold
+        if not marked.any():
+            break
+        v2, t2, parent = refine_marked(v, t, marked)
+        full = max_vertices is not None and len(v2) > max_vertices
+        if full:
+            # the vertices a level adds grow with the tets it bisects: the sharpest share
+            # that fits
+            share = (max_vertices - len(v)) / (len(v2) - len(v))
+            keep = np.argsort(-spread, kind="stable")[: int(share * np.count_nonzero(marked))]
+            if len(keep) == 0:
+                break
+            marked = np.zeros(len(t), dtype=bool)
+            marked[keep] = True
+            v2, t2, parent = refine_marked(v, t, marked)
+            if len(v2) > max_vertices:
+                break
+        if max_tets is not None and len(t2) > max_tets:
+            break
+        counts.append(int(np.count_nonzero(marked)))
+        ids = relocate(v2, t2, parent, ids, points)
+        v, t = v2, t2
+        if full:
+            break
+    return v, t, ids, counts
 
 
 # ---------------------------------------------------------------------------------------
