@@ -589,7 +589,7 @@ def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
     diagonal = np.zeros((n, 100), dtype=blocks.dtype)
     i6 = np.arange(6)
 
-    def job(part: slice) -> tuple[slice, NDArray, NDArray, NDArray]:
+    def job(part: slice) -> tuple[NDArray, NDArray]:
         e = edges[part]
         m = len(e)
         _, vg, hess = _smoothness_rows(v, t, h, params, e)
@@ -602,12 +602,14 @@ def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
         ends, inverse = np.unique(e.ravel(), return_inverse=True)
         inverse = inverse.reshape(m, 2)
         on_ends = _block_accumulate(inverse[:, 0], gram[:, 0], len(ends)) + _block_accumulate(inverse[:, 1], gram[:, 3], len(ends))
-        return part, gram, ends, on_ends
-
-    def consume(result: tuple[slice, NDArray, NDArray, NDArray]) -> None:
-        part, gram, ends, on_ends = result
+        # blocks (i, j) and (j, i) of an edge belong to it alone: each gets one addition,
+        # whichever thread makes it, so it is made here, in parallel
         flat[epair[part, 1]] += gram[:, 1]
         flat[epair[part, 2]] += gram[:, 2]
+        return ends, on_ends
+
+    def consume(result: tuple[NDArray, NDArray]) -> None:
+        ends, on_ends = result
         diagonal[ends] += on_ends
 
     # in the chunks' order (core.threads.over_chunks_in_order): the sums of one thread
