@@ -388,7 +388,7 @@ def refine_creases(
         if full:
             # the vertices a level adds grow with the tets it bisects: the sharpest share
             # that fits
-            share = (max_vertices - len(v)) / (len(v2) - len(v))
+            share = max(max_vertices - len(v), 0) / (len(v2) - len(v))
             keep = np.argsort(-spread, kind="stable")[: int(share * np.count_nonzero(marked))]
             if len(keep) == 0:
                 break

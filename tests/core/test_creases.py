@@ -168,6 +168,9 @@ def test_creases_stay_within_the_vertex_budget_sharpest_first(cube_band):
     assert len(v) < len(v2) <= cap
     assert sum(counts) < sum(full)
     assert mesh_checks.hanging_vertices(v2, t2) == 0
+    for cap in (len(v), len(v) - 10):  # no room: nothing is bisected
+        v3, t3, _, counts = T.refine_creases(v, t, p, n, ids, angle=60.0, levels=3, max_vertices=cap)
+        assert counts == [] and len(v3) == len(v) and len(t3) == len(t)
 
 
 # ---------------------------------------------------------------------------------------
