@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import BuildError
 from .params import BandParams
 from .sampling import Normalization, Samples, _as_points, cell_keys
-from .tetraquad import TET_EDGES, orient_tets, tet_volumes
+from .tetraquad import TET_EDGES, TetraQuad, orient_tets, tet_volumes
 
 Progress = Callable[[str, float], None]
 #: Coarsest mean edge length (× diagonal) of the lattice; finer levels come from red
@@ -316,21 +316,24 @@ def refine_marked(
     contract as :func:`refine_tets` (tets of the region come last), in time that grows
     with the marked tets, not the mesh."""
     t = tets
+
+    def touching(region: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """The tets sharing a vertex with the tets of ``region``."""
+        corners = np.zeros(len(vertices), dtype=bool)
+        corners[t[region].ravel()] = True
+        return corners[t].any(axis=1)
+
     rings = REGION_RINGS
     while True:
-        region = marked.copy()
+        region = marked
         for _ in range(rings):
-            touched = np.zeros(len(vertices), dtype=bool)
-            touched[t[region].ravel()] = True
-            region = touched[t].any(axis=1)
+            region = touching(region)
         if region.all():
             return refine_tets(vertices, t, marked)
         inner = np.flatnonzero(region)
         v, sub, parent = refine_tets(vertices, t[inner], marked[inner])
-        touched = np.zeros(len(vertices), dtype=bool)
-        touched[t[inner].ravel()] = True
         rest = np.flatnonzero(~region)
-        beside = rest[touched[t[rest]].any(axis=1)]
+        beside = np.flatnonzero(touching(region) & ~region)
         shared = np.intersect1d(edge_keys(t[inner]).ravel(), edge_keys(t[beside]).ravel())
         if _member(shared, np.unique(edge_keys(sub))).all():
             return v, np.concatenate([t[rest], sub]), np.concatenate([rest, inner[parent]])
@@ -342,8 +345,6 @@ def relocate(vertices: NDArray[np.float64], tets: NDArray[np.int64], parent: NDA
     """Each sample's tet after a refinement whose output tet j lies in input tet
     ``parent[j]``: kept tets are looked up, the samples of split ones located among the
     children only (−1 stays −1)."""
-    from .tetraquad import TetraQuad
-
     children = np.bincount(parent)
     only_child = np.full(len(children), -1, dtype=np.int64)
     single = children[parent] == 1
