@@ -49,6 +49,7 @@ refinement: tetrahedra whose residual stays high are split with
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -273,9 +274,14 @@ def _plane_prior(
 
     tree = cKDTree(points)
     k = max(1, min(int(k), len(points)))
-    r, idx = tree.query(vertices, k=k, workers=-1)
-    r = r.reshape(len(vertices), k)
-    idx = idx.reshape(len(vertices), k)
+    # one query serves both the planes and the side check: a query's cost is its descent
+    # to the samples, nearly the same for k and for SIDE_NEIGHBOURS neighbours
+    check = len(points) > SIDE_NEIGHBOURS
+    K = max(k, SIDE_NEIGHBOURS) if check else k
+    r, nearest = tree.query(vertices, k=K, workers=-1)
+    r = r.reshape(len(vertices), K)[:, :k]
+    nearest = nearest.reshape(len(vertices), K)
+    idx = nearest[:, :k]
     w = 1.0 / (r * r + (h[:, None] ** 2))
     w /= w.sum(axis=1, keepdims=True)
     nk = normals[idx]
@@ -283,8 +289,8 @@ def _plane_prior(
     sign = np.where(plane < 0, -1.0, 1.0)
     floor = r[:, 0] - sample_spacing(points, tree)
     away = np.flatnonzero(r[:, 0] > reach * h)
-    if len(away) and len(points) > SIDE_NEIGHBOURS:
-        side = tree.query(vertices[away], k=SIDE_NEIGHBOURS, workers=-1)[1]
+    if len(away) and check:
+        side = nearest[away, :SIDE_NEIGHBOURS]
         heights = np.einsum("nkd,nkd->nk", normals[side], vertices[away][:, None, :] - points[side])
         mixed = (heights > 0).any(axis=1) & (heights < 0).any(axis=1)
         doubt = away[mixed | (np.abs(plane[away]) < BESIDE * r[away, 0])]
@@ -542,7 +548,11 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
     elif edges is None:
         edges = tet_edges(t)
     keys, pair, epair = _vertex_pairs(t, tet_ids, edges, n)
-    blocks = np.zeros((len(keys), 10, 10), dtype=dtype)
+    # every page of the matrix touched here, before the threads start: the first write to
+    # a fresh page faults, and faults taken on the consuming thread while the workers map
+    # and unmap their chunks' memory wait on each other (3x the ordered sums' time)
+    blocks = np.empty((len(keys), 10, 10), dtype=dtype)
+    blocks.fill(0)
     if k > 1:
         _gram_blocks(lambda part: wv * value[order[part]][:, None], P, sample_tet, pair, blocks)
         sub = np.arange(0, P, k)
@@ -712,34 +722,44 @@ class _RowParts:
         return np.concatenate(list(self.pool.map(lambda part: part @ x, self.parts)))
 
 
+def _dot(a: NDArray, b: NDArray) -> float:
+    """a·b of two long vectors on the calling thread (numpy's own loop, not BLAS: a
+    multi-threaded BLAS wakes its threads for every product of the iterations, and on a
+    machine whose cores the row products already use they spin in the kernel for more
+    time than the products take; the sum is also the same whatever the BLAS's threads)."""
+    return float(np.einsum("i,i->", a, b))
+
+
 def _cg_iterations(op, prec, rhs: NDArray, x0: NDArray, params: FitParams, progress: Progress | None,
                    reduction: float):
     """Preconditioned conjugate gradients for op(x) = rhs from x0 (:func:`_conjugate_gradients`)."""
     n = len(rhs) // 10
     x = x0.ravel().copy()
     r = rhs - op(x)
-    norm0 = float(np.linalg.norm(rhs)) or 1.0
-    stop = max(params.tolerance * norm0, reduction * float(np.linalg.norm(r)))
-    if np.linalg.norm(r) <= stop:
-        return x.reshape(n, 10), 0, float(np.linalg.norm(r) / norm0)
+    norm0 = math.sqrt(_dot(rhs, rhs)) or 1.0
+    rr = math.sqrt(_dot(r, r))
+    stop = max(params.tolerance * norm0, reduction * rr)
+    if rr <= stop:
+        return x.reshape(n, 10), 0, rr / norm0
     z = prec(r)
     pdir = z.copy()
-    rz = float(r @ z)
+    rz = _dot(r, z)
     it = 0
     for it in range(1, params.max_iterations + 1):
         Ap = op(pdir)
-        alpha = rz / float(pdir @ Ap)
+        alpha = rz / _dot(pdir, Ap)
         x += alpha * pdir
         r -= alpha * Ap
-        if np.linalg.norm(r) <= stop:
+        rr = math.sqrt(_dot(r, r))
+        if rr <= stop:
             break
         z = prec(r)
-        rz_new = float(r @ z)
+        rz_new = _dot(r, z)
         pdir = z + (rz_new / rz) * pdir
         rz = rz_new
         if progress is not None and it % 20 == 0:
             progress("fit", min(1.0, it / params.max_iterations))
-    return x.reshape(n, 10), it, float(np.linalg.norm(r) / norm0)
+    return x.reshape(n, 10), it, rr / norm0
 
 
 def _smoothness_matrix(v: NDArray, t: NDArray, h: NDArray, edges: NDArray, weight: float
