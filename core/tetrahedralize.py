@@ -567,9 +567,12 @@ class _VoxelField:
             del d
             dd = ndimage.distance_transform_edt(~far, sampling=voxel)
             self.keep = dd > (R - r)
+            # a lower bound of the distance from each voxel to the kept region (for culling
+            # coarse tets), from the two transforms, both 1-Lipschitz: a kept voxel y has
+            # dd(y) > R − r and, not being far, d(y) < R, so |x − y| > (R − r) − dd(x)
+            # and |x − y| > d(x) − R
+            self.to_keep = np.maximum((R - r) - dd, self.to_samples - R).astype(np.float32)
             del dd
-            # distance from each voxel to the kept region (for culling coarse tets)
-            self.to_keep = ndimage.distance_transform_edt(~self.keep, sampling=voxel).astype(np.float32)
 
     def _index(self, x: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
         idx = np.floor((x - self.lower) / self.voxel).astype(np.int64)

@@ -224,6 +224,23 @@ def test_band_closes_holes_in_the_input():
     assert (ids >= 0).all()
 
 
+def test_closure_distance_bound_is_below_the_exact_distance_to_the_closure():
+    # the culling bound of the closure, from the two distance transforms, against an
+    # exact transform of the kept voxels: never above it (no tet that may hold closure
+    # tets is culled), and equal to it somewhere near the closure
+    from scipy import ndimage
+
+    p, _ = _sphere_samples(5_000, cut_z=0.8, seed=3)
+    q = T.Normalization.from_points(p).forward(p)
+    r, R, voxel = 0.05, 0.2, 0.01
+    field = T._VoxelField(q, r, R, voxel)
+    assert field.closes and field.keep.any()
+    exact = ndimage.distance_transform_edt(~field.keep, sampling=voxel)
+    assert (field.to_keep <= exact + 1e-6).all()
+    near = (exact > 0) & (exact < 3 * voxel)
+    assert np.isclose(field.to_keep[near], exact[near], atol=voxel).mean() > 0.5
+
+
 def test_band_on_an_open_sheet_and_several_components():
     # an open, curved sheet (not flat) and two separate spheres
     x, y = np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 120))
