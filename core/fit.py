@@ -57,7 +57,6 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from . import quadric as _q
 from . import spd
@@ -270,9 +269,9 @@ def _plane_prior(
     where it is below 1/4; in between, by a hole of an open surface, the planes' sign
     and distance: the surface may go on across the hole, nearer than any sample).
     """
-    from .sampling import sample_spacing, winding_numbers
+    from .sampling import sample_spacing, surface_tree, winding_numbers
 
-    tree = cKDTree(points)
+    tree = surface_tree(points)
     k = max(1, min(int(k), len(points)))
     # one query serves both the planes and the side check: a query's cost is its descent
     # to the samples, nearly the same for k and for SIDE_NEIGHBOURS neighbours

@@ -672,6 +672,24 @@ def winding_numbers(points: ArrayLike, normals: ArrayLike, query: ArrayLike,
 # sample density
 
 
+#: Samples per leaf of :func:`surface_tree`.
+SURFACE_TREE_LEAF = 32
+
+
+def surface_tree(points: NDArray[np.float64]):
+    """A k-d tree (scipy cKDTree) of surface samples for queries from off the surface
+    (the band's vertices and tet centres): sliding-midpoint splits rather than balanced
+    ones, uncompacted nodes and SURFACE_TREE_LEAF samples per leaf.  Its answers are
+    the exact nearest samples, as from scipy's default tree, but from the band's
+    vertices it answers in about half the time (a query's cost there is its descent
+    among many nearly equidistant samples, which the midpoint splits, following the
+    surface's extent rather than the samples' count, keep short) and it builds in half
+    the time."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, leafsize=SURFACE_TREE_LEAF, balanced_tree=False, compact_nodes=False)
+
+
 def sample_spacing(points: ArrayLike, tree=None) -> float:
     """Median distance from a sample to its nearest other sample, over every
     (S // 20,000)-th one (0 for fewer than two); ``tree``: a cKDTree of the points, when

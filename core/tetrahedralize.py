@@ -51,7 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import BuildError
 from .params import BandParams
-from .sampling import Normalization, Samples, _as_points, cell_keys
+from .sampling import Normalization, Samples, _as_points, cell_keys, surface_tree
 from .tetraquad import TET_EDGES, TetraQuad, orient_tets, tet_volumes
 
 Progress = Callable[[str, float], None]
@@ -609,14 +609,12 @@ class _NearestSamples:
     points whose answer depends on the difference are queried exactly."""
 
     def __init__(self, q: NDArray[np.float64], delta: float) -> None:
-        from scipy.spatial import cKDTree
-
         self.q = q
         self.delta = float(delta)
         _, first = np.unique(cell_keys(np.floor(q / (self.delta / math.sqrt(3.0))).astype(np.int64)), return_index=True)
         self.representatives = first
-        self.exact = cKDTree(q, balanced_tree=False, compact_nodes=False)
-        self.coarse = cKDTree(q[first], balanced_tree=False, compact_nodes=False)
+        self.exact = surface_tree(q)
+        self.coarse = surface_tree(q[first])
 
     def within(self, x: NDArray[np.float64], radius: NDArray[np.float64] | float) -> NDArray[np.bool_]:
         """Whether a sample lies within ``radius`` (per point or scalar) of each point."""

@@ -354,3 +354,17 @@ def test_winding_numbers_far_field_agrees_with_the_exact_sum():
     exact = np.einsum("qsd,sd,qs->q", d, n, 1 / np.einsum("qsd,qsd->qs", d, d) ** 1.5) * sample_areas(p) / (4 * np.pi)
     assert np.abs(winding_numbers(p, n, q, samples=len(p)) - exact).max() < 0.03  # the far field's own error
     assert np.abs(winding_numbers(p, n, q) - exact).max() < 0.06  # with the near field's subset
+
+
+def test_surface_tree_finds_the_exact_nearest_samples_from_off_the_surface():
+    from tetraquads.core.sampling import surface_tree
+
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(3000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)  # samples of the unit sphere
+    x = rng.uniform(-1.5, 1.5, size=(200, 3))  # queries off it, inside and out
+    d, i = surface_tree(p).query(x, k=8)
+    brute = np.linalg.norm(x[:, None, :] - p[None, :, :], axis=2)
+    order = np.argsort(brute, axis=1)[:, :8]
+    assert np.array_equal(i, order)
+    assert np.allclose(d, np.take_along_axis(brute, order, axis=1))
