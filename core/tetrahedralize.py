@@ -557,8 +557,10 @@ class _VoxelField:
         pad = R + 3 * voxel
         self.lower = q.min(axis=0) - pad
         self.voxel = voxel
-        #: |true distance − grid distance| ≤ slack (both ends move within their voxels)
-        self.slack = 2.0 * math.sqrt(3.0) * voxel
+        #: |true distance − grid distance| ≤ slack: the transform measures between voxel
+        #: centres, and each end — the point, the sample — lies within half a voxel
+        #: diagonal, √3/2 · voxel, of its voxel's centre
+        self.slack = math.sqrt(3.0) * voxel
         dims = np.ceil((q.max(axis=0) + pad - self.lower) / voxel).astype(np.int64) + 1
         self.dims = dims
         occ = np.zeros(tuple(dims), dtype=bool)
