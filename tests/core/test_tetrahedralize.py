@@ -241,6 +241,22 @@ def test_closure_distance_bound_is_below_the_exact_distance_to_the_closure():
     assert np.isclose(field.to_keep[near], exact[near], atol=voxel).mean() > 0.5
 
 
+def test_voxel_field_distance_is_within_its_slack_of_the_true_distance():
+    # the grid's distances bound the true distance to the samples both ways, by the
+    # slack the band's decisions rely on
+    rng = np.random.default_rng(4)
+    p, _ = _sphere_samples(3_000, cut_z=0.8, seed=4)
+    q = T.Normalization.from_points(p).forward(p)
+    field = T._VoxelField(q, 0.05, 0.2, 0.013)
+    x = q.min(axis=0) + rng.uniform(-0.1, 1.1, size=(20_000, 3)) * (q.max(axis=0) - q.min(axis=0))
+    true = cKDTree(q).query(x)[0]
+    lower = field.sample_distance_lower_bound(x)
+    upper = lower + 2.0 * field.slack
+    assert (lower <= true + 1e-9).all() and (true <= upper + 1e-9).all()
+    # and the slack is not loose by a factor: some points come more than half-way to it
+    assert np.abs(true - (lower + field.slack)).max() > 0.5 * field.slack
+
+
 def test_band_on_an_open_sheet_and_several_components():
     # an open, curved sheet (not flat) and two separate spheres
     x, y = np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 120))
