@@ -586,8 +586,9 @@ def _normal_equations(v: NDArray, t: NDArray, h: NDArray, s: _Samples, dist: NDA
 def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edges: NDArray, epair: NDArray,
                      on: NDArray, blocks: NDArray[np.float64]) -> None:
     """Add the Gram blocks of every edge's smoothness rows (:func:`_smoothness_rows`) to
-    ``blocks``: the value and gradient rows by one 20×20 product per edge, the Hessian
-    rows (one coefficient each) on the diagonals of the 10×10 blocks a..f.  Each edge is
+    ``blocks``: the value and gradient rows by three 10×10 products per edge (the blocks
+    (i, i), (i, j), (j, j); (j, i) is (i, j)ᵀ), the Hessian rows (one coefficient each)
+    on the diagonals of the 10×10 blocks a..f.  Each edge is
     its own pair (i, j) and (j, i) — added without a search — and its two diagonal
     blocks are summed per vertex (``on``: the positions of the diagonal blocks); the
     products in ``blocks``' precision (:func:`_gram_blocks`)."""
@@ -602,19 +603,22 @@ def _add_edge_blocks(v: NDArray, t: NDArray, h: NDArray, params: FitParams, edge
         e = edges[part]
         m = len(e)
         _, vg, hess = _smoothness_rows(v, t, h, params, e)
-        R = vg.reshape(m, 4, 20).astype(blocks.dtype)
-        gram = np.matmul(np.ascontiguousarray(np.swapaxes(R, 1, 2)), R).reshape(m, 2, 10, 2, 10)
-        gram = gram.transpose(0, 1, 3, 2, 4).reshape(m, 4, 100)  # (0,0), (0,1), (1,0), (1,1)
-        # the Hessian rows: entry (i, i), i < 6, of each block
-        gram[:, :, 11 * i6] += (hess[:, :, :, None] * hess[:, :, None, :]).reshape(m, 6, 4).transpose(0, 2, 1)
+        R = vg.astype(blocks.dtype)
+        side = [np.ascontiguousarray(R[:, :, 0]), np.ascontiguousarray(R[:, :, 1])]  # (m,4,10) each
+        side_t = [np.ascontiguousarray(np.swapaxes(x, 1, 2)) for x in side]
+        # blocks (0,0), (0,1), (1,1); (1,0) is (0,1)ᵀ
+        gram = {(a, b): np.matmul(side_t[a], side[b]) for a, b in ((0, 0), (0, 1), (1, 1))}
+        for (a, b), g in gram.items():  # the Hessian rows: entry (i, i), i < 6
+            g[:, i6, i6] += hess[:, :, a] * hess[:, :, b]
         # the two diagonal blocks, summed per vertex of the chunk
         ends, inverse = np.unique(e.ravel(), return_inverse=True)
         inverse = inverse.reshape(m, 2)
-        on_ends = _block_accumulate(inverse[:, 0], gram[:, 0], len(ends)) + _block_accumulate(inverse[:, 1], gram[:, 3], len(ends))
+        on_ends = (_block_accumulate(inverse[:, 0], gram[0, 0].reshape(m, 100), len(ends))
+                   + _block_accumulate(inverse[:, 1], gram[1, 1].reshape(m, 100), len(ends)))
         # blocks (i, j) and (j, i) of an edge belong to it alone: each gets one addition,
         # whichever thread makes it, so it is made here, in parallel
-        flat[epair[part, 1]] += gram[:, 1]
-        flat[epair[part, 2]] += gram[:, 2]
+        flat[epair[part, 1]] += gram[0, 1].reshape(m, 100)
+        flat[epair[part, 2]] += np.swapaxes(gram[0, 1], 1, 2).reshape(m, 100)
         return ends, on_ends
 
     def consume(result: tuple[NDArray, NDArray]) -> None:
