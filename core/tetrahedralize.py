@@ -547,7 +547,7 @@ class _VoxelField:
     """Distances to the samples on a voxel grid, and the closure of the band.
 
     d = Euclidean distance transform (scipy.ndimage) from the voxels holding samples; a
-    lower bound of the true distance at x is d(voxel of x) − 2√3·voxel.  The closure is
+    lower bound of the true distance at x is d(voxel of x) − √3·voxel (``slack``).  The closure is
     the morphological closing of the band {d < r} with a ball of radius R − r:
     kept = complement of the (R − r)-dilation of {d ≥ R} (a second transform)."""
 
